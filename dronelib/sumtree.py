@@ -1,0 +1,165 @@
+"""A vectorized float64 sum tree for proportional prioritized replay (STUDY.md, "PER").
+
+In the style of Dopamine's numpy sum tree: the tree only stores priorities and answers
+prefix-sum queries; the transitions live in :mod:`dronelib.replay`. Every batch operation is a
+numpy expression per tree level, so a call costs ``O(batch * log2(capacity))`` with no Python
+loop per item.
+
+Layout: a flat heap of ``2 * P`` nodes, ``P`` the next power of two at or above ``capacity``.
+Node 1 is the root, node ``k`` has children ``2k`` and ``2k + 1``, leaf ``i`` is node ``P + i``.
+Leaves ``capacity .. P - 1`` are padding: their priority is 0 for ever, so they are never found.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _as_indices(indices, capacity: int, name: str = "indices") -> np.ndarray:
+    """``indices`` as a flat int64 array, or a ValueError naming ``name`` if any is invalid."""
+    arr = np.asarray(indices)
+    if arr.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if arr.dtype.kind not in "iu":
+        raise ValueError(f"{name} must be integers, got dtype {arr.dtype}")
+    arr = arr.astype(np.int64, copy=False).ravel()
+    if arr.min() < 0 or arr.max() >= capacity:
+        raise ValueError(
+            f"{name} must be in [0, {capacity}), got values in [{arr.min()}, {arr.max()}]"
+        )
+    return arr
+
+
+class SumTree:
+    """Priorities of ``capacity`` slots with O(log n) batched updates and prefix-sum search.
+
+    Each internal node holds the float64 sum (and, in a parallel heap, the max) of its two
+    children, always recomputed from them rather than patched by a delta, so no rounding error
+    accumulates however many updates are made.
+    """
+
+    def __init__(self, capacity: int):
+        if isinstance(capacity, bool) or not isinstance(capacity, int | np.integer):
+            raise ValueError(f"capacity must be an int >= 1, got {capacity!r}")
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self._capacity = int(capacity)
+        self._depth = (self._capacity - 1).bit_length()
+        self._n_leaves = 1 << self._depth
+        self._sum = np.zeros(2 * self._n_leaves, dtype=np.float64)
+        self._max = np.zeros(2 * self._n_leaves, dtype=np.float64)
+
+    @property
+    def capacity(self) -> int:
+        """Number of usable leaves."""
+        return self._capacity
+
+    @property
+    def total(self) -> float:
+        """Sum of all priorities (float64)."""
+        return float(self._sum[1])
+
+    @property
+    def max_priority(self) -> float:
+        """Largest priority currently stored (0.0 for an empty tree)."""
+        return float(self._max[1])
+
+    def get(self, indices) -> np.ndarray:
+        """Float64 priorities of leaves ``indices`` (same shape as ``indices``)."""
+        shape = np.shape(indices)
+        flat = _as_indices(indices, self._capacity)
+        return self._sum[self._n_leaves + flat].reshape(shape)
+
+    def set(self, indices, priorities) -> None:
+        """Set leaves ``indices`` to ``priorities`` (broadcast to ``indices``).
+
+        With repeated indices the last write wins, as a sequence of single writes would.
+        """
+        idx = _as_indices(indices, self._capacity)
+        pri = np.asarray(priorities, dtype=np.float64)
+        try:
+            pri = np.broadcast_to(pri, np.shape(indices)).ravel()
+        except ValueError:
+            raise ValueError(
+                f"priorities of shape {pri.shape} do not match indices of shape {np.shape(indices)}"
+            ) from None
+        if idx.size == 0:
+            return
+        if not np.all(np.isfinite(pri)) or np.any(pri < 0):
+            raise ValueError("priorities must be finite and >= 0")
+        # np.unique keeps the first occurrence; on the reversed array that is the last write.
+        # Numpy's fancy assignment with repeats gives no documented order, hence this step.
+        rev_unique, rev_pos = np.unique(idx[::-1], return_index=True)
+        nodes = rev_unique + self._n_leaves
+        self._sum[nodes] = pri[::-1][rev_pos]
+        self._max[nodes] = self._sum[nodes]
+        for _ in range(self._depth):
+            nodes = nodes >> 1
+            # nodes stays sorted, so neighbours suffice to drop duplicate parents.
+            keep = np.empty(nodes.size, dtype=bool)
+            keep[0] = True
+            np.not_equal(nodes[1:], nodes[:-1], out=keep[1:])
+            nodes = nodes[keep]
+            left, right = 2 * nodes, 2 * nodes + 1
+            self._sum[nodes] = self._sum[left] + self._sum[right]
+            self._max[nodes] = np.maximum(self._max[left], self._max[right])
+
+    def find_prefix_sum(self, values) -> np.ndarray:
+        """Leaf indices whose cumulative priority range ``[c_{i-1}, c_i)`` holds each value.
+
+        ``values`` must be finite and >= 0. A value at or above ``total`` (or one that rounding
+        pushes past the last leaf) yields the last nonzero leaf, so the result is always a leaf
+        ``< capacity`` with nonzero priority. Raises ValueError if the total is 0.
+        """
+        vals = np.array(values, dtype=np.float64)  # a copy: the descent edits it in place
+        shape = vals.shape
+        vals = vals.ravel()
+        if vals.size and (not np.all(np.isfinite(vals)) or vals.min() < 0):
+            raise ValueError("values must be finite and >= 0")
+        if not self._sum[1] > 0:
+            raise ValueError("cannot search a sum tree whose total priority is 0")
+        nodes = np.ones(vals.size, dtype=np.int64)
+        for _ in range(self._depth):
+            left = 2 * nodes
+            left_sum = self._sum[left]
+            # Go right only into a nonzero subtree: since a parent > 0 has a child > 0, every
+            # node visited stays nonzero, which keeps overshooting values on a real leaf.
+            right = (vals >= left_sum) & (self._sum[left + 1] > 0)
+            vals -= np.where(right, left_sum, 0.0)
+            nodes = left + right
+        return (nodes - self._n_leaves).reshape(shape)
+
+    def stratified_sample(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """``batch_size`` leaves: ``[0, total)`` cut into equal segments, one uniform draw each."""
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer):
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        bounds = np.linspace(0.0, self.total, batch_size + 1)
+        vals = bounds[:-1] + rng.random(batch_size) * (bounds[1:] - bounds[:-1])
+        return self.find_prefix_sum(vals)
+
+    def state_dict(self) -> dict:
+        """The leaf priorities (a copy); the internal nodes are rebuilt from them on load."""
+        return {"capacity": self._capacity, "priorities": self.get(np.arange(self._capacity))}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict` output; the tree comes back bit-for-bit identical."""
+        if int(state["capacity"]) != self._capacity:
+            raise ValueError(f"capacity must be {self._capacity}, got {state['capacity']}")
+        pri = np.asarray(state["priorities"], dtype=np.float64)
+        if pri.shape != (self._capacity,):
+            raise ValueError(f"priorities must have shape ({self._capacity},), got {pri.shape}")
+        if not np.all(np.isfinite(pri)) or np.any(pri < 0):
+            raise ValueError("priorities must be finite and >= 0")
+        self._sum[:] = 0.0
+        self._sum[self._n_leaves : self._n_leaves + self._capacity] = pri
+        self._max[:] = self._sum
+        # Whole levels at once; each node is fl(left + right) exactly as incremental set()
+        # computes it, so a restored tree matches the saved one bit for bit.
+        for level in range(self._depth - 1, -1, -1):
+            lo, hi = 1 << level, 2 << level
+            self._sum[lo:hi] = self._sum[2 * lo : 2 * hi : 2] + self._sum[2 * lo + 1 : 2 * hi : 2]
+            self._max[lo:hi] = np.maximum(
+                self._max[2 * lo : 2 * hi : 2], self._max[2 * lo + 1 : 2 * hi : 2]
+            )
