@@ -50,16 +50,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .checks import check_gamma, check_int
 from .maps import GridMap, as_map
 from .moves import N_ACTIONS, NOOP, check_p_act, realized_action
 
 REWARD_TERMS = ("deliver", "pick", "refuel", "move")
-
-
-def _check_int(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return int(value)
 
 
 @dataclass(frozen=True)
@@ -87,19 +82,21 @@ class DeliveryConfig:
     r_move: float = -0.04
     """R_m, per move action."""
     grid: GridMap = field(init=False, repr=False, compare=False)
+    _given: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
+        # f_max / horizon as given (None = map default), so that with_(map=...) re-derives them.
+        object.__setattr__(self, "_given", (self.f_max, self.horizon))
         grid = as_map(self.map)
         object.__setattr__(self, "grid", grid)
-        _check_int("n_agents", self.n_agents, 1)
+        check_int("n_agents", self.n_agents, 1)
         side = max(grid.width, grid.height)
-        f_max = side if self.f_max is None else _check_int("f_max", self.f_max, 1)
-        horizon = 10 * side if self.horizon is None else _check_int("horizon", self.horizon, 1)
+        f_max = side if self.f_max is None else check_int("f_max", self.f_max, 1)
+        horizon = 10 * side if self.horizon is None else check_int("horizon", self.horizon, 1)
         object.__setattr__(self, "f_max", f_max)
         object.__setattr__(self, "horizon", horizon)
         object.__setattr__(self, "p_act", check_p_act(self.p_act))
-        if not 0.0 < float(self.gamma) <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
+        object.__setattr__(self, "gamma", check_gamma(self.gamma))
         need = 3 * self.n_agents
         if grid.n_free < need:
             raise ValueError(
@@ -109,6 +106,9 @@ class DeliveryConfig:
 
     def with_(self, **changes) -> DeliveryConfig:
         """A copy with some fields changed (the map stays parsed)."""
+        if "map" in changes:
+            changes.setdefault("f_max", self._given[0])
+            changes.setdefault("horizon", self._given[1])
         changes.setdefault("map", self.grid)
         return replace(self, **changes)
 
@@ -123,7 +123,7 @@ class DeliveryEnv:
 
     def __init__(self, config: DeliveryConfig | None = None, batch_size: int = 1, seed=None):
         self.config = config if config is not None else DeliveryConfig()
-        self.batch_size = _check_int("batch_size", batch_size, 1)
+        self.batch_size = check_int("batch_size", batch_size, 1)
         grid = self.config.grid
         self.grid = grid
         self.n_agents = self.config.n_agents
@@ -147,7 +147,8 @@ class DeliveryEnv:
 
         ``seed`` reseeds the generator. ``mask`` (B,) bool restarts only those episodes (the rest
         keep going). ``starts``, ``packets``, ``destinations``: explicit (x, y) cells, shape
-        (n, 2) for every episode or (B, n, 2); all three or none.
+        (n, 2) for every restarted episode or (k, n, 2) for the k restarted episodes in order;
+        all three or none.
         """
         if seed is not None:
             self.rng = np.random.default_rng(seed)
@@ -255,6 +256,8 @@ class DeliveryEnv:
             )
         if draws is None:
             draws = self.rng.random(shape)
+        elif np.shape(draws) != shape:
+            raise ValueError(f"draws must have shape {shape}, got {np.shape(draws)}")
         real = realized_action(actions, draws, cfg.p_act)
         new = self._next_cell[self.cell, real]
         fuel = self.fuel - (new != self.cell)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .delivery import DeliveryEnv
-from .moves import NOOP
+from .moves import NOOP, UP
 
 
 class RandomPolicy:
@@ -51,12 +51,16 @@ def rollout(env: DeliveryEnv, policy, gamma: float | None = None) -> Rollout:
     running = ~env.done() & (env.t < env.config.horizon)
     steps = env.t.copy()
     discount = gamma ** env.t.astype(np.float64)
+    delivered, picked = env.delivered.copy(), env.picked.copy()
     while running.any():
-        actions = np.where(running[:, None], policy.act(env), NOOP)
+        # Ended episodes are stepped too (the env steps every row): their still-active drones
+        # get a legal filler move (up), and nothing of theirs is recorded after their end.
+        actions = np.where(running[:, None], policy.act(env), UP)
         actions = np.where(env.active(), actions, NOOP)
         reward, terminated, truncated, _ = env.step(actions)
         returns += np.where(running, discount * reward, 0.0)
         discount *= gamma
         steps = np.where(running, env.t, steps)
+        delivered[running], picked[running] = env.delivered[running], env.picked[running]
         running &= ~(terminated | truncated)
-    return Rollout(returns, env.delivered.copy(), env.picked.copy(), steps)
+    return Rollout(returns, delivered, picked, steps)

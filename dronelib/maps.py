@@ -96,8 +96,12 @@ def parse_map(text: str, symbols: str = DELIVERY_SYMBOLS, name: str = "") -> Gri
     """
     if not isinstance(text, str):
         raise ValueError(f"map text must be a str, got {type(text).__name__}")
-    lines = [line.strip() for line in text.strip("\n").splitlines()]
-    lines = [line for line in lines if line]
+    lines = [line.strip() for line in text.splitlines()]
+    # Blank lines around the map are layout; a blank line inside it is a ragged row.
+    while lines and not lines[0]:
+        lines.pop(0)
+    while lines and not lines[-1]:
+        lines.pop()
     if not lines:
         raise ValueError("map text is empty: give one line of symbols per row")
     width = len(lines[0])

@@ -27,6 +27,7 @@ from itertools import product
 
 import numpy as np
 
+from .checks import check_gamma, check_int
 from .maps import GridMap, as_map
 from .moves import N_ACTIONS, OUTCOMES, check_p_act, outcome_probs, realized_action
 
@@ -115,9 +116,7 @@ class GridWorld:
     def __init__(self, map="aima_4x3", p_act=0.8, gamma=1.0, step_reward=-0.04, start=None):
         self.grid = as_map(map, symbols=".#GP")
         self.p_act = check_p_act(p_act)
-        if not 0.0 < float(gamma) <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
-        self.gamma, self.step_reward = float(gamma), float(step_reward)
+        self.gamma, self.step_reward = check_gamma(gamma), float(step_reward)
         goals, penalties = self.grid.marks.get("G", ()), self.grid.marks.get("P", ())
         if not goals:
             raise ValueError("grid world map needs at least one goal cell 'G'")
@@ -171,14 +170,14 @@ class Rendezvous:
         horizon=50,
     ):
         self.grid = as_map(map, symbols=".#R")
-        if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
-            raise ValueError(f"n_agents must be an integer >= 1, got {n_agents!r}")
-        self.n_agents = n_agents
+        self.n_agents = check_int("n_agents", n_agents, 1)
         self.p_act = check_p_act(p_act)
-        if not 0.0 < float(gamma) <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
-        self.gamma, self.step_reward, self.goal_reward = float(gamma), step_reward, goal_reward
-        self.horizon = int(horizon)
+        self.gamma, self.step_reward, self.goal_reward = (
+            check_gamma(gamma),
+            step_reward,
+            goal_reward,
+        )
+        self.horizon = check_int("horizon", horizon, 1)
         marks = self.grid.marks.get("R", ())
         if len(marks) != 1:
             raise ValueError(f"rendezvous map needs exactly one 'R' cell, found {len(marks)}")
