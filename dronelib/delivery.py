@@ -142,8 +142,11 @@ class DeliveryEnv:
         self.reset()
 
     # ----------------------------------------------------------------------------- reset
-    def reset(self, seed=None, mask=None, starts=None, packets=None, destinations=None):
-        """Start new episodes; returns ``state()``.
+    def reset(
+        self, seed=None, mask=None, starts=None, packets=None, destinations=None, observe=True
+    ):
+        """Start new episodes; returns ``state()`` (None with ``observe=False``, which saves
+        building it when only a few episodes restart).
 
         ``seed`` reseeds the generator. ``mask`` (B,) bool restarts only those episodes (the rest
         keep going). ``starts``, ``packets``, ``destinations``: explicit (x, y) cells, shape
@@ -152,12 +155,16 @@ class DeliveryEnv:
         """
         if seed is not None:
             self.rng = np.random.default_rng(seed)
-        rows = np.ones(self.batch_size, bool) if mask is None else np.asarray(mask, bool)
-        if rows.shape != (self.batch_size,):
-            raise ValueError(f"mask must have shape ({self.batch_size},), got {rows.shape}")
-        k = int(rows.sum())
+        if mask is None:
+            rows, k = slice(None), self.batch_size
+        else:
+            mask = np.asarray(mask, bool)
+            if mask.shape != (self.batch_size,):
+                raise ValueError(f"mask must have shape ({self.batch_size},), got {mask.shape}")
+            rows = np.flatnonzero(mask)  # integer rows: far cheaper to assign than a bool mask
+            k = rows.size
         if k == 0:
-            return self.state()
+            return self.state() if observe else None
         given = [x is not None for x in (starts, packets, destinations)]
         if any(given) and not all(given):
             raise ValueError("give starts, packets and destinations together, or none of them")
@@ -178,19 +185,23 @@ class DeliveryEnv:
         self.picked[rows] = False
         self.delivered[rows] = False
         self.t[rows] = 0
-        return self.state()
+        return self.state() if observe else None
 
     def _random_cells(self, k: int):
-        # 3n distinct free cells per episode: the first 3n of a random permutation of the cells.
-        n = self.n_agents
-        keys = self.rng.random((k, self._free_flat.size))
-        pick = (
-            np.argpartition(keys, 3 * n - 1, axis=1)[:, : 3 * n]
-            if 3 * n < keys.shape[1]
-            else np.argsort(keys, axis=1)
-        )
-        cells = self._free_flat[pick]
-        return cells[:, :n], cells[:, n : 2 * n], cells[:, 2 * n : 3 * n]
+        # 3n distinct free cells per episode, drawn column by column: each column uniform over
+        # the cells its row has not used yet (redraw on a clash), i.e. sampling without
+        # replacement, vectorized over episodes (much cheaper than a per-row permutation).
+        n, m = self.n_agents, self._free_flat.size
+        idx = np.empty((k, 3 * n), np.int64)
+        for j in range(3 * n):
+            col = self.rng.integers(0, m, size=k)
+            clash = (idx[:, :j] == col[:, None]).any(axis=1)
+            while clash.any():
+                col[clash] = self.rng.integers(0, m, size=int(clash.sum()))
+                clash = (idx[:, :j] == col[:, None]).any(axis=1)
+            idx[:, j] = col
+        cells = self._free_flat[idx]
+        return cells[:, :n], cells[:, n : 2 * n], cells[:, 2 * n :]
 
     def _explicit_cells(self, name: str, value, k: int) -> np.ndarray:
         xy = np.asarray(value)

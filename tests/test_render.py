@@ -103,7 +103,8 @@ def test_text_wide_mode_for_more_than_ten_drones():
         assert rows[y][4 * x : 4 * x + 3].strip() == str(i)
     for x, y in env.grid.fuel_cells:
         assert rows[y][4 * x : 4 * x + 3] in (" F ",) or (x, y) in {
-            tuple(c) for c in env.xy(np.concatenate([env.task_packet[0], env.task_dest[0]]))
+            tuple(c)
+            for c in env.xy(np.concatenate([env.cell[0], env.task_packet[0], env.task_dest[0]]))
         }
 
 
