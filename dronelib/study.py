@@ -261,15 +261,55 @@ def render_table(results_dir) -> str:
     return "\n".join(lines)
 
 
+BENCH_START, BENCH_END = "<!-- benchmarks:start -->", "<!-- benchmarks:end -->"
+
+#: benchmarks.json key -> (label, unit, format); only the keys present are shown.
+BENCHMARK_ROWS = {
+    "env_agent_steps_per_s": ("delivery env, best batch size", "agent-steps/s", "{:,.0f}"),
+    "sync_vector_env_steps_per_s": ("Gymnasium SyncVectorEnv baseline", "steps/s", "{:,.0f}"),
+    "speedup_vs_sync_vector_env": ("speed-up over SyncVectorEnv", "x", "{:,.0f}"),
+    "train_env_steps_per_s": ("DQN training, 10x10", "env steps/s", "{:,.0f}"),
+    "train_gradient_steps_per_s": ("DQN training, 10x10", "gradient steps/s", "{:,.0f}"),
+    "ga_10_agents_s": ("GA assignment, 10 drones", "s", "{:.3g}"),
+    "hungarian_10_agents_s": ("Hungarian assignment, 10 drones", "s", "{:.3g}"),
+    "inference_10_agents_ms": ("joint decision, 10 drones", "ms", "{:.3g}"),
+    "inference_1000_agents_ms": ("joint decision, 1000 drones", "ms", "{:.3g}"),
+}
+
+
+def render_benchmarks(results_dir) -> str:
+    """The headline figures of ``benchmarks.json`` as a Markdown table."""
+    path = Path(results_dir) / "benchmarks.json"
+    if not path.exists():
+        return "No benchmark has been run yet (`make bench`)."
+    data = json.loads(path.read_text())
+    lines = ["| benchmark | figure | unit |", "|---|---|---|"]
+    for key, (label, unit, fmt) in BENCHMARK_ROWS.items():
+        if isinstance(data.get(key), int | float):
+            lines.append(f"| {label} | {fmt.format(data[key])} | {unit} |")
+    machine = data.get("machine")
+    if machine:
+        lines += ["", f"Measured on: {format_value(machine)}; {data.get('date', '')}."]
+    return "\n".join(lines)
+
+
+def _replace_between(text: str, start_marker: str, end_marker: str, body: str, where) -> str:
+    start, end = text.find(start_marker), text.find(end_marker)
+    if start < 0 or end < start:
+        raise ValueError(f"{where} needs the lines {start_marker} and then {end_marker}")
+    return f"{text[: start + len(start_marker)]}\n{body}\n{text[end:]}"
+
+
 def update_readme(readme_path, results_dir) -> None:
-    """Replace the text between the README's reproduction-table markers with a fresh table."""
+    """Replace the text between the README's reproduction-table markers with a fresh table,
+    and between the benchmark markers (when present) with the benchmark figures."""
     readme_path = Path(readme_path)
     text = readme_path.read_text()
-    start, end = text.find(TABLE_START), text.find(TABLE_END)
-    if start < 0 or end < start:
-        raise ValueError(f"{readme_path} needs the lines {TABLE_START} and then {TABLE_END}")
-    head = text[: start + len(TABLE_START)]
-    readme_path.write_text(f"{head}\n{render_table(results_dir)}\n{text[end:]}")
+    text = _replace_between(text, TABLE_START, TABLE_END, render_table(results_dir), readme_path)
+    if BENCH_START in text:
+        body = render_benchmarks(results_dir)
+        text = _replace_between(text, BENCH_START, BENCH_END, body, readme_path)
+    readme_path.write_text(text)
 
 
 # ---------------------------------------------------------------------------------------- CLI
