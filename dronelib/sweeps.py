@@ -1,0 +1,97 @@
+"""Run every (config, seed) pair of a sweep on any ``concurrent.futures.Executor``.
+
+Locally a process pool does it; on a cluster, pass ``distributed.Client(...).get_executor()``.
+Every pair gives one row of the result table, failures included: a run that raises is
+reported with status ``"error"`` and its traceback, and the others still finish.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import os
+import sys
+import traceback
+from collections.abc import Mapping
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+
+from tqdm.auto import tqdm
+
+
+def _limit_threads() -> None:
+    # Runs before the worker imports torch, which reads it then: one thread per run, so
+    # cpu_count runs in parallel do not oversubscribe the cores.
+    os.environ["OMP_NUM_THREADS"] = "1"
+
+
+def _run_one(run_fn, config, seed, caller_pid: int) -> dict:
+    """Worker side: run one pair; exceptions come back as a traceback, never as a raise."""
+    torch = sys.modules.get("torch")
+    if torch is not None and os.getpid() != caller_pid:
+        # In the caller's own process (thread-based executors) the thread count is its call.
+        torch.set_num_threads(1)
+    try:
+        result = run_fn(config, seed)
+    except Exception:
+        return {"status": "error", "error": traceback.format_exc()}
+    if result is None:
+        result = {}
+    elif not isinstance(result, Mapping):
+        result = {"result": result}
+    return {**result, "status": "ok", "error": None}
+
+
+def config_fields(config) -> dict:
+    """The columns a config contributes to a row: a dataclass's fields, a mapping's items."""
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    if isinstance(config, Mapping):
+        return dict(config)
+    return {"config": config}
+
+
+def run_sweep(
+    configs: list, seeds: list[int], run_fn, executor: Executor | None = None, progress=True
+) -> list[dict]:
+    """Run ``run_fn(config, seed)`` for every pair; one row per pair, in input order.
+
+    ``run_fn`` must be a picklable top-level function returning a dict of results (or None);
+    spawned workers import it by name, so it must live in a module, not a notebook cell.
+    A row holds ``config_index``, the config's fields, ``seed`` (the sweep's, over a config
+    field of that name), the result's fields, ``status`` ("ok" / "error") and ``error`` (the
+    traceback text, or None). Without ``executor``, a process pool of ``os.cpu_count()``
+    spawned workers runs the sweep, each torch run on one thread.
+    """
+    pairs = [(i, c, s) for i, c in enumerate(configs) for s in seeds]
+    own = executor is None
+    if own:
+        # spawn, not fork: a forked child of a process that already ran torch's OpenMP pool
+        # hangs in its first multi-threaded op (seen with torch 2.13 here).
+        executor = ProcessPoolExecutor(
+            max_workers=os.cpu_count(),
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_limit_threads,
+        )
+    outcomes: dict[int, dict] = {}
+    try:
+        futures = {
+            executor.submit(_run_one, run_fn, config, seed, os.getpid()): k
+            for k, (_, config, seed) in enumerate(pairs)
+        }
+        for future in tqdm(
+            as_completed(futures), total=len(futures), disable=not progress, desc="sweep"
+        ):
+            k = futures[future]
+            error = future.exception()
+            if error is None:
+                outcomes[k] = future.result()
+            else:  # the executor itself failed this run (pickling, a dead worker, ...)
+                text = "".join(traceback.format_exception(error))
+                outcomes[k] = {"status": "error", "error": text}
+    finally:
+        if own:
+            executor.shutdown(wait=True, cancel_futures=True)
+    rows = []
+    for k, (i, config, seed) in enumerate(pairs):
+        rows.append({"config_index": i, **config_fields(config), "seed": seed, **outcomes[k]})
+    return rows

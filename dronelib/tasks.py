@@ -1,0 +1,148 @@
+"""The small common interface a learner trains on, and its two implementations.
+
+A task holds ``batch_size`` independent episodes and exposes, batched over them with no Python
+loop over episodes or agents:
+
+- ``obs_dim``, ``n_actions``, ``batch_size``
+- ``reset(mask=None)``: restart all episodes, or only those where ``mask`` (B,) is True
+- ``observe() -> (B, obs_dim) float32``
+- ``action_mask() -> (B, n_actions) bool``
+- ``step(actions (B,)) -> (reward (B,), terminated (B,), truncated (B,))``
+- ``state_dict()`` / ``load_state_dict(state)``: the episodes and the generator (checkpoints)
+
+Agents act jointly: agent i's action is digit i of the joint action in base 5,
+``a = sum_i a_i 5**i`` (the convention of ``Rendezvous.decode_action``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .delivery import DeliveryConfig, DeliveryEnv
+from .encoders import encode, onehot_size
+from .moves import N_ACTIONS
+from .tabular import Rendezvous, RendezvousEnv
+
+
+def joint_action_digits(n_agents: int) -> np.ndarray:
+    """(5**n, n) per-agent actions of every joint action ``a = sum_i a_i 5**i``."""
+    joint = np.arange(N_ACTIONS**n_agents)
+    return (joint[:, None] // N_ACTIONS ** np.arange(n_agents)) % N_ACTIONS
+
+
+def _check_actions(actions, batch_size: int, n_actions: int) -> np.ndarray:
+    actions = np.asarray(actions)
+    if actions.shape != (batch_size,) or not np.issubdtype(actions.dtype, np.integer):
+        raise ValueError(
+            f"actions must be integers of shape ({batch_size},), got shape {actions.shape} "
+            f"dtype {actions.dtype}"
+        )
+    if actions.size and (actions.min() < 0 or actions.max() >= n_actions):
+        raise ValueError(f"actions must be joint actions in [0, {n_actions})")
+    return actions
+
+
+class RendezvousTask:
+    """The n-agent rendezvous (Fig. 3b) on ``RendezvousEnv``.
+
+    Observation: the concatenated one-hot codes of each agent's free cell (n * C floats).
+    Every joint action is allowed. Starts are uniform over non-terminal joint states.
+    """
+
+    def __init__(self, problem: Rendezvous, batch_size: int, seed):
+        self.problem = problem
+        self.env = RendezvousEnv(problem, batch_size, seed)
+        self.batch_size = self.env.batch_size
+        self.obs_dim = problem.n_agents * problem.n_cells
+        self.n_actions = problem.n_joint_actions
+        self._offsets = np.arange(problem.n_agents) * problem.n_cells
+        self._mask = np.ones((self.batch_size, self.n_actions), bool)
+
+    def reset(self, mask=None) -> None:
+        self.env.reset(mask=mask)
+
+    def encode_cells(self, cells: np.ndarray) -> np.ndarray:
+        """(K, n * C) float32 observations of (K, n) per-agent free-cell indices."""
+        cells = np.asarray(cells)
+        out = np.zeros((cells.shape[0], self.obs_dim), np.float32)
+        out[np.arange(cells.shape[0])[:, None], self._offsets + cells] = 1.0
+        return out
+
+    def observe(self) -> np.ndarray:
+        return self.encode_cells(self.env.cells)
+
+    def action_mask(self) -> np.ndarray:
+        return self._mask.copy()
+
+    def step(self, actions):
+        actions = _check_actions(actions, self.batch_size, self.n_actions)
+        reward, terminated, truncated, _ = self.env.step(self.problem.decode_action(actions))
+        return reward, terminated, truncated
+
+    def joint_states(self) -> np.ndarray:
+        """(B,) joint state index of each episode (rows of ``Rendezvous.table()``)."""
+        return self.env.joint_state()
+
+    def all_nonterminal_observations(self) -> tuple[np.ndarray, np.ndarray]:
+        """Observations (S', obs_dim) and joint states (S',) of every non-terminal state."""
+        states = np.arange(self.problem.n_states)
+        cells = self.problem.decode(states)
+        live = ~(cells == self.problem.meeting_cell).all(axis=1)
+        return self.encode_cells(cells[live]), states[live]
+
+    def state_dict(self) -> dict:
+        env = self.env
+        return {"cells": env.cells.copy(), "t": env.t.copy(), "rng": env.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.env.cells = np.array(state["cells"], copy=True)
+        self.env.t = np.array(state["t"], copy=True)
+        self.env.rng.bit_generator.state = state["rng"]
+
+
+class DeliveryTask:
+    """Delivery by drone (Section 4) on ``DeliveryEnv``, the n drones as one joint agent.
+
+    Observation: the concatenation of each drone's encoding (``obs="onehot"`` or ``"raw"``, see
+    ``dronelib.encoders``). Joint action ``a = sum_i a_i 5**i`` (5 actions for one drone); the
+    joint mask is allowed where every drone's own action is allowed.
+    """
+
+    def __init__(self, config: DeliveryConfig, batch_size: int, seed, obs: str = "onehot"):
+        if obs not in ("onehot", "raw"):
+            raise ValueError(f"obs must be 'onehot' or 'raw', got {obs!r}")
+        self.config = config
+        self.env = DeliveryEnv(config, batch_size, seed)
+        self.batch_size = self.env.batch_size
+        self.obs = obs
+        g, n = config.grid, config.n_agents
+        self._shape = (g.width, g.height, config.f_max)
+        per_drone = onehot_size(*self._shape) if obs == "onehot" else 7
+        self.obs_dim = n * per_drone
+        self.n_actions = N_ACTIONS**n
+        self._digits = joint_action_digits(n)  # (A, n)
+        self._agents = np.arange(n)
+
+    def reset(self, mask=None) -> None:
+        self.env.reset(mask=mask)
+
+    def observe(self) -> np.ndarray:
+        state = self.env.state()
+        return encode(state, self.obs, *self._shape).reshape(self.batch_size, self.obs_dim)
+
+    def action_mask(self) -> np.ndarray:
+        per_drone = self.env.action_mask()  # (B, n, 5)
+        if self.config.n_agents == 1:
+            return per_drone[:, 0]
+        return per_drone[:, self._agents, self._digits].all(axis=-1)
+
+    def step(self, actions):
+        actions = _check_actions(actions, self.batch_size, self.n_actions)
+        reward, terminated, truncated, _ = self.env.step(self._digits[actions])
+        return reward, terminated, truncated
+
+    def state_dict(self) -> dict:
+        return self.env.get_state()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.env.set_state(state)

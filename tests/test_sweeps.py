@@ -1,0 +1,80 @@
+"""Sweeps: every (config, seed) pair gives a row, crashes included, locally and on Dask."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import pytest
+import torch
+
+from dronelib.dqn import DQNConfig, train
+from dronelib.sweeps import run_sweep
+from dronelib.tabular import Rendezvous
+from dronelib.tasks import RendezvousTask
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # Dask's in-process worker shares our torch: one thread beats two contended cores.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def power_or_crash(config: dict, seed: int) -> dict:
+    """Top-level (picklable) run function; a negative exponent crashes."""
+    if config["p"] < 0:
+        raise ValueError(f"negative exponent {config['p']}")
+    return {"value": seed ** config["p"]}
+
+
+def tiny_dqn(config: DQNConfig, seed: int) -> dict:
+    result = train(
+        dataclasses.replace(config, seed=seed),
+        functools.partial(RendezvousTask, Rendezvous(2)),
+        progress=False,
+    )
+    return {"final_return": result.log[-1]["eval_return"], "rows": len(result.log)}
+
+
+def test_local_process_pool_reports_the_crash_and_finishes_the_rest():
+    configs = [{"p": 2}, {"p": -1}, {"p": 3}]
+    rows = run_sweep(configs, [2, 5], power_or_crash, progress=False)  # default: process pool
+    assert [(r["config_index"], r["seed"]) for r in rows] == [
+        (i, s) for i in range(3) for s in (2, 5)
+    ]
+    ok = [r for r in rows if r["status"] == "ok"]
+    want = [(2, 2, 4), (2, 5, 25), (3, 2, 8), (3, 5, 125)]
+    assert [(r["p"], r["seed"], r["value"]) for r in ok] == want
+    assert all(r["error"] is None for r in ok)
+    failed = [r for r in rows if r["status"] == "error"]
+    assert len(failed) == 2 and all(r["p"] == -1 and "value" not in r for r in failed)
+    assert "ValueError: negative exponent -1" in failed[0]["error"]
+    assert "Traceback" in failed[0]["error"] and "power_or_crash" in failed[0]["error"]
+    # A run the executor itself cannot ship (a lambda does not pickle) is reported too.
+    (row,) = run_sweep([{"p": 1}], [0], lambda config, seed: {}, progress=False)
+    assert row["status"] == "error" and "pickle" in row["error"]
+
+
+def test_dask_executor_runs_dqn_configs():
+    distributed = pytest.importorskip("distributed")
+    base = DQNConfig(
+        total_env_steps=256, num_envs=16, hidden=(16,), batch_size=16, learning_starts=32,
+        eval_every=128, eval_episodes=4,
+    )  # fmt: skip
+    # lr = 1e30 blows the loss up: a FloatingPointError inside the worker.
+    configs = [base, dataclasses.replace(base, double_dqn=True), dataclasses.replace(base, lr=1e30)]
+    with (
+        distributed.LocalCluster(
+            n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+        ) as cluster,
+        distributed.Client(cluster) as client,
+    ):
+        rows = run_sweep(configs, [0, 1], tiny_dqn, executor=client.get_executor())
+    assert [r["status"] for r in rows] == ["ok"] * 4 + ["error"] * 2
+    assert all(r["rows"] == 3 and isinstance(r["final_return"], float) for r in rows[:4])
+    assert [r["double_dqn"] for r in rows] == [False, False, True, True, False, False]
+    assert [r["seed"] for r in rows] == [0, 1] * 3
+    assert all("FloatingPointError" in r["error"] for r in rows[4:])
