@@ -41,7 +41,9 @@ Starting state
 Arguments (``DeliveryConfig``)
     ``map`` (GridMap, template name or text), ``n_agents``, ``f_max`` (default ``max(W, H)``:
     10 on 10x10, 5 on 5x5), ``horizon`` (default ``10 * max(W, H)``: 100 on 10x10, 50 on 5x5),
-    ``p_act = 0.8``, ``gamma = 0.99``, and the four reward weights.
+    ``p_act = 0.8``, ``gamma = 0.99``, the four reward weights, and two switches for the
+    curriculum: ``fuel_limit = False`` (moves burn no fuel) and ``start_carrying = True`` (the
+    packet starts picked up, so the task is to navigate to the delivery point).
 """
 
 from __future__ import annotations
@@ -81,6 +83,11 @@ class DeliveryConfig:
     """R_f, per refuel that raises fuel."""
     r_move: float = -0.04
     """R_m, per move action."""
+    fuel_limit: bool = True
+    """False: moves burn no fuel (curriculum level 2); fuel stays at F_max."""
+    start_carrying: bool = False
+    """True: every drone starts with its packet picked up (curriculum level 1: navigate to a
+    cell, the delivery point)."""
     grid: GridMap = field(init=False, repr=False, compare=False)
     _given: tuple = field(init=False, repr=False, compare=False)
 
@@ -182,7 +189,7 @@ class DeliveryEnv:
         self.task_packet[rows] = packet
         self.task_dest[rows] = dest
         self.fuel[rows] = self.config.f_max
-        self.picked[rows] = False
+        self.picked[rows] = self.config.start_carrying
         self.delivered[rows] = False
         self.t[rows] = 0
         return self.state() if observe else None
@@ -271,7 +278,7 @@ class DeliveryEnv:
             raise ValueError(f"draws must have shape {shape}, got {np.shape(draws)}")
         real = realized_action(actions, draws, cfg.p_act)
         new = self._next_cell[self.cell, real]
-        fuel = self.fuel - (new != self.cell)
+        fuel = self.fuel - (new != self.cell) if cfg.fuel_limit else self.fuel.copy()
         at_station = self._station[new]
         refuel = at_station & (fuel < cfg.f_max)
         fuel[at_station] = cfg.f_max

@@ -43,7 +43,8 @@ def _model(cfg: DeliveryConfig) -> _Model:
     moves = OUTCOMES[1:].T  # (3, 4): realized move of outcome k for intended move a
     next_cell = grid.next_cell[:, moves].transpose(1, 0, 2)  # (3, C, 4)
     moved = next_cell != np.arange(n_cells)[None, :, None]
-    fuel = np.arange(1, f_max + 1)[None, :, None, None] - moved[:, None]  # (3, F, C, 4)
+    burn = moved[:, None] if cfg.fuel_limit else 0  # no fuel limit: moves are free
+    fuel = np.arange(1, f_max + 1)[None, :, None, None] - burn  # (3, F, C, 4)
     station = grid.fuel.reshape(-1)[next_cell][:, None]
     refuel = station & (fuel < f_max)
     fuel = np.where(station, f_max, fuel)
@@ -75,7 +76,8 @@ class SingleAgentSolution:
     def start_value(self, starts: np.ndarray) -> np.ndarray:
         """(K,) value of each task from its flat start cell with full fuel."""
         k = np.arange(len(self.packets))
-        return self.values[k, 0, self.config.f_max, np.asarray(starts)]
+        phase = int(self.config.start_carrying)
+        return self.values[k, phase, self.config.f_max, np.asarray(starts)]
 
 
 def _backup(arrive: np.ndarray, m: _Model) -> np.ndarray:
@@ -160,7 +162,9 @@ def value_matrix(config: DeliveryConfig, starts, packets, destinations) -> np.nd
     )
     b, n = starts.shape
     sol = solve_single_agent(config, packets.reshape(-1), dests.reshape(-1))
-    v0 = sol.values[:, 0, config.f_max].reshape(b, n, -1)  # (B, packet j, cell)
+    v0 = sol.values[:, int(config.start_carrying), config.f_max].reshape(
+        b, n, -1
+    )  # (B, packet j, cell)
     return np.take_along_axis(v0, starts[:, None, :].repeat(n, axis=1), axis=2).transpose(0, 2, 1)
 
 

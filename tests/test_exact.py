@@ -514,3 +514,24 @@ def test_state_space_counts():
     table = space_table(10, 10, 10)
     assert [r["n_agents"] for r in table] == [1, 2, 3, 5, 10]
     assert table[-1]["state_actions"] == joint and table[-1]["joint_actions"] == 5**10
+
+
+@pytest.mark.parametrize(
+    "switches",
+    [
+        dict(fuel_limit=False),
+        dict(start_carrying=True),
+        dict(fuel_limit=False, start_carrying=True),
+    ],
+)
+def test_curriculum_levels_exact_policy_matches_its_value(switches):
+    # With p_act = 1 every episode is deterministic, so each return must equal its exact value.
+    config = DeliveryConfig("delivery_5x5", n_agents=2, p_act=1.0, **switches)
+    env = DeliveryEnv(config, batch_size=64, seed=3)
+    policy = ExactPolicy(env)
+    result = rollout(env, policy)
+    np.testing.assert_allclose(result.returns, policy.values.sum(axis=1), atol=1e-9)
+    if not config.fuel_limit:
+        assert (env.fuel == config.f_max).all()
+    if config.start_carrying:
+        assert result.picked.all()
