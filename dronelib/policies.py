@@ -221,6 +221,12 @@ def greedy_policy_values(
     starts, packets, dests = (np.asarray(a, np.int64) for a in (starts, packets, destinations))
     shape = starts.shape
     starts, packets, dests = starts.reshape(-1), packets.reshape(-1), dests.reshape(-1)
+    v = _greedy_values(q_network, cfg, packets, dests, obs, chunk)
+    return v[cfg.f_max, starts, np.arange(len(packets))].reshape(shape)
+
+
+def _greedy_values(q_network, cfg: DeliveryConfig, packets, dests, obs, chunk) -> np.ndarray:
+    """((F+1), C, K) exact value at t = 0 of the greedy policy from every (fuel, cell)."""
     policy = QPolicy(q_network, cfg.with_(n_agents=1), obs)
     unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
     n_dests = len(unique_dests)
@@ -243,7 +249,51 @@ def greedy_policy_values(
         v = v1[:, dest_of_task].reshape(f_max + 1, n_cells, k)
     else:
         v = v0.reshape(f_max + 1, n_cells, k)
-    return v[f_max, starts, np.arange(k)].reshape(shape)
+    return v
+
+
+def greedy_start_values(
+    q_network, config: DeliveryConfig, packets, destinations, obs="onehot", chunk=256
+) -> np.ndarray:
+    """(K, C) exact value of the network's greedy policy for each task (flat packet and
+    delivery cells) from every start cell with full fuel; distinct tasks are solved once."""
+    packets = np.asarray(packets, np.int64).reshape(-1)
+    dests = np.asarray(destinations, np.int64).reshape(-1)
+    n_cells = config.grid.n_cells
+    keys, inverse = np.unique(packets * n_cells + dests, return_inverse=True)
+    v = _greedy_values(q_network, config, keys // n_cells, keys % n_cells, obs, chunk)
+    return v[config.f_max].T[inverse]
+
+
+class GreedyTablePolicy:
+    """The network's greedy policy tabulated for a fixed set of single-drone tasks.
+
+    The same actions as ``QPolicy`` (the network is a fixed function of the state), looked up
+    instead of computed: one forward pass per task state up front, then ``act`` is an index.
+    Works on any env whose drones each hold one of these tasks, whatever the assignment.
+    """
+
+    def __init__(self, q_network, config: DeliveryConfig, packets, destinations, obs="onehot"):
+        packets = np.asarray(packets, np.int64).reshape(-1)
+        dests = np.asarray(destinations, np.int64).reshape(-1)
+        n_cells = config.grid.n_cells
+        keys = np.unique(packets * n_cells + dests)
+        policy = QPolicy(q_network, config.with_(n_agents=1), obs)
+        pick0 = _greedy_moves(policy, config, keys // n_cells, keys % n_cells, 256)
+        pick1 = _greedy_moves(policy, config, np.full(len(keys), -1), keys % n_cells, 256)
+        # (K, phase, F, C) moves 1..4; fuel index f - 1 holds fuel f.
+        self.table = np.stack([pick0, pick1]).transpose(3, 0, 1, 2).astype(np.int8) + 1
+        self._task = np.full(n_cells * n_cells, -1, np.int64)
+        self._task[keys] = np.arange(len(keys))
+
+    def act(self, env: DeliveryEnv) -> np.ndarray:
+        """(B, n) greedy actions for the env's current state; do-nothing where done."""
+        task = self._task[env.task_packet * env.grid.n_cells + env.task_dest]
+        if (task < 0).any():
+            raise ValueError("the env holds a task that this GreedyTablePolicy was not built for")
+        fuel = np.maximum(env.fuel - 1, 0)
+        act = self.table[task, env.picked.astype(np.int64), fuel, env.cell]
+        return np.where(env.active(), act, NOOP).astype(np.int64)
 
 
 # ------------------------------------------------------------------------- saved networks

@@ -187,3 +187,26 @@ def test_greedy_policy_values_match_monte_carlo_and_stay_below_the_optimum():
     returns = rollout(mc, CellTablePolicy(table)).returns.reshape(6, reps)
     se = returns.std(axis=1, ddof=1) / np.sqrt(reps)
     assert np.all(np.abs(returns.mean(axis=1) - exact_values) <= 4 * se + 1e-9)
+
+
+def test_greedy_table_policy_acts_like_the_network_and_start_values_agree():
+    from dronelib.dqn import QNetwork
+    from dronelib.encoders import onehot_size
+    from dronelib.policies import GreedyTablePolicy, greedy_start_values
+
+    config = DeliveryConfig("delivery_5x5", n_agents=3)
+    torch.manual_seed(0)
+    net = QNetwork(onehot_size(5, 5, config.f_max), 5, (16,))
+    env = DeliveryEnv(config, batch_size=16, seed=4)
+    table = GreedyTablePolicy(net, config, env.task_packet, env.task_dest)
+    network = QPolicy(net, config)
+    while not env.done().all() and env.t[0] < config.horizon:
+        actions = network.act(env)
+        np.testing.assert_array_equal(table.act(env), actions)
+        env.step(actions)
+    env.reset(seed=5)
+    single = config.with_(n_agents=1)
+    starts, packets, dests = (a.reshape(-1) for a in (env.cell, env.task_packet, env.task_dest))
+    all_starts = greedy_start_values(net, single, packets, dests)
+    direct = greedy_policy_values(net, single, starts, packets, dests)
+    np.testing.assert_allclose(all_starts[np.arange(len(starts)), starts], direct)

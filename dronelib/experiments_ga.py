@@ -1,0 +1,172 @@
+"""The packet-distribution experiments of notebook 06: every assignment method on the same
+scenarios, scored exactly.
+
+One frozen single-drone policy flies every drone; an assignment method decides which drone
+carries which packet. Drones do not interact, so the expected return of an assignment under a
+policy is the sum over drones of that policy's exact value for its task, and every method is
+scored on that exact expectation (no rollout noise):
+
+- ``policy_values[s, i, j]``: the exact expected return of the learned greedy policy when drone
+  i of scenario s carries packet j (``policies.greedy_start_values``);
+- ``exact_values[s, i, j]``: the same under the exact optimal policy (``dronelib.exact``);
+- ``q_estimates[s, i, j]``: the network's own estimate ``max_a Q(s0, a)``, what a planner
+  without rollouts or a model would use.
+
+The GA itself searches with its fitness of K rollouts (paper 5.5), on a tabulated copy of the
+greedy policy (``policies.GreedyTablePolicy``, the same actions as the network, looked up).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from . import assignment
+from .delivery import DeliveryConfig
+from .encoders import encode
+from .exact import solve_single_agent
+from .ga import GAConfig, Scenario, evolve, scenario_config
+from .policies import GreedyTablePolicy, greedy_start_values
+from .results import mean_ci95
+
+METHODS = ("as_given", "random", "greedy_nearest", "hungarian_q", "ga", "exact_assignment")
+LABELS = {
+    "as_given": "as given",
+    "random": "random",
+    "greedy_nearest": "greedy nearest",
+    "hungarian_q": "Hungarian on Q",
+    "ga": "GA",
+    "exact_assignment": "exact assignment",
+    "policy_optimal": "best for this policy",
+}
+
+
+def _flat(scenarios: list[Scenario], width: int):
+    flats = [s.flat(width) for s in scenarios]
+    return tuple(np.stack([f[k] for f in flats]) for k in range(3))  # each (S, n)
+
+
+def _matrices(values_by_task: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """(S, n, n) value of drone i carrying packet j from per-task start values (S, n_j, C)."""
+    s, n = starts.shape
+    return np.take_along_axis(values_by_task, starts[:, None, :].repeat(n, 1), axis=2).transpose(
+        0, 2, 1
+    )
+
+
+def exact_value_matrices(config: DeliveryConfig, scenarios: list[Scenario]) -> np.ndarray:
+    """(S, n, n) exact optimal value of drone i carrying packet j in every scenario."""
+    starts, packets, dests = _flat(scenarios, config.grid.width)
+    sol = solve_single_agent(config, packets.reshape(-1), dests.reshape(-1))
+    per_task = sol.values[:, 0, config.f_max].reshape(*packets.shape, -1)
+    return _matrices(per_task, starts)
+
+
+def policy_value_matrices(q_network, config, scenarios, obs="onehot") -> np.ndarray:
+    """(S, n, n) exact expected return of the network's greedy policy, drone i on packet j."""
+    starts, packets, dests = _flat(scenarios, config.grid.width)
+    per_task = greedy_start_values(q_network, config, packets.reshape(-1), dests.reshape(-1), obs)
+    return _matrices(per_task.reshape(*packets.shape, -1), starts)
+
+
+def q_estimate_matrices(q_network, config, scenarios, obs="onehot") -> np.ndarray:
+    """(S, n, n) the network's own ``max_a Q(s0, a)`` for drone i starting with packet j."""
+    starts = np.stack([s.starts for s in scenarios])  # (S, n, 2)
+    packets = np.stack([s.packets for s in scenarios])
+    dests = np.stack([s.destinations for s in scenarios])
+    s, n = starts.shape[:2]
+    state = np.empty((s, n, n, 7), np.int64)
+    state[..., 0:2] = starts[:, :, None, :]
+    state[..., 2] = config.f_max
+    state[..., 3:5] = packets[:, None, :, :]
+    state[..., 5:7] = dests[:, None, :, :]
+    x = encode(state.reshape(-1, 7), obs, config.grid.width, config.grid.height, config.f_max)
+    with torch.inference_mode():
+        q = q_network(torch.from_numpy(x))[:, 1:]  # a fresh drone may only move
+    return q.max(dim=1).values.numpy().astype(np.float64).reshape(s, n, n)
+
+
+def assignment_totals(values: np.ndarray, perms: np.ndarray) -> np.ndarray:
+    """(S,) sum over drones of ``values[s, i, perms[s, i]]``."""
+    return np.take_along_axis(values, perms[..., None], axis=2)[..., 0].sum(axis=1)
+
+
+def compare_methods(
+    q_network,
+    config: DeliveryConfig,
+    scenarios: list[Scenario],
+    ga_config: GAConfig,
+    seed: int = 0,
+    obs: str = "onehot",
+    progress=None,
+) -> dict:
+    """Every method's assignment on every scenario, scored exactly (see the module docstring).
+
+    Returns ``perms`` and ``returns`` by method (plus ``policy_optimal``: the best assignment for
+    this policy, and ``optimum``: the exact optimum), the exact matrices, and the GA's results.
+    ``progress`` wraps the scenario loop of the GA (e.g. ``tqdm.auto.tqdm``).
+    """
+    n = scenarios[0].n
+    cfg = scenario_config(config, n)
+    rng = np.random.default_rng(seed)
+    exact_m = exact_value_matrices(cfg, scenarios)
+    policy_m = policy_value_matrices(q_network, cfg, scenarios, obs)
+    q_m = q_estimate_matrices(q_network, cfg, scenarios, obs)
+    _, packets, dests = _flat(scenarios, cfg.grid.width)
+    table = GreedyTablePolicy(q_network, cfg, packets.reshape(-1), dests.reshape(-1), obs)
+    loop = progress(scenarios, desc=f"GA, {n} drones") if progress else scenarios
+    ga_results = [evolve(s, table, ga_config, cfg) for s in loop]
+    perms = {
+        "as_given": np.tile(np.arange(n), (len(scenarios), 1)),
+        "random": np.stack([rng.permutation(n) for _ in scenarios]),
+        "greedy_nearest": np.stack([assignment.greedy_nearest(s, cfg) for s in scenarios]),
+        "hungarian_q": np.stack([assignment.hungarian_on_values(m) for m in q_m]),
+        "ga": np.stack([r.perm for r in ga_results]),
+        "exact_assignment": np.stack([assignment.hungarian_on_values(m) for m in exact_m]),
+        "policy_optimal": np.stack([assignment.hungarian_on_values(m) for m in policy_m]),
+    }
+    returns = {k: assignment_totals(policy_m, p) for k, p in perms.items()}
+    optimum = assignment_totals(exact_m, perms["exact_assignment"])
+    return {
+        "n_agents": n,
+        "perms": perms,
+        "returns": returns,
+        "optimum": optimum,
+        "ga": ga_results,
+        "ga_wall_s": np.array([r.wall_s for r in ga_results]),
+    }
+
+
+def summary(result: dict) -> dict:
+    """Per method: ``return_mean``, ``ci95``, ``fraction_of_optimum`` (mean return over the mean
+    exact optimum, with the interval of the mean return scaled the same way)."""
+    opt_mean = float(result["optimum"].mean())
+    out = {}
+    for method, returns in result["returns"].items():
+        mean, lo, hi = mean_ci95(returns)
+        out[method] = {
+            "return_mean": mean,
+            "ci95": [lo, hi],
+            "fraction_of_optimum": mean / opt_mean,
+            "fraction_ci95": [lo / opt_mean, hi / opt_mean],
+        }
+    mean, lo, hi = mean_ci95(result["optimum"])
+    out["optimum"] = {"return_mean": mean, "ci95": [lo, hi], "fraction_of_optimum": 1.0}
+    return out
+
+
+def paired_gain(result: dict, method: str, baseline: str) -> tuple[float, float, float]:
+    """Mean per-scenario return difference ``method - baseline`` with its 95% interval."""
+    return mean_ci95(result["returns"][method] - result["returns"][baseline])
+
+
+def timed(fn, *args, repeat: int = 5, **kwargs) -> float:
+    """Median wall time of ``fn(*args, **kwargs)`` over ``repeat`` calls."""
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn(*args, **kwargs)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
