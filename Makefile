@@ -33,7 +33,7 @@ $(STAMP): environment.lock pyproject.toml
 
 all: $(STAMP)  ## run the whole study (full profile): figures/, results/, README table
 	$(PY) -m dronelib.study run --profile full
-	$(PY) benchmarks/env_throughput.py
+	$(MAKE) --no-print-directory bench
 	$(PY) -m dronelib.study report
 
 smoke: $(STAMP)  ## run every notebook with the small smoke profile into build/smoke
@@ -48,6 +48,7 @@ lint: $(STAMP)  ## ruff check and ruff format --check
 
 bench: $(STAMP)  ## throughput benchmarks into results/benchmarks.json
 	$(PY) benchmarks/env_throughput.py
+	$(PY) benchmarks/train_throughput.py
 
 report: $(STAMP)  ## regenerate the README reproduction table from results/*.json
 	$(PY) -m dronelib.study report
