@@ -254,6 +254,8 @@ class TrainResult:
     log: list[dict]
     q_network: nn.Module
     wall_s: float
+    optimizer_state: dict | None = None
+    """The Adam state at the end (``init_state["optimizer"]`` of a follow-up run)."""
 
     def q_values(self, obs, mask=None) -> np.ndarray:
         """(B, A) Q-values of observations; -inf where ``mask`` is False."""
@@ -277,7 +279,7 @@ def _seeds(seed: int) -> list[int]:
 class _Run:
     """The state of one training run and the loop's steps; ``train`` drives it."""
 
-    def __init__(self, config: DQNConfig, make_task, eval_fn):
+    def __init__(self, config: DQNConfig, make_task, eval_fn, init_state=None):
         cfg = self.config = config
         self.make_task, self.eval_fn = make_task, eval_fn
         task_seed, replay_seed, explore_seed, self.eval_seed = _seeds(cfg.seed)
@@ -289,11 +291,17 @@ class _Run:
         with torch.random.fork_rng(devices=[]):  # seed the init without touching global state
             torch.manual_seed(cfg.seed)
             self.q = QNetwork(obs_dim, n_actions, cfg.hidden).to(self.device)
+        if init_state is not None:  # start from given weights (a curriculum's next level)
+            self.q.load_state_dict(init_state["q"])
         self.target = QNetwork(obs_dim, n_actions, cfg.hidden).to(self.device)
         self.target.load_state_dict(self.q.state_dict())
         self.target.requires_grad_(False)
         # The fused kernel: about twice as fast as the per-tensor loop for small MLPs.
         self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr, fused=True)
+        if init_state is not None and init_state.get("optimizer") is not None:
+            self.optimizer.load_state_dict(init_state["optimizer"])
+            for group in self.optimizer.param_groups:
+                group["lr"] = cfg.lr  # this run's learning rate, not the saved one
         kw = dict(n_actions=n_actions, store_discount=True, seed=replay_seed)
         if cfg.prioritized:
             expected = cfg.gradient_steps * max(cfg.total_env_steps - cfg.learning_starts, 1)
@@ -527,6 +535,8 @@ def train(
     resume: bool = True,
     progress: bool = True,
     stop_after_env_steps: int | None = None,
+    init_state: dict | None = None,
+    stop_when=None,
 ) -> TrainResult:
     """Train a DQN on the task that ``make_task(seed=..., batch_size=...)`` builds.
 
@@ -542,10 +552,14 @@ def train(
     to ``checkpoint.pt`` every ``checkpoint_every`` env steps and at the end; ``resume`` picks
     it up and ends bit-identical to an uninterrupted run (only ``wall_s`` differs).
     ``stop_after_env_steps`` simulates a kill: the loop stops there without a checkpoint.
+    ``init_state`` starts the network (key ``"q"``: a state_dict) and optionally Adam
+    (``"optimizer"``: ``TrainResult.optimizer_state``) from given states instead of the seeded
+    init. ``stop_when(row)``, called on every log row, ends the run early when it is true
+    (a curriculum's promotion); the final checkpoint is still written.
     Raises FloatingPointError, naming the gradient and env step, on a NaN or infinite loss.
     """
     with _deterministic(torch.device(config.device)):
-        run = _Run(config, make_task, eval_fn)
+        run = _Run(config, make_task, eval_fn, init_state)
         path = None
         if log_dir is not None:
             log_dir = Path(log_dir)
@@ -553,12 +567,12 @@ def train(
             path = log_dir / CHECKPOINT
             if resume and path.exists():
                 run.load_state_dict(torch.load(path, weights_only=False))
-        _loop(run, log_dir, path, progress, stop_after_env_steps)
+        _loop(run, log_dir, path, progress, stop_after_env_steps, stop_when)
     run.q.eval()
-    return TrainResult(config, run.log, run.q, run.wall_s())
+    return TrainResult(config, run.log, run.q, run.wall_s(), run.optimizer.state_dict())
 
 
-def _loop(run: _Run, log_dir, path, progress: bool, stop_after) -> None:
+def _loop(run: _Run, log_dir, path, progress: bool, stop_after, stop_when=None) -> None:
     cfg, c = run.config, run.counters
     bar = tqdm(total=cfg.total_env_steps, initial=c["env_steps"], disable=not progress, unit="step")
 
@@ -572,15 +586,20 @@ def _loop(run: _Run, log_dir, path, progress: bool, stop_after) -> None:
     def save():
         _atomic_write(path, lambda f: torch.save(run.state_dict(), f))
 
+    def stop() -> bool:
+        return stop_when is not None and bool(stop_when(run.log[-1]))
+
     with bar:
         if not run.log:
             log_row()
-        while c["env_steps"] < cfg.total_env_steps:
+        stopped = stop()
+        while not stopped and c["env_steps"] < cfg.total_env_steps:
             run.collect()
             run.learn()
             bar.update(cfg.num_envs)
             if c["env_steps"] >= c["next_eval"] or c["env_steps"] >= cfg.total_env_steps:
                 log_row()
+                stopped = stop()
             finished = c["env_steps"] >= cfg.total_env_steps
             if path and cfg.checkpoint_every and c["env_steps"] >= c["next_checkpoint"]:
                 every = cfg.checkpoint_every

@@ -1,0 +1,249 @@
+"""Curriculum (Section 5.4): level configs, promotion, the network carried over, saved policy."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+import pytest
+import torch
+
+from dronelib import curriculum as cur
+from dronelib.curriculum import (
+    CurriculumConfig,
+    level_configs,
+    level_dqn_configs,
+    load_or_train,
+    promoted,
+    read_policy,
+    run_curriculum,
+    stored_hash,
+    train_curriculum,
+)
+from dronelib.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.dqn import DQNConfig, train
+from dronelib.policies import load_q_network
+from dronelib.tasks import DeliveryTask
+
+# Tiny runs on the 5x5 map: a few hundred env steps, a one-layer network, 4 eval tasks.
+TINY_DQN = DQNConfig(
+    total_env_steps=320,
+    num_envs=8,
+    hidden=(16,),
+    batch_size=16,
+    buffer_size=500,
+    learning_starts=16,
+    train_every=8,
+    target_update_every=10,
+    eval_every=40,
+    eval_episodes=0,
+)
+TINY = CurriculumConfig(
+    dqn=TINY_DQN,
+    map="delivery_5x5",
+    level_steps=(80, 80),
+    thresholds=(1.01, 1.01),  # never reached: each level runs its budget
+    eval_tasks=4,
+    level_eval_tasks=4,
+)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def weights(module) -> dict:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def same(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def problem(config: DeliveryConfig) -> tuple:
+    names = "n_agents f_max horizon p_act gamma r_deliver r_pick r_refuel r_move fuel_limit"
+    fields = tuple(getattr(config, name) for name in names.split())
+    return (config.grid.text(), *fields, config.start_carrying)
+
+
+class Spy:
+    """``dronelib.dqn.train`` that records what each level started from and ended with."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, config, make_task, **kw):
+        result = train(config, make_task, **kw)
+        self.calls.append(
+            dict(config=config, init=kw.get("init_state"), end=weights(result.q_network))
+        )
+        return result
+
+
+# ---------------------------------------------------------------------------------- levels
+def test_level_configs_are_the_three_levels_of_section_5_4():
+    l1, l2, l3 = level_configs()
+    assert (l1.start_carrying, l1.fuel_limit) == (True, False)
+    assert (l2.start_carrying, l2.fuel_limit) == (False, False)
+    assert (l3.start_carrying, l3.fuel_limit) == (False, True)
+    assert problem(l3) == problem(DeliveryConfig())  # level 3 is the full problem
+    for level in (l1, l2):
+        assert level.grid.text() == l3.grid.text()
+        assert (level.f_max, level.horizon, level.gamma) == (l3.f_max, l3.horizon, l3.gamma)
+    # One network for every level: the same observation size and 5 actions.
+    tasks = [DeliveryTask(level, batch_size=2, seed=0) for level in (l1, l2, l3)]
+    assert len({(t.obs_dim, t.n_actions) for t in tasks}) == 1
+    assert tasks[0].n_actions == 5
+    env = DeliveryEnv(l1, batch_size=50, seed=0)
+    assert env.picked.all()  # level 1: navigate to the delivery point with the packet on board
+    assert [problem(c) for c in CurriculumConfig(curriculum=False).levels()] == [problem(l3)]
+
+
+def test_level_budgets_seeds_and_exploration():
+    cfg = TINY.with_(level_eps_start=(0.4, 0.2))
+    budgets = level_dqn_configs(cfg)
+    assert [c.total_env_steps for c in budgets] == [80, 80, 160]
+    assert [c.eps_start for c in budgets] == [TINY_DQN.eps_start, 0.4, 0.2]
+    assert len({c.seed for c in budgets}) == 3
+    # The last level gets what the earlier ones left over.
+    assert level_dqn_configs(cfg, used=[16, 48])[-1].total_env_steps == 320 - 64
+    with pytest.raises(ValueError, match="leave env steps"):
+        TINY.with_(level_steps=(200, 120))
+    with pytest.raises(ValueError, match="entries"):
+        TINY.with_(thresholds=(0.9,))
+
+
+# ------------------------------------------------------------------------------- promotion
+def test_promotion_rule():
+    assert promoted({"level_success_rate": 0.95}, 0.95)
+    assert not promoted({"level_success_rate": 0.94}, 0.95)
+    assert not promoted({}, 0.5)
+
+
+def test_promotion_on_threshold_and_on_budget():
+    # Threshold 0 is passed at the first evaluation (env step 0): level 1 takes no steps.
+    quick = train_curriculum(TINY.with_(thresholds=(0.0, 1.01)))
+    assert quick.switches[0]["env_steps"] == 0
+    assert quick.switches[1]["env_steps"] == 80  # level 2 ran out of its budget
+    # The last level takes the rest: curriculum and baseline see the same env steps.
+    assert quick.log[-1]["env_steps"] == TINY_DQN.total_env_steps
+    assert quick.log[-1]["level"] == 3
+    # Unreachable thresholds: every level runs its whole budget.
+    full = train_curriculum(TINY)
+    assert [s["env_steps"] for s in full.switches] == [80, 160]
+    assert full.log[-1]["env_steps"] == TINY_DQN.total_env_steps
+    base = train_curriculum(TINY.with_(curriculum=False))
+    assert base.switches == [] and {row["level"] for row in base.log} == {3}
+    assert base.log[-1]["env_steps"] == TINY_DQN.total_env_steps
+
+
+def test_one_log_table_with_levels_and_cumulative_counters():
+    result = train_curriculum(TINY)
+    log = result.log
+    assert [row["level"] for row in log] == sorted(row["level"] for row in log)
+    assert {row["level"] for row in log} == {1, 2, 3}
+    for key in ("env_steps", "gradient_steps", "bellman_updates", "wall_s"):
+        values = [row[key] for row in log]
+        assert values == sorted(values), key
+    for row in log:
+        for key in ("return_mean", "ratio_to_optimum", "success_rate", "level_success_rate"):
+            assert np.isfinite(row[key])
+    # A switch is where the next level's first row sits.
+    for switch in result.switches:
+        first = next(row for row in log if row["level"] == switch["level"])
+        assert first["env_steps"] == switch["env_steps"]
+        assert first["bellman_updates"] == switch["bellman_updates"]
+
+
+# ------------------------------------------------------------------------ carried network
+def test_network_is_carried_from_level_to_level():
+    spy = Spy()
+    result = train_curriculum(TINY, train_fn=spy)
+    assert len(spy.calls) == 3
+    assert spy.calls[0]["init"] is None  # level 1 starts from the seeded init
+    for before, after in zip(spy.calls, spy.calls[1:], strict=False):
+        assert same(after["init"]["q"], before["end"])  # level k+1 starts where k ended
+        assert after["init"]["optimizer"]["state"]  # Adam's moments come along
+    assert same(weights(result.q_network), spy.calls[-1]["end"])
+
+
+def test_without_optimizer_carry_only_the_weights_move_on():
+    spy = Spy()
+    train_curriculum(TINY.with_(carry_optimizer=False), train_fn=spy)
+    assert all(call["init"]["optimizer"] is None for call in spy.calls[1:])
+    assert same(spy.calls[1]["init"]["q"], spy.calls[0]["end"])
+
+
+def test_train_starts_from_init_state_and_stops_when_asked():
+    make = functools.partial(DeliveryTask, DeliveryConfig("delivery_5x5"))
+    first = train(TINY_DQN, make, progress=False)
+    start = weights(first.q_network)
+    # No gradient step (learning never starts): the weights stay the given ones.
+    idle = train(
+        dataclasses.replace(TINY_DQN, learning_starts=10_000),
+        make,
+        progress=False,
+        init_state={"q": start, "optimizer": first.optimizer_state},
+    )
+    assert same(weights(idle.q_network), start)
+    stopped = train(TINY_DQN, make, progress=False, stop_when=lambda row: row["env_steps"] >= 80)
+    assert stopped.log[-1]["env_steps"] == 80
+
+
+# -------------------------------------------------------------------------- saved policy
+def test_hash_is_stable_and_follows_the_config():
+    assert TINY.hash() == dataclasses.replace(TINY).hash()
+    assert len(TINY.hash()) == 64
+    assert TINY.hash() != TINY.with_(dqn={"lr": 5e-4}).hash()
+    assert TINY.hash() != TINY.with_(thresholds=(0.9, 1.01)).hash()
+
+
+def test_load_or_train_loads_on_a_matching_hash_and_retrains_otherwise(tmp_path, monkeypatch):
+    path = tmp_path / "models" / "drone_policy.pt"
+    trained = load_or_train(TINY, path)
+    assert not trained.loaded and path.is_file()
+    assert stored_hash(path) == TINY.hash()
+    assert path.stat().st_size < 200_000
+
+    calls = []
+    real = cur.train_curriculum
+
+    def counting(config, **kw):
+        calls.append(config)
+        return real(config, **kw)
+
+    monkeypatch.setattr(cur, "train_curriculum", counting)
+    again = load_or_train(TINY, path)  # same config: loaded, no training
+    assert again.loaded and calls == []
+    assert same(weights(again.q_network), weights(trained.q_network))
+    assert [row["env_steps"] for row in again.log] == [row["env_steps"] for row in trained.log]
+    assert again.switches == trained.switches
+    net, meta = read_policy(path)
+    assert meta["curriculum_hash"] == TINY.hash() and meta["bellman_updates"] > 0
+    # The file is also a plain ``save_q_network`` file: notebook 06 can load it either way.
+    plain, delivery, _ = load_q_network(path)
+    assert same(weights(plain), weights(net)) and delivery.fuel_limit
+
+    changed = TINY.with_(dqn={"lr": 5e-4})
+    retrained = load_or_train(changed, path)  # a changed config: trained again, file replaced
+    assert not retrained.loaded and calls == [changed]
+    assert stored_hash(path) == changed.hash()
+
+
+def test_run_curriculum_for_sweeps(tmp_path):
+    config = {
+        **{k: v for k, v in TINY.to_dict().items() if k != "dqn"},
+        "dqn": dataclasses.asdict(TINY_DQN),
+        "model_path": str(tmp_path / "p.pt"),
+    }
+    row = run_curriculum(config, 0)
+    assert (tmp_path / "p.pt").is_file() and not row["loaded"]
+    assert row["final"]["env_steps"] == TINY_DQN.total_env_steps
+    assert set(row["state_dict"]) == set(weights(read_policy(tmp_path / "p.pt")[0]))
+    assert run_curriculum(config, 0)["loaded"]  # seed 0's run is now read from the file
+    assert not run_curriculum(config, 1)["loaded"]  # other seeds always train
