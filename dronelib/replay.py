@@ -18,17 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .checks import check_int
 from .sumtree import SumTree, _as_indices
 
 _FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "next_mask")
-
-
-def _check_int(value, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
 
 
 def _check_shape(shape, name: str) -> tuple[int, ...]:
@@ -87,13 +80,13 @@ class ReplayBuffer:
         store_discount: bool = False,
         seed,
     ):
-        self._capacity = _check_int(capacity, "capacity", 1)
+        self._capacity = check_int("capacity", capacity, 1)
         self._obs_shape = _check_shape(obs_shape, "obs_shape")
         try:
             self._obs_dtype = np.dtype(obs_dtype)
         except TypeError:
             raise ValueError(f"obs_dtype must be a numpy dtype, got {obs_dtype!r}") from None
-        n_actions = _check_int(n_actions, "n_actions", 1)
+        n_actions = check_int("n_actions", n_actions, 1)
         self._mask_shape = (
             (n_actions,) if mask_shape is None else _check_shape(mask_shape, "mask_shape")
         )
@@ -216,7 +209,7 @@ class ReplayBuffer:
         return out
 
     def _check_sample(self, batch_size) -> int:
-        batch_size = _check_int(batch_size, "batch_size", 1)
+        batch_size = check_int("batch_size", batch_size, 1)
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         return batch_size
@@ -291,10 +284,10 @@ class ReplayBuffer:
             if saved.shape != arr.shape:
                 raise ValueError(f"data[{key!r}] must have shape {arr.shape}, got {saved.shape}")
             data[key] = saved
-        size = _check_int(state["size"], "size", 0)
+        size = check_int("size", state["size"], 0)
         if size > self._capacity:
             raise ValueError(f"size must be <= {self._capacity}, got {size}")
-        nxt = _check_int(state["next"], "next", 0)
+        nxt = check_int("next", state["next"], 0)
         if nxt >= self._capacity:
             raise ValueError(f"next must be < {self._capacity}, got {nxt}")
         if size < self._capacity and nxt != size:
@@ -354,7 +347,7 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         )
         self._alpha = _check_unit(alpha, "alpha")
         self._beta0 = _check_unit(beta0, "beta0")
-        self._beta_steps = _check_int(beta_steps, "beta_steps", 1)
+        self._beta_steps = check_int("beta_steps", beta_steps, 1)
         try:
             self._eps = float(eps)
         except (TypeError, ValueError):
@@ -441,7 +434,7 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         if np.any(pri[checked["size"] :] != 0):
             raise ValueError("priorities must be 0 on slots that hold no transition")
         checked["priorities"] = pri
-        checked["n_samples"] = _check_int(state["n_samples"], "n_samples", 0)
+        checked["n_samples"] = check_int("n_samples", state["n_samples"], 0)
         return checked
 
     def _apply_state(self, checked: dict) -> None:
