@@ -49,6 +49,7 @@ lint: $(STAMP)  ## ruff check and ruff format --check
 bench: $(STAMP)  ## throughput benchmarks into results/benchmarks.json
 	$(PY) benchmarks/env_throughput.py
 	$(PY) benchmarks/train_throughput.py
+	$(PY) benchmarks/assignment_timing.py
 
 report: $(STAMP)  ## regenerate the README reproduction table from results/*.json
 	$(PY) -m dronelib.study report

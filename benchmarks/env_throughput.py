@@ -20,9 +20,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -31,6 +29,7 @@ import numpy as np
 
 from dronelib.adapters import DeliveryGymEnv
 from dronelib.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.results import update_json
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "benchmarks.json"
@@ -91,20 +90,8 @@ def bench_sync_vector_env(seconds: float) -> float:
 
 
 def write_results(update: dict) -> None:
-    """Merge ``update`` into RESULTS (other keys kept), atomically: tmp file + os.replace."""
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    data.update(update)
-    fd, tmp = tempfile.mkstemp(dir=RESULTS.parent, prefix=".benchmarks.", suffix=".json")
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp makes it owner-only; the results file is shared
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, RESULTS)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    """Merge ``update`` into RESULTS (other keys kept), atomically."""
+    update_json(RESULTS, update)
 
 
 def main() -> None:

@@ -16,10 +16,8 @@ from __future__ import annotations
 import argparse
 import cProfile
 import functools
-import json
 import os
 import pstats
-import tempfile
 import time
 from pathlib import Path
 
@@ -27,6 +25,7 @@ import torch
 
 from dronelib import dqn
 from dronelib.delivery import DeliveryConfig
+from dronelib.results import update_json
 from dronelib.tasks import DeliveryTask
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "benchmarks.json"
@@ -132,18 +131,6 @@ def profile(steps: int) -> dict:
     return {k: round(v, 4) for k, v in out.items()}
 
 
-def update_results(path: Path, values: dict) -> None:
-    """Read-modify-write of the JSON file: only our keys change; atomic replace."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = json.loads(path.read_text()) if path.exists() else {}
-    data.update(values)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=True)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
@@ -162,7 +149,7 @@ def main() -> None:
     print("profile of the training loop (fraction of time):")
     for key, value in sorted(fractions.items(), key=lambda kv: -kv[1]):
         print(f"  {key:<14}{value:7.1%}")
-    update_results(
+    update_json(
         args.out,
         {
             "train_env_steps_per_s": round(env_rate, 1),

@@ -42,7 +42,7 @@ import torch
 
 from .delivery import DeliveryConfig
 from .dqn import DQNConfig, QNetwork, train
-from .encoders import onehot_size
+from .encoders import check_obs, obs_size
 from .moves import N_ACTIONS
 from .policies import QPolicy, TaskSet, load_q_network, save_q_network
 from .results import to_jsonable
@@ -127,8 +127,7 @@ class CurriculumConfig:
             raise ValueError(f"level_steps must be >= 1, got {self.level_steps}")
         if self.curriculum and sum(self.level_steps) >= self.dqn.total_env_steps:
             raise ValueError("the levels before the last must leave env steps to the last one")
-        if self.obs not in ("onehot", "raw"):
-            raise ValueError(f"obs must be 'onehot' or 'raw', got {self.obs!r}")
+        check_obs(self.obs)
 
     def with_(self, **changes) -> CurriculumConfig:
         """A copy with some fields changed; ``dqn`` may be a dict of DQNConfig changes."""
@@ -286,12 +285,66 @@ def train_curriculum(
     )
 
 
+# ------------------------------------------------------------------------- study config
+STUDY_PROFILES = {
+    "full": dict(
+        total_env_steps=4_000_000,
+        level_steps=(300_000, 800_000),
+        eval_every=100_000,
+        learning_starts=5_000,
+        eval_tasks=300,
+        level_eval_tasks=200,
+    ),
+    "smoke": dict(
+        total_env_steps=5_120,
+        level_steps=(1_024, 1_536),
+        eval_every=1_024,
+        learning_starts=512,
+        eval_tasks=30,
+        level_eval_tasks=30,
+    ),
+}
+"""Sizes of the study's curriculum run in each notebook profile (notebooks 05 and 06)."""
+
+
+def study_config(profile: str, seed: int = 0) -> CurriculumConfig:
+    """The curriculum run that makes the study's drone policy: ``STUDY_DQN`` with the
+    ``profile``'s budget (``STUDY_PROFILES``), promotion at 90% success, seed ``seed``.
+
+    Notebook 05 trains it and saves it; notebook 06 loads it through ``load_or_train``, which
+    retrains when the saved file's hash is not this config's.
+    """
+    if profile not in STUDY_PROFILES:
+        raise ValueError(f"profile must be one of {sorted(STUDY_PROFILES)}, got {profile!r}")
+    sizes = STUDY_PROFILES[profile]
+    dqn = dataclasses.replace(
+        STUDY_DQN,
+        seed=int(seed),
+        total_env_steps=sizes["total_env_steps"],
+        eval_every=sizes["eval_every"],
+        learning_starts=sizes["learning_starts"],
+    )
+    return CurriculumConfig(
+        dqn=dqn,
+        level_steps=sizes["level_steps"],
+        thresholds=(0.9, 0.9),
+        level_eps_start=(0.3, 0.2),
+        eval_tasks=sizes["eval_tasks"],
+        level_eval_tasks=sizes["level_eval_tasks"],
+    )
+
+
+def policy_path(out_dir) -> Path:
+    """Where the study keeps its drone policy: ``<out_dir>/models/drone_policy.pt``."""
+    return Path(out_dir).resolve() / "models" / "drone_policy.pt"
+
+
 # -------------------------------------------------------------------------- saved policy
 def build_network(config: CurriculumConfig) -> torch.nn.Module:
     """An untrained network of the shape ``config`` trains (one drone, 5 actions)."""
     delivery = DeliveryConfig(config.map)
     g = delivery.grid
-    obs_dim = onehot_size(g.width, g.height, delivery.f_max) if config.obs == "onehot" else 7
+    obs_dim = obs_size(config.obs, g.width, g.height, delivery.f_max)
     return QNetwork(obs_dim, N_ACTIONS, config.dqn.hidden)
 
 

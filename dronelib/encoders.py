@@ -1,4 +1,5 @@
-"""Observation encoders: the paper's raw state vector (eq. 16) and a one-hot encoding.
+"""Observation encoders: the paper's raw state vector (eq. 16), a one-hot encoding, and the
+one-hot encoding plus the drone's offsets to its packet and its delivery point ("relative").
 
 Both take the (..., 7) int state of ``DeliveryEnv.state()`` (x, y, f, px, py, dx, dy with -1
 sentinels), so a replay buffer can store the compact state and encode a sampled batch later.
@@ -41,10 +42,52 @@ def onehot_observation(state: np.ndarray, width: int, height: int, f_max: int) -
     return out.reshape(*lead, -1)
 
 
+def relative_observation(state: np.ndarray, width: int, height: int, f_max: int) -> np.ndarray:
+    """(..., D) float32: the one-hot code, then the offsets (packet - drone) and
+    (delivery point - drone) in x and y, each one-hot over ``2 * size - 1`` values plus a
+    sentinel slot (packet picked / packet delivered).
+
+    Why: "the packet is to the right" is one feature here, the same at every cell, whereas the
+    plain one-hot code makes the network discover it for every pair of cells on its own.
+    """
+    state = np.asarray(state)
+    x, y = state[..., 0], state[..., 1]
+    blocks = [onehot_observation(state, width, height, f_max)]
+    for tx, ty in ((state[..., 3], state[..., 4]), (state[..., 5], state[..., 6])):
+        for target, own, size in ((tx, x, width), (ty, y, height)):
+            span = 2 * size - 1
+            slot = np.where(target < 0, span, target - own + size - 1)
+            block = np.zeros((*state.shape[:-1], span + 1), np.float32)
+            np.put_along_axis(block, slot[..., None], 1.0, axis=-1)
+            blocks.append(block)
+    return np.concatenate(blocks, axis=-1)
+
+
+OBS_KINDS = ("onehot", "raw", "relative")
+"""The observation encodings every learner and policy accepts."""
+
+
+def check_obs(kind: str) -> str:
+    """``kind`` if it is one of ``OBS_KINDS``, else a ValueError naming them."""
+    if kind not in OBS_KINDS:
+        raise ValueError(f"obs must be one of {', '.join(map(repr, OBS_KINDS))}, got {kind!r}")
+    return kind
+
+
+def obs_size(kind: str, width: int, height: int, f_max: int) -> int:
+    """Length of one drone's observation under encoding ``kind``."""
+    check_obs(kind)
+    if kind == "raw":
+        return 7
+    size = onehot_size(width, height, f_max)
+    return size if kind == "onehot" else size + 2 * (2 * width) + 2 * (2 * height)
+
+
 def encode(state: np.ndarray, kind: str, width: int, height: int, f_max: int) -> np.ndarray:
-    """Encode a state batch with ``kind`` in {"raw", "onehot"}."""
+    """Encode a state batch with ``kind`` in ``OBS_KINDS``."""
+    check_obs(kind)
     if kind == "raw":
         return raw_observation(state)
     if kind == "onehot":
         return onehot_observation(state, width, height, f_max)
-    raise ValueError(f"observation kind must be 'raw' or 'onehot', got {kind!r}")
+    return relative_observation(state, width, height, f_max)

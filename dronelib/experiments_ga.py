@@ -24,11 +24,12 @@ import numpy as np
 import torch
 
 from . import assignment
-from .delivery import DeliveryConfig
+from .delivery import DeliveryConfig, DeliveryEnv
 from .encoders import encode
 from .exact import solve_single_agent
 from .ga import GAConfig, Scenario, evolve, scenario_config
-from .policies import GreedyTablePolicy, greedy_start_values
+from .policies import GreedyTablePolicy, QPolicy, greedy_start_values
+from .render import record_episode
 from .results import mean_ci95
 
 METHODS = ("as_given", "random", "greedy_nearest", "hungarian_q", "ga", "exact_assignment")
@@ -170,3 +171,55 @@ def timed(fn, *args, repeat: int = 5, **kwargs) -> float:
         fn(*args, **kwargs)
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+# ------------------------------------------------------------------------------ episodes
+def assigned_env(
+    config: DeliveryConfig, scenarios: list[Scenario], perms: np.ndarray, seed
+) -> DeliveryEnv:
+    """A batched env with one episode per scenario, reset so that drone i of scenario s
+    carries packet ``perms[s, i]`` (to that packet's delivery point); the slip draws come
+    from ``seed``."""
+    perms = np.asarray(perms)
+    starts = np.stack([s.starts for s in scenarios])
+    order = np.repeat(perms[..., None], 2, axis=2)
+    packets = np.take_along_axis(np.stack([s.packets for s in scenarios]), order, 1)
+    dests = np.take_along_axis(np.stack([s.destinations for s in scenarios]), order, 1)
+    env = DeliveryEnv(scenario_config(config, scenarios[0].n), len(scenarios), seed=seed)
+    env.reset(starts=starts, packets=packets, destinations=dests, observe=False)
+    return env
+
+
+def counts_at(env: DeliveryEnv, states: list[dict], t: int) -> tuple[np.ndarray, np.ndarray]:
+    """(B,) packets picked and delivered per episode after ``t`` steps (the last state if
+    every episode ended sooner); ``env`` is put back as it was."""
+    saved = env.get_state()
+    try:
+        env.set_state(states[min(t, len(states) - 1)])
+        return env.picked.sum(axis=1), env.delivered.sum(axis=1)
+    finally:
+        env.set_state(saved)
+
+
+def scenario_episodes(
+    q_network, config: DeliveryConfig, scenario: Scenario, ga_config: GAConfig, seed, obs="onehot"
+) -> dict:
+    """One scenario under every method's assignment, flown by the network with the same seed
+    (the widget of notebook 06). Returns ``methods`` (method -> ``perm``, ``env``, ``states``,
+    ``rewards`` (t,), ``expected`` (exact expected return of that assignment under the policy))
+    and ``optimum`` (the exact optimum)."""
+    result = compare_methods(q_network, config, [scenario], ga_config, seed=seed, obs=obs)
+    policy = QPolicy(q_network, scenario_config(config, scenario.n), obs)
+    methods = {}
+    for method in (*METHODS, "policy_optimal"):
+        perm = result["perms"][method][:1]
+        env = assigned_env(config, [scenario], perm, seed)
+        states, rewards = record_episode(env, policy)
+        methods[method] = {
+            "perm": perm[0],
+            "env": env,
+            "states": states,
+            "rewards": rewards[:, 0],
+            "expected": float(result["returns"][method][0]),
+        }
+    return {"methods": methods, "optimum": float(result["optimum"][0])}

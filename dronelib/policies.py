@@ -27,7 +27,7 @@ from torch import nn
 
 from .delivery import DeliveryConfig, DeliveryEnv
 from .dqn import QNetwork
-from .encoders import encode, onehot_size
+from .encoders import check_obs, encode, obs_size
 from .evaluation import Rollout, rollout
 from .exact import ExactPolicy, _backup, _model, task_values
 from .moves import N_ACTIONS, NOOP
@@ -44,14 +44,13 @@ def _device(module: nn.Module) -> torch.device:
 class QPolicy:
     """Greedy policy of a single-drone Q-network (5 outputs), applied to every drone.
 
-    ``obs`` is the encoding the network was trained on (``"onehot"`` or ``"raw"``, as in
+    ``obs`` is the encoding the network was trained on (one of ``OBS_KINDS``, as in
     ``dronelib.tasks.DeliveryTask`` with one drone). The network is only read (no mode change,
     no gradients), so a training loop can keep using it.
     """
 
     def __init__(self, q_network: nn.Module, config: DeliveryConfig, obs: str = "onehot"):
-        if obs not in ("onehot", "raw"):
-            raise ValueError(f"obs must be 'onehot' or 'raw', got {obs!r}")
+        check_obs(obs)
         self.q_network = q_network
         self.config = config
         self.obs = obs
@@ -331,7 +330,7 @@ def load_q_network(path) -> tuple[nn.Module, DeliveryConfig, dict]:
     meta = saved["meta"]
     delivery = DeliveryConfig(**meta["delivery"])
     g = delivery.grid
-    obs_dim = onehot_size(g.width, g.height, delivery.f_max) if meta["obs"] == "onehot" else 7
+    obs_dim = obs_size(meta["obs"], g.width, g.height, delivery.f_max)
     net = QNetwork(obs_dim, N_ACTIONS, tuple(meta["dqn_config"]["hidden"]))
     net.load_state_dict(saved["state_dict"])
     return net.eval(), delivery, meta

@@ -66,15 +66,17 @@ def mean_ci95(values) -> tuple[float, float, float]:
     return mean, float(mean - half_width), float(mean + half_width)
 
 
-def write_json_atomically(path: Path, payload: dict) -> None:
+def write_json_atomically(path: Path, payload: dict, sort_keys: bool = False) -> None:
     """Write ``payload`` so that readers see the old file or the new one, never half of one."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     handle = tempfile.NamedTemporaryFile(
         "w", dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp", delete=False
     )
     try:
+        os.chmod(handle.name, 0o644)  # the temp file is owner-only; results files are shared
         with handle:
-            json.dump(payload, handle, indent=2, allow_nan=False)
+            json.dump(payload, handle, indent=2, allow_nan=False, sort_keys=sort_keys)
             handle.write("\n")
             handle.flush()
             os.fsync(handle.fileno())
@@ -82,6 +84,15 @@ def write_json_atomically(path: Path, payload: dict) -> None:
     except BaseException:
         Path(handle.name).unlink(missing_ok=True)
         raise
+
+
+def update_json(path: Path, values: dict) -> None:
+    """Read-modify-write of a JSON object file (``results/benchmarks.json``): only the keys of
+    ``values`` change, the others are kept; written atomically with sorted keys."""
+    path = Path(path)
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data.update(to_jsonable(values))
+    write_json_atomically(path, data, sort_keys=True)
 
 
 class StudyRun:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .delivery import DeliveryConfig, DeliveryEnv
-from .encoders import encode, onehot_size
+from .encoders import check_obs, encode, obs_size
 from .moves import N_ACTIONS
 from .tabular import Rendezvous, RendezvousEnv
 
@@ -103,21 +103,20 @@ class RendezvousTask:
 class DeliveryTask:
     """Delivery by drone (Section 4) on ``DeliveryEnv``, the n drones as one joint agent.
 
-    Observation: the concatenation of each drone's encoding (``obs="onehot"`` or ``"raw"``, see
-    ``dronelib.encoders``). Joint action ``a = sum_i a_i 5**i`` (5 actions for one drone); the
-    joint mask is allowed where every drone's own action is allowed.
+    Observation: the concatenation of each drone's encoding (``obs`` one of
+    ``dronelib.encoders.OBS_KINDS``). Joint action ``a = sum_i a_i 5**i`` (5 actions for one
+    drone); the joint mask is allowed where every drone's own action is allowed.
     """
 
     def __init__(self, config: DeliveryConfig, batch_size: int, seed, obs: str = "onehot"):
-        if obs not in ("onehot", "raw"):
-            raise ValueError(f"obs must be 'onehot' or 'raw', got {obs!r}")
+        check_obs(obs)
         self.config = config
         self.env = DeliveryEnv(config, batch_size, seed)
         self.batch_size = self.env.batch_size
         self.obs = obs
         g, n = config.grid, config.n_agents
         self._shape = (g.width, g.height, config.f_max)
-        per_drone = onehot_size(*self._shape) if obs == "onehot" else 7
+        per_drone = obs_size(obs, *self._shape)
         self.obs_dim = n * per_drone
         self.n_actions = N_ACTIONS**n
         self._digits = joint_action_digits(n)  # (A, n)

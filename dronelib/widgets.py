@@ -223,3 +223,94 @@ def gridworld_explorer(
     )
     box.controls = c
     return box
+
+
+def assignment_explorer(
+    q_network, config=None, obs: str = "onehot", n_agents: int = 10, seed: int = 0, ga_config=None
+) -> W.VBox:
+    """Draw a random scenario and step through it under each assignment method (notebook 06).
+
+    Every method's assignment (as given, random, greedy nearest, Hungarian on Q, GA, exact
+    assignment, best for this policy) is flown by the frozen network ``q_network`` with the same
+    slip draws; the status line shows the realised return, the exact expected return of that
+    assignment under the policy, and the exact optimum. "new scenario" moves to the next seed.
+    """
+    from .experiments_ga import LABELS, scenario_episodes
+    from .ga import GAConfig, random_scenarios
+
+    base = DeliveryConfig() if config is None else config
+    ga_config = GAConfig(seed=seed) if ga_config is None else ga_config
+    style = {"description_width": "70px"}
+    c = {
+        "n_agents": W.IntSlider(
+            n_agents, min=2, max=_max_agents(base.map), description="drones", style=style
+        ),
+        "seed": W.IntText(seed, description="seed", style=style),
+        "new_scenario": W.Button(description="new scenario", icon="refresh"),
+        "method": W.Dropdown(
+            options=[(label, key) for key, label in LABELS.items()],
+            value="ga",
+            description="assignment",
+            style=style,
+        ),
+        "play": W.Play(value=0, min=0, max=0, interval=400, description="play"),
+        "step": W.IntSlider(0, min=0, max=0, description="step", style=style),
+        "image": W.Image(format="png"),
+        "status": W.HTML(),
+    }
+    c["n_agents"].continuous_update = False
+    W.jslink((c["play"], "value"), (c["step"], "value"))
+    scenario = {}
+
+    def show(_=None):
+        run = scenario["methods"][c["method"].value]
+        env, states = run["env"], run["states"]
+        k = min(int(c["step"].value), len(states) - 1)
+        env.set_state(states[k])
+        fig = Figure(figsize=(5.6, 5.0))
+        render.draw_delivery(fig.subplots(), env, title=f"{LABELS[c['method'].value]}, t = {k}")
+        c["image"].value = _png(fig)
+        gamma = env.config.gamma
+        realised = float((run["rewards"] * gamma ** np.arange(len(run["rewards"]))).sum())
+        c["status"].value = (
+            f"drone i carries packet {run['perm'].tolist()} &nbsp; picked "
+            f"{env.picked[0].sum()}/{env.n_agents}, delivered {env.delivered[0].sum()} &nbsp; "
+            f"episode return {realised:+.3f} &nbsp; expected under this policy "
+            f"{run['expected']:+.3f} &nbsp; <b>exact optimum {scenario['optimum']:+.3f}</b>"
+        )
+
+    def new_scenario(_=None):
+        cfg = base.with_(n_agents=int(c["n_agents"].value))
+        drawn = random_scenarios(cfg, 1, seed=int(c["seed"].value))[0]
+        scenario.clear()
+        scenario.update(
+            scenario_episodes(q_network, cfg, drawn, ga_config, int(c["seed"].value), obs)
+        )
+        set_steps()
+
+    def set_steps(_=None):
+        last = len(scenario["methods"][c["method"].value]["states"]) - 1
+        c["play"].max = last
+        c["step"].max = last
+        if c["step"].value != 0:
+            c["step"].value = 0  # the observer redraws
+        else:
+            show()
+
+    c["seed"].observe(new_scenario, names="value")
+    c["n_agents"].observe(new_scenario, names="value")
+    c["method"].observe(set_steps, names="value")
+    c["new_scenario"].on_click(lambda _: setattr(c["seed"], "value", int(c["seed"].value) + 1))
+    c["step"].observe(show, names="value")
+    new_scenario()
+    box = W.VBox(
+        [
+            W.HBox([c["n_agents"], c["seed"], c["new_scenario"]]),
+            W.HBox([c["method"], c["play"], c["step"]]),
+            c["status"],
+            c["image"],
+        ]
+    )
+    box.controls = c
+    box.scenario = scenario
+    return box

@@ -247,3 +247,21 @@ def test_run_curriculum_for_sweeps(tmp_path):
     assert set(row["state_dict"]) == set(weights(read_policy(tmp_path / "p.pt")[0]))
     assert run_curriculum(config, 0)["loaded"]  # seed 0's run is now read from the file
     assert not run_curriculum(config, 1)["loaded"]  # other seeds always train
+
+
+def test_study_config_profiles_share_the_learner_and_differ_in_size():
+    full, smoke = cur.study_config("full"), cur.study_config("smoke")
+    assert full.dqn.total_env_steps == cur.STUDY_PROFILES["full"]["total_env_steps"]
+    assert smoke.dqn.total_env_steps < full.dqn.total_env_steps
+    same = ("hidden", "lr", "batch_size", "prioritized", "double_dqn", "n_step", "num_envs")
+    assert all(getattr(full.dqn, k) == getattr(cur.STUDY_DQN, k) for k in same)
+    assert all(getattr(smoke.dqn, k) == getattr(cur.STUDY_DQN, k) for k in same)
+    assert cur.study_config("full").hash() == full.hash() != cur.study_config("full", 1).hash()
+    with pytest.raises(ValueError, match="profile must be one of"):
+        cur.study_config("medium")
+    with pytest.raises(ValueError, match="obs must be one of"):
+        full.with_(obs="pixels")
+
+
+def test_policy_path_is_under_models(tmp_path):
+    assert cur.policy_path(tmp_path) == tmp_path.resolve() / "models" / "drone_policy.pt"

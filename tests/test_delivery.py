@@ -15,7 +15,13 @@ from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.encoders import encode, onehot_observation, onehot_size, raw_observation
+from dronelib.encoders import (
+    encode,
+    obs_size,
+    onehot_observation,
+    onehot_size,
+    raw_observation,
+)
 from dronelib.maps import TEMPLATES
 
 R_DELIVER, R_PICK, R_REFUEL, R_MOVE = 1.0, 0.1, 0.05, -0.04
@@ -468,6 +474,21 @@ def decode_onehot(code: np.ndarray, width: int, height: int, f_max: int) -> np.n
     return np.stack(out, axis=-1)
 
 
+def decode_relative(offsets, state, width, height):
+    """(..., 4) packet and delivery cells back from the four offset blocks (-1: sentinel)."""
+    out, start = [], 0
+    for k, size in enumerate((width, height, width, height)):
+        span = 2 * size - 1
+        block = offsets[..., start : start + span + 1]
+        assert (block.sum(axis=-1) == 1).all()
+        slot = block.argmax(axis=-1)
+        own = state[..., k % 2]
+        out.append(np.where(slot == span, -1, own + slot - (size - 1)))
+        start += span + 1
+    assert start == offsets.shape[-1]
+    return np.stack(out, axis=-1)
+
+
 @settings(max_examples=40, deadline=None)
 @given(scenarios())
 def test_encoders_round_trip(scenario):
@@ -487,6 +508,10 @@ def test_encoders_round_trip(scenario):
         raw = raw_observation(s)
         assert raw.dtype == np.float32 and np.array_equal(raw, s.astype(np.float32))
         assert np.array_equal(encode(s, "raw", w, h, fm), raw)
+        rel = encode(s, "relative", w, h, fm)
+        assert rel.shape[-1] == obs_size("relative", w, h, fm)
+        assert np.array_equal(rel[..., : code.shape[-1]], code)
+        assert np.array_equal(decode_relative(rel[..., code.shape[-1] :], s, w, h), s[..., 3:])
         env.step(np.where(env.active(), rng.integers(1, 5, env.cell.shape), 0))
 
 
@@ -496,5 +521,9 @@ def test_onehot_sizes_and_single_state():
     code = onehot_observation(s, 5, 5, 5)
     assert code.shape == (onehot_size(5, 5, 5),)
     assert np.flatnonzero(code).tolist() == [3, 5 + 4, 10 + 2, 16 + 5, 22 + 5, 28 + 0, 34 + 4]
-    with pytest.raises(ValueError, match="raw"):
+    with pytest.raises(ValueError, match="obs must be one of 'onehot', 'raw', 'relative'"):
         encode(s, "pixels", 5, 5, 5)
+    rel = encode(s, "relative", 5, 5, 5)
+    # Offsets: packet picked (sentinel slot 9 of x and y), delivery point at dx = -3, dy = 0.
+    tail = np.flatnonzero(rel[onehot_size(5, 5, 5) :]).tolist()
+    assert tail == [9, 10 + 9, 20 + (0 - 3 + 4), 30 + (4 - 4 + 4)]

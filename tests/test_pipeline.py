@@ -276,3 +276,14 @@ def test_to_jsonable_rejects_unknown_types():
     assert to_jsonable((np.float64(1.5), Path("a"), float("inf"))) == [1.5, "a", None]
     with pytest.raises(TypeError, match="object"):
         to_jsonable(object())
+
+
+def test_update_json_keeps_other_keys_and_is_readable(tmp_path):
+    from dronelib.results import update_json
+
+    path = tmp_path / "bench.json"
+    update_json(path, {"a": 1, "b": {"x": 2}})
+    update_json(path, {"b": 3, "c": np.float64(0.5)})
+    assert json.loads(path.read_text()) == {"a": 1, "b": 3, "c": 0.5}
+    assert oct(path.stat().st_mode & 0o777) == "0o644"
+    assert not [p for p in tmp_path.iterdir() if p.name != "bench.json"]

@@ -1,0 +1,143 @@
+"""Notebook 06's comparison of assignment methods: exact scoring, brute-force optima, episodes
+and the assignment explorer."""
+
+from __future__ import annotations
+
+from itertools import permutations
+
+import numpy as np
+import pytest
+import torch
+
+from dronelib.assignment import exact_values
+from dronelib.delivery import DeliveryConfig
+from dronelib.dqn import QNetwork
+from dronelib.encoders import obs_size
+from dronelib.experiments_ga import (
+    METHODS,
+    assigned_env,
+    assignment_totals,
+    compare_methods,
+    counts_at,
+    exact_value_matrices,
+    policy_value_matrices,
+    scenario_episodes,
+    summary,
+)
+from dronelib.ga import GAConfig, random_scenarios
+from dronelib.policies import QPolicy
+from dronelib.render import record_episode
+
+BASE = DeliveryConfig("delivery_5x5")
+
+
+def network(obs="onehot", seed=0):
+    torch.manual_seed(seed)
+    g = BASE.grid
+    return QNetwork(obs_size(obs, g.width, g.height, BASE.f_max), 5, (16,)).eval()
+
+
+@pytest.fixture(scope="module")
+def three_drones():
+    scenarios = random_scenarios(BASE.with_(n_agents=3), 6, seed=4)
+    q = network()
+    result = compare_methods(q, BASE, scenarios, GAConfig(seed=1, generations=6), seed=2)
+    return q, scenarios, result
+
+
+def test_exact_value_matrices_match_per_scenario_values():
+    scenarios = random_scenarios(BASE.with_(n_agents=3), 4, seed=0)
+    m = exact_value_matrices(BASE.with_(n_agents=3), scenarios)
+    for k, s in enumerate(scenarios):
+        assert np.allclose(m[k], exact_values(s, BASE.with_(n_agents=3)))
+
+
+def test_methods_are_permutations_and_bounded_by_the_references(three_drones):
+    q, scenarios, result = three_drones
+    n = 3
+    policy_m = policy_value_matrices(q, BASE.with_(n_agents=n), scenarios)
+    exact_m = exact_value_matrices(BASE.with_(n_agents=n), scenarios)
+    every = np.array(list(permutations(range(n))))
+    for method, perms in result["perms"].items():
+        assert perms.shape == (len(scenarios), n)
+        assert (np.sort(perms, axis=1) == np.arange(n)).all(), method
+        assert np.allclose(result["returns"][method], assignment_totals(policy_m, perms))
+    for k in range(len(scenarios)):
+        # Brute force over all 3! assignments: the two Hungarian references are the best ones.
+        by_perm = [policy_m[k][np.arange(n), p].sum() for p in every]
+        exact_by_perm = [exact_m[k][np.arange(n), p].sum() for p in every]
+        assert np.isclose(result["returns"]["policy_optimal"][k], max(by_perm))
+        assert np.isclose(result["optimum"][k], max(exact_by_perm))
+        for method in METHODS:
+            # No method flown by the network beats the best assignment for it, nor the optimum.
+            assert result["returns"][method][k] <= result["returns"]["policy_optimal"][k] + 1e-9
+            assert result["returns"][method][k] <= result["optimum"][k] + 1e-9
+    s = summary(result)
+    assert s["optimum"]["fraction_of_optimum"] == 1.0
+    assert set(s) == {*METHODS, "policy_optimal", "optimum"}
+
+
+def test_compare_methods_is_deterministic(three_drones):
+    q, scenarios, result = three_drones
+    again = compare_methods(q, BASE, scenarios, GAConfig(seed=1, generations=6), seed=2)
+    for method in result["perms"]:
+        assert np.array_equal(again["perms"][method], result["perms"][method])
+
+
+def test_assigned_env_gives_drone_i_packet_perm_i_and_counts(three_drones):
+    q, scenarios, result = three_drones
+    perms = result["perms"]["random"]
+    env = assigned_env(BASE, scenarios, perms, seed=0)
+    width = BASE.grid.width
+    for k, s in enumerate(scenarios):
+        _, packets, dests = s.flat(width)
+        starts = s.starts[:, 1] * width + s.starts[:, 0]
+        assert np.array_equal(env.cell[k], starts)
+        assert np.array_equal(env.task_packet[k], packets[perms[k]])
+        assert np.array_equal(env.task_dest[k], dests[perms[k]])
+    states, rewards = record_episode(env, QPolicy(q, env.config))
+    picked, delivered = counts_at(env, states, 10**6)  # past the end: the last state
+    assert np.array_equal(picked, env.picked.sum(axis=1))
+    assert (delivered <= picked).all()
+    picked0, delivered0 = counts_at(env, states, 0)
+    assert (picked0 == 0).all() and (delivered0 == 0).all()
+
+
+def test_expected_returns_match_monte_carlo():
+    """The exact expected return of an assignment is what rollouts of the network average."""
+    scenario = random_scenarios(BASE.with_(n_agents=2), 1, seed=7)[0]
+    q = network("relative", seed=3)
+    result = compare_methods(q, BASE, [scenario], GAConfig(generations=2), seed=0, obs="relative")
+    reps = 3000
+    perm = np.repeat(result["perms"]["as_given"], reps, axis=0)
+    env = assigned_env(BASE, [scenario] * reps, perm, seed=11)
+    _, rewards = record_episode(env, QPolicy(q, env.config, "relative"))
+    returns = (rewards * BASE.gamma ** np.arange(len(rewards))[:, None]).sum(axis=0)
+    half = 4 * returns.std() / np.sqrt(reps) + 1e-9
+    assert abs(returns.mean() - result["returns"]["as_given"][0]) < half
+
+
+def test_scenario_episodes_flies_every_method():
+    scenario = random_scenarios(BASE.with_(n_agents=3), 1, seed=5)[0]
+    out = scenario_episodes(network(), BASE, scenario, GAConfig(generations=2), seed=0)
+    assert set(out["methods"]) == {*METHODS, "policy_optimal"}
+    for run in out["methods"].values():
+        assert len(run["rewards"]) == len(run["states"]) - 1
+        assert run["expected"] <= out["optimum"] + 1e-9
+
+
+def test_assignment_explorer_builds_and_steps():
+    from dronelib import widgets
+
+    box = widgets.assignment_explorer(network(), BASE, n_agents=3, seed=2)
+    c = box.controls
+    first = bytes(c["image"].value)
+    assert first.startswith(b"\x89PNG") and "exact optimum" in c["status"].value
+    c["step"].value = min(2, c["step"].max)
+    assert bytes(c["image"].value) != first
+    c["method"].value = "as_given"
+    assert c["step"].value == 0 and "[0, 1, 2]" in c["status"].value
+    c["new_scenario"].click()
+    assert c["seed"].value == 3
+    c["n_agents"].value = 2
+    assert box.scenario["methods"]["ga"]["env"].n_agents == 2
