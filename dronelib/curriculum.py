@@ -309,7 +309,8 @@ STUDY_PROFILES = {
 
 def study_config(profile: str, seed: int = 0) -> CurriculumConfig:
     """The curriculum run that makes the study's drone policy: ``STUDY_DQN`` with the
-    ``profile``'s budget (``STUDY_PROFILES``), promotion at 90% success, seed ``seed``.
+    ``profile``'s budget (``STUDY_PROFILES``), the relative observation, promotion at 90%
+    success, seed ``seed``.
 
     Notebook 05 trains it and saves it; notebook 06 loads it through ``load_or_train``, which
     retrains when the saved file's hash is not this config's.
@@ -326,6 +327,10 @@ def study_config(profile: str, seed: int = 0) -> CurriculumConfig:
     )
     return CurriculumConfig(
         dqn=dqn,
+        # The relative encoding (one-hot plus offsets to the packet and the delivery point):
+        # on single 4M-step runs it reached a greedy success rate of 0.61-0.67 on the level-3
+        # evaluation tasks where the plain one-hot code reached 0.55 (optimal: 0.72).
+        obs="relative",
         level_steps=sizes["level_steps"],
         thresholds=(0.9, 0.9),
         level_eps_start=(0.3, 0.2),

@@ -371,7 +371,8 @@ class GAConfig:
     """Fittest members copied unchanged into the next generation."""
     mutation_rate: float = 0.2
     """Probability that a child gets a single-swap mutation (0.2: no worse than 0.5 or 0.9 on
-    12 ten-drone 10x10 scenarios, benchmarks/assignment_timing.py, exact policy; differences within noise)."""
+    12 ten-drone 10x10 scenarios with the exact policy, benchmarks/assignment_timing.py;
+    differences within noise)."""
     rollouts: int = 8
     """K: rollouts (common noise streams) per fitness evaluation."""
     seed: int = 0
