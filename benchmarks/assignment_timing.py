@@ -40,10 +40,14 @@ from dronelib.assignment import (
     random_assignment,
 )
 from dronelib.curriculum import policy_path
-from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.experiments_ga import policy_value_matrices, q_estimate_matrices
+from dronelib.delivery import DeliveryConfig
+from dronelib.experiments_ga import (
+    decision_latency_ms,
+    policy_value_matrices,
+    q_estimate_matrices,
+)
 from dronelib.ga import GAConfig, TaskExactPolicy, evolve, random_scenarios
-from dronelib.policies import GreedyTablePolicy, QPolicy, load_q_network
+from dronelib.policies import GreedyTablePolicy, load_q_network
 from dronelib.results import update_json
 
 N_AGENTS = 10
@@ -189,20 +193,13 @@ def measure_learned(
     }
 
 
-def measure_inference(q_network, obs: str, repeat: int = 200) -> dict:
+def measure_inference(q_network, obs: str) -> dict:
     """Median latency (ms) of one greedy joint decision for 10 and for 1000 drones."""
-    out = {}
-    for batch, label in ((1, "10"), (100, "1000")):
-        env = DeliveryEnv(DeliveryConfig(MAP, n_agents=N_AGENTS), batch_size=batch, seed=0)
-        policy = QPolicy(q_network, env.config, obs)
-        policy.act(env)  # warm-up
-        times = []
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            policy.act(env)
-            times.append(time.perf_counter() - t0)
-        out[f"inference_{label}_agents_ms"] = 1e3 * float(np.median(times))
-    return out
+    cfg = DeliveryConfig(MAP, n_agents=N_AGENTS)
+    return {
+        f"inference_{10 * episodes}_agents_ms": decision_latency_ms(q_network, cfg, obs, episodes)
+        for episodes in (1, 100)
+    }
 
 
 def main() -> None:

@@ -27,7 +27,7 @@ from . import assignment
 from .delivery import DeliveryConfig, DeliveryEnv
 from .encoders import encode
 from .exact import solve_single_agent
-from .ga import GAConfig, Scenario, evolve, scenario_config
+from .ga import GAConfig, Scenario, TaskExactPolicy, evolve, scenario_config
 from .policies import GreedyTablePolicy, QPolicy, greedy_start_values
 from .render import record_episode
 from .results import mean_ci95
@@ -41,6 +41,7 @@ LABELS = {
     "ga": "GA",
     "exact_assignment": "exact assignment",
     "policy_optimal": "best for this policy",
+    "ga_exact_policy": "GA, exact policy",
 }
 
 
@@ -102,12 +103,16 @@ def compare_methods(
     seed: int = 0,
     obs: str = "onehot",
     progress=None,
+    exact_policy_ga: bool = False,
 ) -> dict:
     """Every method's assignment on every scenario, scored exactly (see the module docstring).
 
     Returns ``perms`` and ``returns`` by method (plus ``policy_optimal``: the best assignment for
-    this policy, and ``optimum``: the exact optimum), the exact matrices, and the GA's results.
-    ``progress`` wraps the scenario loop of the GA (e.g. ``tqdm.auto.tqdm``).
+    this policy, and ``optimum``: the exact optimum), the GA's results, and ``returns_exact``:
+    every assignment flown by the exact optimal policy instead (the assignment's own quality,
+    with no learned policy in the way). ``exact_policy_ga``: also run the GA with the exact
+    policy as its frozen policy (``ga_exact_policy``, one solve per scenario).
+    ``progress`` wraps the scenario loops of the GA (e.g. ``tqdm.auto.tqdm``).
     """
     n = scenarios[0].n
     cfg = scenario_config(config, n)
@@ -119,6 +124,11 @@ def compare_methods(
     table = GreedyTablePolicy(q_network, cfg, packets.reshape(-1), dests.reshape(-1), obs)
     loop = progress(scenarios, desc=f"GA, {n} drones") if progress else scenarios
     ga_results = [evolve(s, table, ga_config, cfg) for s in loop]
+    ga_exact = []
+    if exact_policy_ga:
+        loop = progress(scenarios, desc=f"GA, exact policy, {n} drones") if progress else scenarios
+        for s in loop:
+            ga_exact.append(evolve(s, TaskExactPolicy.for_scenarios([s], cfg), ga_config, cfg))
     perms = {
         "as_given": np.tile(np.arange(n), (len(scenarios), 1)),
         "random": np.stack([rng.permutation(n) for _ in scenarios]),
@@ -128,24 +138,30 @@ def compare_methods(
         "exact_assignment": np.stack([assignment.hungarian_on_values(m) for m in exact_m]),
         "policy_optimal": np.stack([assignment.hungarian_on_values(m) for m in policy_m]),
     }
+    if ga_exact:
+        perms["ga_exact_policy"] = np.stack([r.perm for r in ga_exact])
     returns = {k: assignment_totals(policy_m, p) for k, p in perms.items()}
     optimum = assignment_totals(exact_m, perms["exact_assignment"])
     return {
         "n_agents": n,
         "perms": perms,
         "returns": returns,
+        "returns_exact": {k: assignment_totals(exact_m, p) for k, p in perms.items()},
         "optimum": optimum,
         "ga": ga_results,
         "ga_wall_s": np.array([r.wall_s for r in ga_results]),
     }
 
 
-def summary(result: dict) -> dict:
+def summary(result: dict, flown_by: str = "policy") -> dict:
     """Per method: ``return_mean``, ``ci95``, ``fraction_of_optimum`` (mean return over the mean
-    exact optimum, with the interval of the mean return scaled the same way)."""
+    exact optimum, with the interval of the mean return scaled the same way). ``flown_by``:
+    ``"policy"`` (the learned policy flies every assignment) or ``"exact"`` (the exact one)."""
+    if flown_by not in ("policy", "exact"):
+        raise ValueError(f"flown_by must be 'policy' or 'exact', got {flown_by!r}")
     opt_mean = float(result["optimum"].mean())
     out = {}
-    for method, returns in result["returns"].items():
+    for method, returns in result["returns" if flown_by == "policy" else "returns_exact"].items():
         mean, lo, hi = mean_ci95(returns)
         out[method] = {
             "return_mean": mean,
@@ -161,6 +177,22 @@ def summary(result: dict) -> dict:
 def paired_gain(result: dict, method: str, baseline: str) -> tuple[float, float, float]:
     """Mean per-scenario return difference ``method - baseline`` with its 95% interval."""
     return mean_ci95(result["returns"][method] - result["returns"][baseline])
+
+
+def decision_latency_ms(
+    q_network, config: DeliveryConfig, obs: str = "onehot", episodes: int = 1, repeat: int = 200
+) -> float:
+    """Median wall time (ms) of one greedy joint decision (encode, forward pass, mask, argmax)
+    for ``episodes`` x ``config.n_agents`` drones in one batch, after one warm-up call."""
+    env = DeliveryEnv(config, batch_size=episodes, seed=0)
+    policy = QPolicy(q_network, config, obs)
+    policy.act(env)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        policy.act(env)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
 
 
 def timed(fn, *args, repeat: int = 5, **kwargs) -> float:

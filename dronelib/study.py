@@ -293,6 +293,59 @@ def render_benchmarks(results_dir) -> str:
     return "\n".join(lines)
 
 
+POLICY_START, POLICY_END = "<!-- drone-policy:start -->", "<!-- drone-policy:end -->"
+
+
+def render_policy(results_dir) -> str:
+    """The drone policy's quality (``05_curriculum.json``, metric ``policy``) and every
+    assignment method as a fraction of the exact optimum (``06_ga.json``, ``assignment``)."""
+    from .experiments_ga import LABELS  # imported here: the rest of the report needs no torch
+
+    results_dir = Path(results_dir)
+    lines = []
+    path = results_dir / "05_curriculum.json"
+    policy = (
+        json.loads(path.read_text()).get("metrics", {}).get("policy") if path.exists() else None
+    )
+    if policy:
+        lo, hi = policy.get("return_ci95", [None, None])
+        lines += [
+            f"Drone policy (`{results_dir.name}/05_curriculum.json`, metric `policy`), over "
+            f"{policy.get('n_tasks')} fixed random 10x10 tasks:",
+            "",
+            "| return (95% CI) | exact optimum | ratio to optimum | success rate | optimal "
+            "success rate | training wall time | Bellman updates |",
+            "|---|---|---|---|---|---|---|",
+            f"| {format_value(policy.get('return_mean'))} ({format_value(lo)} to "
+            f"{format_value(hi)}) | {format_value(policy.get('optimum_mean'))} | "
+            f"{format_value(policy.get('ratio_to_optimum'))} | "
+            f"{format_value(policy.get('success_rate'))} | "
+            f"{format_value(policy.get('optimal_success_rate'))} | "
+            f"{format_value(policy.get('train_wall_s'))} s | "
+            f"{format_value(policy.get('bellman_updates'))} |",
+        ]
+    path = results_dir / "06_ga.json"
+    table = (
+        json.loads(path.read_text()).get("metrics", {}).get("assignment") if path.exists() else None
+    )
+    if table:
+        counts = list(table)
+        lines += [
+            "",
+            f"Expected return of each assignment method flown by the drone policy, as a fraction "
+            f"of the exact optimum (`{results_dir.name}/06_ga.json`, metric `assignment`):",
+            "",
+            "| method | " + " | ".join(f"{n} drones" for n in counts) + " |",
+            "|---|" + "---|" * len(counts),
+        ]
+        for key, label in LABELS.items():
+            cells = [format_value(table[n].get(key, {}).get("fraction_of_optimum")) for n in counts]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        optimum = [format_value(table[n]["optimum"]["return_mean"]) for n in counts]
+        lines.append("| exact optimum (return) | " + " | ".join(optimum) + " |")
+    return "\n".join(lines) if lines else "Notebooks 05 and 06 have not been run yet."
+
+
 def _replace_between(text: str, start_marker: str, end_marker: str, body: str, where) -> str:
     start, end = text.find(start_marker), text.find(end_marker)
     if start < 0 or end < start:
@@ -302,13 +355,16 @@ def _replace_between(text: str, start_marker: str, end_marker: str, body: str, w
 
 def update_readme(readme_path, results_dir) -> None:
     """Replace the text between the README's reproduction-table markers with a fresh table,
-    and between the benchmark markers (when present) with the benchmark figures."""
+    and between the benchmark and drone-policy markers (when present) with their figures."""
     readme_path = Path(readme_path)
     text = readme_path.read_text()
     text = _replace_between(text, TABLE_START, TABLE_END, render_table(results_dir), readme_path)
     if BENCH_START in text:
         body = render_benchmarks(results_dir)
         text = _replace_between(text, BENCH_START, BENCH_END, body, readme_path)
+    if POLICY_START in text:
+        body = render_policy(results_dir)
+        text = _replace_between(text, POLICY_START, POLICY_END, body, readme_path)
     readme_path.write_text(text)
 
 

@@ -235,7 +235,7 @@ def assignment_explorer(
     slip draws; the status line shows the realised return, the exact expected return of that
     assignment under the policy, and the exact optimum. "new scenario" moves to the next seed.
     """
-    from .experiments_ga import LABELS, scenario_episodes
+    from .experiments_ga import LABELS, METHODS, scenario_episodes
     from .ga import GAConfig, random_scenarios
 
     base = DeliveryConfig() if config is None else config
@@ -248,7 +248,7 @@ def assignment_explorer(
         "seed": W.IntText(seed, description="seed", style=style),
         "new_scenario": W.Button(description="new scenario", icon="refresh"),
         "method": W.Dropdown(
-            options=[(label, key) for key, label in LABELS.items()],
+            options=[(LABELS[key], key) for key in (*METHODS, "policy_optimal")],
             value="ga",
             description="assignment",
             style=style,

@@ -141,3 +141,27 @@ def test_assignment_explorer_builds_and_steps():
     assert c["seed"].value == 3
     c["n_agents"].value = 2
     assert box.scenario["methods"]["ga"]["env"].n_agents == 2
+
+
+def test_exact_policy_flight_and_the_exact_policy_ga():
+    scenarios = random_scenarios(BASE.with_(n_agents=3), 4, seed=9)
+    result = compare_methods(
+        network(), BASE, scenarios, GAConfig(generations=8), seed=0, exact_policy_ga=True
+    )
+    exact = result["returns_exact"]
+    assert np.allclose(exact["exact_assignment"], result["optimum"])
+    for method, values in exact.items():
+        assert (values <= result["optimum"] + 1e-9).all(), method
+    perms = result["perms"]["ga_exact_policy"]
+    assert (np.sort(perms, axis=1) == np.arange(3)).all()
+    s = summary(result, flown_by="exact")
+    assert np.isclose(s["exact_assignment"]["fraction_of_optimum"], 1.0)
+    with pytest.raises(ValueError, match="flown_by must be"):
+        summary(result, flown_by="nobody")
+
+
+def test_decision_latency_is_a_positive_time():
+    from dronelib.experiments_ga import decision_latency_ms
+
+    ms = decision_latency_ms(network(), BASE.with_(n_agents=3), episodes=4, repeat=5)
+    assert 0 < ms < 10_000

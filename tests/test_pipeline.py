@@ -287,3 +287,28 @@ def test_update_json_keeps_other_keys_and_is_readable(tmp_path):
     assert json.loads(path.read_text()) == {"a": 1, "b": 3, "c": 0.5}
     assert oct(path.stat().st_mode & 0o777) == "0o644"
     assert not [p for p in tmp_path.iterdir() if p.name != "bench.json"]
+
+
+def test_render_policy_tables(tmp_path):
+    from dronelib.study import render_policy
+
+    assert "not been run" in render_policy(tmp_path)
+    policy = {
+        "return_mean": 0.1,
+        "return_ci95": [0.05, 0.15],
+        "optimum_mean": 0.2,
+        "ratio_to_optimum": 0.5,
+        "success_rate": 0.6,
+        "optimal_success_rate": 0.7,
+        "train_wall_s": 400.0,
+        "bellman_updates": 1.6e7,
+        "n_tasks": 1000,
+    }
+    (tmp_path / "05_curriculum.json").write_text(json.dumps({"metrics": {"policy": policy}}))
+    row = {"fraction_of_optimum": 0.8, "return_mean": 1.0}
+    table = {"3": {"ga": row, "optimum": {"return_mean": 1.25}}}
+    (tmp_path / "06_ga.json").write_text(json.dumps({"metrics": {"assignment": table}}))
+    text = render_policy(tmp_path)
+    assert "| 0.1 (0.05 to 0.15) | 0.2 | 0.5 | 0.6 | 0.7 | 400 s | 1.6e+07 |" in text
+    assert "| GA | 0.8 |" in text and "| as given |  |" in text
+    assert "| exact optimum (return) | 1.25 |" in text
