@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import tempfile
 from dataclasses import asdict, fields
 from pathlib import Path
 
@@ -320,7 +322,16 @@ def save_q_network(
     meta = {"dqn_config": dqn, "delivery": _delivery_fields(delivery), "obs": obs, **extra}
     meta["config_hash"] = config_hash({"dqn_config": dqn, "delivery": meta["delivery"]})
     state = {k: v.detach().cpu() for k, v in q_network.state_dict().items()}
-    torch.save({"meta": meta, "state_dict": state}, path)
+    # Atomic: a reader (another notebook, a parallel test) sees the old file or the new one.
+    handle = tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", delete=False)
+    try:
+        with handle:
+            torch.save({"meta": meta, "state_dict": state}, handle)
+        os.chmod(handle.name, 0o644)
+        os.replace(handle.name, path)
+    except BaseException:
+        Path(handle.name).unlink(missing_ok=True)
+        raise
     return meta
 
 

@@ -214,8 +214,9 @@ def claim_row(cid: str, claim: dict | None, source: str) -> str:
     if claim is None:
         cells = [cid, paper, "not run yet", "", "not run yet", ""]
     else:
-        if claim.get("paper") not in (None, ""):
-            paper += f"; paper: {format_value(claim['paper'])}"
+        extra = format_value(claim.get("paper"))
+        if extra and extra not in paper:  # the results file may repeat STUDY.md's text
+            paper += f"; paper: {extra}"
         ours = format_value(claim.get("ours"))
         if claim.get("ci95") is not None:
             ours += f" (95% CI {format_value(claim['ci95'])})"
@@ -270,8 +271,18 @@ BENCHMARK_ROWS = {
     "speedup_vs_sync_vector_env": ("speed-up over SyncVectorEnv", "x", "{:,.0f}"),
     "train_env_steps_per_s": ("DQN training, 10x10", "env steps/s", "{:,.0f}"),
     "train_gradient_steps_per_s": ("DQN training, 10x10", "gradient steps/s", "{:,.0f}"),
-    "ga_10_agents_s": ("GA assignment, 10 drones", "s", "{:.3g}"),
-    "hungarian_10_agents_s": ("Hungarian assignment, 10 drones", "s", "{:.3g}"),
+    "ga_10_agents_s": ("GA assignment, 10 drones, learned policy", "s", "{:.3g}"),
+    "ga_10_agents_fraction_of_optimum": (
+        "GA assignment, 10 drones: expected return / exact optimum",
+        "fraction",
+        "{:.3f}",
+    ),
+    "hungarian_10_agents_s": (
+        "Hungarian on exact values, 10 drones (solve + assign)",
+        "s",
+        "{:.3g}",
+    ),
+    "hungarian_q_10_agents_s": ("Hungarian on the network's Q, 10 drones", "s", "{:.3g}"),
     "inference_10_agents_ms": ("joint decision, 10 drones", "ms", "{:.3g}"),
     "inference_1000_agents_ms": ("joint decision, 1000 drones", "ms", "{:.3g}"),
 }
@@ -322,7 +333,7 @@ def render_policy(results_dir) -> str:
             f"{format_value(policy.get('success_rate'))} | "
             f"{format_value(policy.get('optimal_success_rate'))} | "
             f"{format_value(policy.get('train_wall_s'))} s | "
-            f"{format_value(policy.get('bellman_updates'))} |",
+            f"{policy.get('bellman_updates', float('nan')):.3g} |",
         ]
     path = results_dir / "06_ga.json"
     table = (
