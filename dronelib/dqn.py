@@ -302,12 +302,19 @@ class _Run:
             self.optimizer.load_state_dict(init_state["optimizer"])
             for group in self.optimizer.param_groups:
                 group["lr"] = cfg.lr  # this run's learning rate, not the saved one
+        # A task that relabels (DeliveryTask(relabel > 0)) has the replay keep its raw states
+        # and turns each sampled batch into network inputs itself.
+        self.relabels = float(getattr(self.task, "relabel", 0.0)) > 0
+        if self.relabels and cfg.n_step != 1:
+            raise ValueError(f"a relabeling task needs n_step=1, got n_step={cfg.n_step}")
+        store_dim = int(self.task.state_dim) if self.relabels else obs_dim
+        self.relabel_rng = np.random.default_rng([cfg.seed, 7])
         kw = dict(n_actions=n_actions, store_discount=True, seed=replay_seed)
         if cfg.prioritized:
             expected = cfg.gradient_steps * max(cfg.total_env_steps - cfg.learning_starts, 1)
             self.replay = PrioritizedReplayBuffer(
                 cfg.buffer_size,
-                (obs_dim,),
+                (store_dim,),
                 alpha=cfg.per_alpha,
                 beta0=cfg.per_beta0,
                 eps=cfg.per_eps,
@@ -315,8 +322,8 @@ class _Run:
                 **kw,
             )
         else:
-            self.replay = ReplayBuffer(cfg.buffer_size, (obs_dim,), **kw)
-        self.nstep = NStep(cfg.n_step, cfg.gamma, cfg.num_envs, obs_dim)
+            self.replay = ReplayBuffer(cfg.buffer_size, (store_dim,), **kw)
+        self.nstep = NStep(cfg.n_step, cfg.gamma, cfg.num_envs, store_dim)
         self.rng = np.random.default_rng(explore_seed)
         self.obs, self.mask = self.task.observe(), self.task.action_mask()
         self.counters = dict(
@@ -342,10 +349,12 @@ class _Run:
         with torch.inference_mode():
             q = self.q(torch.from_numpy(self.obs).to(self.device)).cpu().numpy()
         actions = select_actions(q, self.mask, self.epsilon(), self.rng)
+        stored = self.task.replay_state() if self.relabels else self.obs
         reward, terminated, truncated = self.task.step(actions)
         next_obs, next_mask = self.task.observe(), self.task.action_mask()
+        next_stored = self.task.replay_state() if self.relabels else next_obs
         done = terminated | truncated
-        batch = self.nstep.push(self.obs, actions, reward, next_obs, next_mask, terminated, done)
+        batch = self.nstep.push(stored, actions, reward, next_stored, next_mask, terminated, done)
         self.replay.add_batch(**batch)
         self.episode_return += reward
         if done.any():
@@ -371,9 +380,11 @@ class _Run:
 
     def gradient_step(self) -> None:
         cfg, c = self.config, self.counters
+        sample = self.replay.sample(cfg.batch_size)
+        if self.relabels:
+            sample = self.task.prepare_batch(sample, self.relabel_rng)
         b = {
-            k: torch.from_numpy(v).to(self.device)
-            for k, v in self.replay.sample(cfg.batch_size).items()
+            k: torch.from_numpy(np.ascontiguousarray(v)).to(self.device) for k, v in sample.items()
         }
         q = self.q(b["obs"]).gather(1, b["action"][:, None])[:, 0]
         with torch.no_grad():
@@ -457,6 +468,7 @@ class _Run:
             "task": self.task.state_dict(),
             "nstep": self.nstep.state_dict(),
             "rng": self.rng.bit_generator.state,
+            "relabel_rng": self.relabel_rng.bit_generator.state,
             "counters": dict(self.counters),
             "episode_return": self.episode_return.copy(),
             "log": [dict(r) for r in self.log],
@@ -473,6 +485,8 @@ class _Run:
         self.task.load_state_dict(state["task"])
         self.nstep.load_state_dict(state["nstep"])
         self.rng.bit_generator.state = state["rng"]
+        if "relabel_rng" in state:  # checkpoints from before relabeling lack it
+            self.relabel_rng.bit_generator.state = state["relabel_rng"]
         self.counters = dict(state["counters"])
         self.episode_return = np.array(state["episode_return"], copy=True)
         self.log = [dict(r) for r in state["log"]]

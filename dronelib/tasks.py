@@ -21,6 +21,7 @@ import numpy as np
 from .delivery import DeliveryConfig, DeliveryEnv
 from .encoders import check_obs, encode, obs_size
 from .moves import N_ACTIONS
+from .relabel import relabel as relabel_transitions
 from .tabular import Rendezvous, RendezvousEnv
 
 
@@ -106,10 +107,24 @@ class DeliveryTask:
     Observation: the concatenation of each drone's encoding (``obs`` one of
     ``dronelib.encoders.OBS_KINDS``). Joint action ``a = sum_i a_i 5**i`` (5 actions for one
     drone); the joint mask is allowed where every drone's own action is allowed.
+
+    ``relabel`` (one drone only): the fraction of each sampled training batch whose transitions
+    get random new tasks (``dronelib.relabel``); the replay then stores eq. 16 states
+    (``replay_state``) and ``prepare_batch`` relabels and encodes them.
     """
 
-    def __init__(self, config: DeliveryConfig, batch_size: int, seed, obs: str = "onehot"):
+    def __init__(
+        self, config: DeliveryConfig, batch_size: int, seed, obs: str = "onehot", relabel=0.0
+    ):
         check_obs(obs)
+        if isinstance(relabel, bool) or not isinstance(relabel, int | float):
+            raise ValueError(f"relabel must be a number in [0, 1], got {relabel!r}")
+        if not 0.0 <= relabel <= 1.0:
+            raise ValueError(f"relabel must be in [0, 1], got {relabel!r}")
+        if relabel and config.n_agents != 1:
+            raise ValueError(f"relabel needs one drone, got n_agents={config.n_agents}")
+        self.relabel = float(relabel)
+        self.state_dim = 7
         self.config = config
         self.env = DeliveryEnv(config, batch_size, seed)
         self.batch_size = self.env.batch_size
@@ -139,6 +154,28 @@ class DeliveryTask:
         actions = _check_actions(actions, self.batch_size, self.n_actions)
         reward, terminated, truncated, _ = self.env.step(self._digits[actions])
         return reward, terminated, truncated
+
+    def replay_state(self) -> np.ndarray:
+        """(B, 7) float32 eq. 16 states: what the replay stores when ``relabel > 0``."""
+        return self.env.state().reshape(self.batch_size, 7).astype(np.float32)
+
+    def prepare_batch(self, batch: dict, rng: np.random.Generator) -> dict:
+        """A sampled batch of stored states made ready for the network: a ``relabel`` fraction
+        of its transitions gets random new tasks (``dronelib.relabel``), then every state is
+        encoded. Only used when ``relabel > 0`` (one-step transitions)."""
+        state = batch["obs"].astype(np.int64)
+        rows = rng.random(len(state)) < self.relabel
+        out = relabel_transitions(
+            state, batch["next_obs"].astype(np.int64), batch["reward"], self.config, rng, rows
+        )
+        return dict(
+            batch,
+            obs=encode(out["state"], self.obs, *self._shape),
+            next_obs=encode(out["next_state"], self.obs, *self._shape),
+            reward=out["reward"].astype(batch["reward"].dtype),
+            terminated=out["terminated"],
+            next_mask=out["next_mask"],
+        )
 
     def state_dict(self) -> dict:
         return self.env.get_state()

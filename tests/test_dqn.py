@@ -248,3 +248,29 @@ def test_nonfinite_loss_names_the_step():
     config = dataclasses.replace(SMALL, lr=1e30, prioritized=False)
     with pytest.raises(FloatingPointError, match=r"gradient step \d+ \(env step \d+\)"):
         train(config, make_delivery, progress=False)
+
+
+def test_relabeling_runs_resume_bit_identically_and_need_one_step_targets(tmp_path):
+    make = functools.partial(
+        DeliveryTask, DeliveryConfig("delivery_5x5"), obs="relative", relabel=0.5
+    )
+    config = dataclasses.replace(SMALL, n_step=1)
+    full = train(config, make, log_dir=tmp_path / "a", progress=False)
+    part = train(config, make, log_dir=tmp_path / "b", progress=False, stop_after_env_steps=600)
+    assert part.log[-1]["env_steps"] < full.log[-1]["env_steps"]
+    assert_same_run(full, train(config, make, log_dir=tmp_path / "b", progress=False))
+    # Relabeling changes what is learned (it is not a no-op on the same data).
+    plain = functools.partial(DeliveryTask, DeliveryConfig("delivery_5x5"), obs="relative")
+    other = train(config, plain, progress=False)
+    assert not np.allclose(weights(full)["net.0.weight"], weights(other)["net.0.weight"])
+    with pytest.raises(ValueError, match="needs n_step=1"):
+        train(dataclasses.replace(config, n_step=3), make, progress=False)
+
+
+def test_delivery_task_relabel_validation():
+    cfg = DeliveryConfig("delivery_5x5")
+    for bad in (-0.1, 1.5, "half", True):
+        with pytest.raises(ValueError, match="relabel must be"):
+            DeliveryTask(cfg, 4, 0, relabel=bad)
+    with pytest.raises(ValueError, match="one drone"):
+        DeliveryTask(cfg.with_(n_agents=2), 4, 0, relabel=0.5)
