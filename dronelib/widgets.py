@@ -31,6 +31,16 @@ def _png(fig: Figure) -> bytes:
     return buf.getvalue()
 
 
+def _rewind(c: dict, last: int, show) -> None:
+    """Let the play button and step slider run to ``last``, and show step 0."""
+    c["play"].max = last
+    c["step"].max = last
+    if c["step"].value != 0:
+        c["step"].value = 0  # the step observer redraws
+    else:
+        show()
+
+
 def _max_agents(map_name: str) -> int:
     """At most 10 drones, and no more than the map's free cells allow (3 distinct cells each)."""
     return max(1, min(10, as_map(map_name).n_free // 3))
@@ -122,13 +132,7 @@ def delivery_explorer(
             optimum=float(policy.values.sum()),
             final_return=float((rewards * cfg.gamma ** np.arange(len(rewards))).sum()),
         )
-        last = len(states) - 1
-        c["play"].max = last
-        c["step"].max = last
-        if c["step"].value != 0:
-            c["step"].value = 0  # the observer redraws
-        else:
-            show()
+        _rewind(c, len(states) - 1, show)
 
     def on_map(change):
         # Each map has its own default F_max (max(W, H)) and room for a different fleet.
@@ -289,13 +293,7 @@ def assignment_explorer(
         set_steps()
 
     def set_steps(_=None):
-        last = len(scenario["methods"][c["method"].value]["states"]) - 1
-        c["play"].max = last
-        c["step"].max = last
-        if c["step"].value != 0:
-            c["step"].value = 0  # the observer redraws
-        else:
-            show()
+        _rewind(c, len(scenario["methods"][c["method"].value]["states"]) - 1, show)
 
     c["seed"].observe(new_scenario, names="value")
     c["n_agents"].observe(new_scenario, names="value")
