@@ -49,14 +49,6 @@ TINY = CurriculumConfig(
 )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def weights(module) -> dict:
     return {k: v.detach().clone() for k, v in module.state_dict().items()}
 

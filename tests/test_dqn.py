@@ -47,15 +47,6 @@ SMALL = DQNConfig(
 )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Small MLPs run several times faster on one thread than on two contended cores.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def weights(result) -> dict:
     return {k: v.clone() for k, v in result.q_network.state_dict().items()}
 

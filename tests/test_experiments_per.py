@@ -15,14 +15,6 @@ from dronelib.policies import QPolicy, TaskSet, load_q_network, save_q_network
 from dronelib.sweeps import run_sweep
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def log_of(xs, ys, y="greedy_return"):
     return [{"env_steps": x, "bellman_updates": 10 * x, y: v} for x, v in zip(xs, ys, strict=True)]
 

@@ -18,14 +18,6 @@ from dronelib.policies import QPolicy, TaskSet, evaluate_on_tasks, greedy_policy
 CFG5 = DeliveryConfig("delivery_5x5")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def cell_table_network(config: DeliveryConfig, table: np.ndarray, noop_bonus=100.0) -> nn.Module:
     """A ReLU network on the one-hot code whose greedy move is ``table[y, x]`` (1..4).
 

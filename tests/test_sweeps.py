@@ -6,21 +6,11 @@ import dataclasses
 import functools
 
 import pytest
-import torch
 
 from dronelib.dqn import DQNConfig, train
 from dronelib.sweeps import run_sweep
 from dronelib.tabular import Rendezvous
 from dronelib.tasks import RendezvousTask
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Dask's in-process worker shares our torch: one thread beats two contended cores.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def power_or_crash(config: dict, seed: int) -> dict:
