@@ -32,23 +32,24 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from dronelib.assignment import (
+from dronelib.assign.baselines import (
     as_given,
     exact_values,
     greedy_nearest,
     hungarian_on_values,
     random_assignment,
 )
-from dronelib.curriculum import policy_path
-from dronelib.delivery import DeliveryConfig
-from dronelib.experiments_ga import (
+from dronelib.assign.ga import GAConfig, evolve
+from dronelib.assign.scenario import exact_policy_for, random_scenarios
+from dronelib.common.io import update_json
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.learn.curriculum import policy_path
+from dronelib.learn.policy import greedy_table_policy, load_q_network
+from dronelib.study.assignment import (
     decision_latency_ms,
     policy_value_matrices,
     q_estimate_matrices,
 )
-from dronelib.ga import GAConfig, TaskExactPolicy, evolve, random_scenarios
-from dronelib.policies import GreedyTablePolicy, load_q_network
-from dronelib.results import update_json
 
 N_AGENTS = 10
 MAP = "delivery_10x10"
@@ -69,11 +70,11 @@ def measure_exact_policy(
     rng = np.random.default_rng([seed, 2])
     # A small untimed run first, so the timed ones do not pay for first-call set-up.
     warm = random_scenarios(cfg.with_(n_agents=3), 1, seed)[0]
-    evolve(warm, TaskExactPolicy.for_scenarios([warm], cfg), ga, cfg)
+    evolve(warm, exact_policy_for([warm], cfg), ga, cfg)
     rows = []
     for k, scenario in enumerate(random_scenarios(cfg, scenarios, seed)):
         t0 = time.perf_counter()
-        policy = TaskExactPolicy.for_scenarios([scenario], cfg)
+        policy = exact_policy_for([scenario], cfg)
         policy_s = time.perf_counter() - t0
         result = evolve(scenario, policy, replace(ga, seed=ga.seed + k), cfg)
         t0 = time.perf_counter()
@@ -154,7 +155,7 @@ def measure_learned(
     for k, scenario in enumerate(drawn):
         _, packets, dests = scenario.flat(cfg.grid.width)
         t0 = time.perf_counter()
-        table = GreedyTablePolicy(q_network, cfg, packets, dests, obs)
+        table = greedy_table_policy(q_network, cfg, packets, dests, obs)
         table_s = time.perf_counter() - t0
         result = evolve(scenario, table, replace(ga, seed=ga.seed + k), cfg)
         t0 = time.perf_counter()

@@ -27,9 +27,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from dronelib.adapters import DeliveryGymEnv
-from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.results import update_json
+from dronelib.common.io import update_json
+from dronelib.env.adapters import DeliveryGymEnv
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "benchmarks.json"

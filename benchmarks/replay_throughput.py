@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from dronelib.replay import PrioritizedReplayBuffer, ReplayBuffer
+from dronelib.learn.replay import PrioritizedReplayBuffer, ReplayBuffer
 
 OBS_SHAPE = (7,)
 BATCH = 256

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import torch
 
-from dronelib import dqn
-from dronelib.delivery import DeliveryConfig
-from dronelib.results import update_json
-from dronelib.tasks import DeliveryTask
+from dronelib.common.io import update_json
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.learn import dqn
+from dronelib.learn.tasks import DeliveryTask
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "benchmarks.json"
 NUM_ENVS = 64

@@ -14,16 +14,16 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.wrappers.vector import RecordEpisodeStatistics
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from dronelib import adapters
-from dronelib.adapters import (
+from dronelib.env import adapters
+from dronelib.env.adapters import (
     DeliveryGymEnv,
     DeliveryParallelEnv,
     DeliveryVectorEnv,
     GridWorldGymEnv,
 )
-from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.encoders import onehot_observation
-from dronelib.tabular import GridWorld
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.encoders import onehot_observation
+from dronelib.env.tabular import GridWorld
 
 NOOP, UP, DOWN, LEFT, RIGHT = range(5)
 MOVING = np.array([0, 1, 1, 1, 1], np.int8)

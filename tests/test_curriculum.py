@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from dronelib import curriculum as cur
-from dronelib.curriculum import (
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.learn import curriculum as cur
+from dronelib.learn.curriculum import (
     CurriculumConfig,
     level_configs,
     level_dqn_configs,
@@ -21,10 +22,9 @@ from dronelib.curriculum import (
     stored_hash,
     train_curriculum,
 )
-from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.dqn import DQNConfig, train
-from dronelib.policies import load_q_network
-from dronelib.tasks import DeliveryTask
+from dronelib.learn.dqn import DQNConfig, train
+from dronelib.learn.policy import load_q_network
+from dronelib.learn.tasks import DeliveryTask
 
 # Tiny runs on the 5x5 map: a few hundred env steps, a one-layer network, 4 eval tasks.
 TINY_DQN = DQNConfig(

@@ -14,15 +14,15 @@ import pytest
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
-from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.encoders import (
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.encoders import (
     encode,
     obs_size,
     onehot_observation,
     onehot_size,
     raw_observation,
 )
-from dronelib.maps import TEMPLATES
+from dronelib.env.maps import TEMPLATES
 
 R_DELIVER, R_PICK, R_REFUEL, R_MOVE = 1.0, 0.1, 0.05, -0.04
 STEP = {1: (0, -1), 2: (0, 1), 3: (-1, 0), 4: (1, 0)}  # up, down, left, right; row 0 on top

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from dronelib.delivery import DeliveryConfig
-from dronelib.dqn import (
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.env.tabular import Rendezvous
+from dronelib.learn.dqn import (
     CHECKPOINT,
     DQNConfig,
     NStep,
@@ -20,8 +21,8 @@ from dronelib.dqn import (
     td_target,
     train,
 )
-from dronelib.tabular import Rendezvous, value_iteration
-from dronelib.tasks import DeliveryTask, RendezvousTask
+from dronelib.learn.tasks import DeliveryTask, RendezvousTask
+from dronelib.solve.value_iteration import value_iteration
 
 RENDEZVOUS = Rendezvous(2)
 make_rendezvous = functools.partial(RendezvousTask, RENDEZVOUS)

@@ -11,25 +11,21 @@ from itertools import permutations, product
 import numpy as np
 import pytest
 
-from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.evaluation import RandomPolicy, rollout
-from dronelib.exact import (
-    ExactPolicy,
-    apply_assignment,
-    joint_optimum,
-    optimal_assignment,
-    solve_single_agent,
-    task_values,
-    value_matrix,
-)
-from dronelib.spaces import (
+from dronelib.assign.scenario import Scenario, assigned_env, random_scenarios
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.rollout import RandomPolicy, rollout
+from dronelib.env.spaces import (
     joint_state_actions,
     joint_states,
     space_table,
     states_per_agent,
     tabular_parameters,
 )
-from dronelib.tabular import GridWorld, Rendezvous, RendezvousEnv, value_iteration
+from dronelib.env.tabular import GridWorld, Rendezvous, RendezvousEnv
+from dronelib.solve.exact import exact_value_matrix, joint_optimum, optimal_assignment, task_values
+from dronelib.solve.single_drone import solve_single_agent
+from dronelib.solve.table_policy import exact_policy
+from dronelib.solve.value_iteration import value_iteration
 
 STEP = {0: (0, 0), 1: (0, -1), 2: (0, 1), 3: (-1, 0), 4: (1, 0)}  # noop, up, down, left, right
 DRIFT = {1: (3, 4), 2: (3, 4), 3: (1, 2), 4: (1, 2)}
@@ -355,7 +351,7 @@ def test_single_drone_value_by_hand():
     # down, down (pick up), down, down (deliver)
     by_hand = -0.04 + 0.9 * (0.1 - 0.04) + 0.9**2 * -0.04 + 0.9**3 * (1.0 - 0.04)
     assert np.isclose(joint_optimum(env)[0], by_hand)
-    policy = ExactPolicy(env)
+    policy = exact_policy(env)
     result = rollout(env, policy)
     assert np.isclose(result.returns[0], by_hand)
     assert result.steps.tolist() == [4] and result.success.all()
@@ -366,9 +362,7 @@ def test_exact_policy_monte_carlo_random_tasks():
     cfg = DeliveryConfig(map="delivery_5x5", n_agents=2)
     env = DeliveryEnv(cfg, batch_size=2000, seed=2024)
     optimum = joint_optimum(env)
-    policy = ExactPolicy(env)
-    assert np.allclose(policy.values.sum(axis=1), optimum)
-    result = rollout(env, policy)
+    result = rollout(env, exact_policy(env))
     diff = result.returns - optimum
     se = diff.std(ddof=1) / np.sqrt(diff.size)
     assert abs(diff.mean()) < 4 * se, (diff.mean(), se)
@@ -384,10 +378,9 @@ def test_exact_policy_monte_carlo_fixed_task():
     cfg = DeliveryConfig(map="delivery_5x5", n_agents=1)
     env = DeliveryEnv(cfg, batch_size=4000, seed=7)
     env.reset(starts=[[0, 4]], packets=[[4, 0]], destinations=[[0, 1]])
-    policy = ExactPolicy(env)
-    value = policy.values[0, 0]
-    assert np.allclose(policy.values, value)
-    result = rollout(env, policy)
+    value = joint_optimum(env)[0]
+    assert np.allclose(joint_optimum(env), value)
+    result = rollout(env, exact_policy(env))
     se = result.returns.std(ddof=1) / np.sqrt(result.returns.size)
     assert abs(result.returns.mean() - value) < 4 * se, (result.returns.mean(), value, se)
     env.reset(starts=[[0, 4]], packets=[[4, 0]], destinations=[[0, 1]])
@@ -402,15 +395,15 @@ def test_exact_policy_is_time_dependent_and_exact_when_deterministic(horizon):
     cfg = DeliveryConfig(map="delivery_5x5", n_agents=2, p_act=1.0, f_max=4, horizon=horizon)
     env = DeliveryEnv(cfg, batch_size=400, seed=horizon)
     optimum = joint_optimum(env)
-    result = rollout(env, ExactPolicy(env))
+    result = rollout(env, exact_policy(env))
     assert np.allclose(result.returns, optimum, rtol=0, atol=1e-12)
 
 
-def test_exact_policy_rejects_changed_tasks():
+def test_exact_policy_rejects_tasks_it_has_no_table_for():
     env = DeliveryEnv(DeliveryConfig(map="delivery_5x5", n_agents=2), batch_size=2, seed=0)
-    policy = ExactPolicy(env)
+    policy = exact_policy(env)
     env.reset()
-    with pytest.raises(ValueError, match="tasks changed"):
+    with pytest.raises(ValueError, match="no table"):
         policy.act(env)
 
 
@@ -459,7 +452,7 @@ def test_assignment_against_all_permutations(map_name, n, seed):
     cfg = DeliveryConfig(map=map_name, n_agents=n)
     env = DeliveryEnv(cfg, batch_size=3, seed=seed)
     starts, packets, dests = env.cell.copy(), env.task_packet.copy(), env.task_dest.copy()
-    M = value_matrix(cfg, starts, packets, dests)
+    M = exact_value_matrix(cfg, starts, packets, dests)
     assert M.shape == (3, n, n)
     for b in range(3):
         for j in range(n):
@@ -473,7 +466,8 @@ def test_assignment_against_all_permutations(map_name, n, seed):
         assert np.isclose(totals[b], brute)
         assert sorted(perms[b].tolist()) == list(range(n))
         assert np.isclose(M[b, np.arange(n), perms[b]].sum(), brute)
-    apply_assignment(env, perms)
+    scenarios = [Scenario(*(env.xy(a[b]) for a in (starts, packets, dests))) for b in range(3)]
+    env = assigned_env(cfg, scenarios, perms)
     assert np.array_equal(env.task_packet, np.take_along_axis(packets, perms, axis=1))
     assert np.array_equal(env.task_dest, np.take_along_axis(dests, perms, axis=1))
     assert np.allclose(joint_optimum(env), totals)
@@ -481,23 +475,11 @@ def test_assignment_against_all_permutations(map_name, n, seed):
     assert np.array_equal(single_perm[0], perms[0]) and np.isclose(single_total[0], totals[0])
 
 
-@pytest.mark.parametrize(
-    "perm",
-    [[[0, 0, 1]], [[0, 1, 3]], [[0, 1]], [[0, 1, 2, 3]], [[-1, 0, 1]], [[2, 1, 0], [0, 1, 2]]],
-)
-def test_apply_assignment_rejects_non_permutations(perm):
-    env = DeliveryEnv(DeliveryConfig(map="delivery_5x5", n_agents=3), batch_size=1, seed=0)
-    before = env.task_packet.copy()
+@pytest.mark.parametrize("perm", [[[0, 0, 1]], [[0, 1, 3]], [[0, 1]], [[0, 1, 2, 3]], [[-1, 0, 1]]])
+def test_assigned_env_rejects_non_permutations(perm):
+    scenario = random_scenarios(DeliveryConfig(map="delivery_5x5", n_agents=3), 1, seed=0)[0]
     with pytest.raises(ValueError, match="permutation"):
-        apply_assignment(env, perm)
-    assert np.array_equal(env.task_packet, before)
-
-
-def test_apply_assignment_needs_fresh_episodes():
-    env = DeliveryEnv(DeliveryConfig(map="delivery_5x5", n_agents=3), batch_size=1, seed=0)
-    env.step(np.ones((1, 3), np.int64))
-    with pytest.raises(ValueError, match="freshly reset"):
-        apply_assignment(env, [[2, 0, 1]])
+        assigned_env(DeliveryConfig(map="delivery_5x5"), scenario, perm)
 
 
 # ------------------------------------------------------------------------------ spaces
@@ -528,9 +510,9 @@ def test_curriculum_levels_exact_policy_matches_its_value(switches):
     # With p_act = 1 every episode is deterministic, so each return must equal its exact value.
     config = DeliveryConfig("delivery_5x5", n_agents=2, p_act=1.0, **switches)
     env = DeliveryEnv(config, batch_size=64, seed=3)
-    policy = ExactPolicy(env)
-    result = rollout(env, policy)
-    np.testing.assert_allclose(result.returns, policy.values.sum(axis=1), atol=1e-9)
+    optimum = joint_optimum(env)
+    result = rollout(env, exact_policy(env))
+    np.testing.assert_allclose(result.returns, optimum, atol=1e-9)
     if not config.fuel_limit:
         assert (env.fuel == config.f_max).all()
     if config.start_carrying:

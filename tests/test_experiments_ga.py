@@ -9,13 +9,16 @@ import numpy as np
 import pytest
 import torch
 
-from dronelib.assignment import exact_values
-from dronelib.delivery import DeliveryConfig
-from dronelib.dqn import QNetwork
-from dronelib.encoders import obs_size
-from dronelib.experiments_ga import (
+from dronelib.assign.baselines import exact_values
+from dronelib.assign.ga import GAConfig
+from dronelib.assign.scenario import assigned_env, random_scenarios
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.env.encoders import obs_size
+from dronelib.env.rollout import rollout
+from dronelib.learn.dqn import QNetwork
+from dronelib.learn.policy import QPolicy
+from dronelib.study.assignment import (
     METHODS,
-    assigned_env,
     assignment_totals,
     compare_methods,
     counts_at,
@@ -24,9 +27,6 @@ from dronelib.experiments_ga import (
     scenario_episodes,
     summary,
 )
-from dronelib.ga import GAConfig, random_scenarios
-from dronelib.policies import QPolicy
-from dronelib.render import record_episode
 
 BASE = DeliveryConfig("delivery_5x5")
 
@@ -95,7 +95,7 @@ def test_assigned_env_gives_drone_i_packet_perm_i_and_counts(three_drones):
         assert np.array_equal(env.cell[k], starts)
         assert np.array_equal(env.task_packet[k], packets[perms[k]])
         assert np.array_equal(env.task_dest[k], dests[perms[k]])
-    states, rewards = record_episode(env, QPolicy(q, env.config))
+    states = rollout(env, QPolicy(q, env.config), record=True).states
     picked, delivered = counts_at(env, states, 10**6)  # past the end: the last state
     assert np.array_equal(picked, env.picked.sum(axis=1))
     assert (delivered <= picked).all()
@@ -111,8 +111,7 @@ def test_expected_returns_match_monte_carlo():
     reps = 3000
     perm = np.repeat(result["perms"]["as_given"], reps, axis=0)
     env = assigned_env(BASE, [scenario] * reps, perm, seed=11)
-    _, rewards = record_episode(env, QPolicy(q, env.config, "relative"))
-    returns = (rewards * BASE.gamma ** np.arange(len(rewards))[:, None]).sum(axis=0)
+    returns = rollout(env, QPolicy(q, env.config, "relative")).returns
     half = 4 * returns.std() / np.sqrt(reps) + 1e-9
     assert abs(returns.mean() - result["returns"]["as_given"][0]) < half
 
@@ -127,7 +126,7 @@ def test_scenario_episodes_flies_every_method():
 
 
 def test_assignment_explorer_builds_and_steps():
-    from dronelib import widgets
+    from dronelib.viz import widgets
 
     box = widgets.assignment_explorer(network(), BASE, n_agents=3, seed=2)
     c = box.controls
@@ -161,7 +160,7 @@ def test_exact_policy_flight_and_the_exact_policy_ga():
 
 
 def test_decision_latency_is_a_positive_time():
-    from dronelib.experiments_ga import decision_latency_ms
+    from dronelib.study.assignment import decision_latency_ms
 
     ms = decision_latency_ms(network(), BASE.with_(n_agents=3), episodes=4, repeat=5)
     assert 0 < ms < 10_000

@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from dronelib import experiments_per as per
-from dronelib.delivery import DeliveryConfig
-from dronelib.dqn import DQNConfig, QNetwork
-from dronelib.encoders import onehot_size
-from dronelib.policies import QPolicy, TaskSet, load_q_network, save_q_network
-from dronelib.sweeps import run_sweep
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.env.encoders import onehot_size
+from dronelib.learn.dqn import DQNConfig, QNetwork
+from dronelib.learn.policy import QPolicy, load_q_network, save_q_network
+from dronelib.solve.taskset import TaskSet
+from dronelib.study import per
+from dronelib.study.sweeps import run_sweep
 
 
 def log_of(xs, ys, y="greedy_return"):

@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chisquare
 
-from dronelib.assignment import (
+from dronelib.assign.baselines import (
     as_given,
     evaluate_assignments,
     exact_optimal,
@@ -27,13 +27,8 @@ from dronelib.assignment import (
     hungarian_on_values,
     random_assignment,
 )
-from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.evaluation import rollout
-from dronelib.exact import ExactPolicy
-from dronelib.ga import (
+from dronelib.assign.ga import (
     GAConfig,
-    Scenario,
-    TaskExactPolicy,
     common_noise,
     elites,
     evolve,
@@ -41,15 +36,17 @@ from dronelib.ga import (
     initial_population,
     order_one_crossover,
     order_one_crossover_at,
-    random_scenarios,
     rank_probabilities,
     rank_select,
-    rollout_returns,
     simulate,
     swap_mutation,
 )
-from dronelib.maps import TEMPLATES
-from dronelib.moves import NOOP
+from dronelib.assign.scenario import Scenario, exact_policy_for, random_scenarios
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.maps import TEMPLATES
+from dronelib.env.moves import NOOP
+from dronelib.env.rollout import rollout
+from dronelib.solve.table_policy import TablePolicy, exact_policy
 
 MAPS = ("delivery_5x5", "delivery_10x10")
 FAST = GAConfig(generations=15, patience=5, rollouts=8, seed=3)
@@ -182,7 +179,7 @@ def config(map_name, n):
 def scenario_and_policy(map_name, n, seed):
     cfg = config(map_name, n)
     scenario = random_scenarios(cfg, 1, seed)[0]
-    return cfg, scenario, TaskExactPolicy.for_scenarios([scenario], cfg)
+    return cfg, scenario, exact_policy_for([scenario], cfg)
 
 
 class EpsilonPolicy:
@@ -203,22 +200,23 @@ class EpsilonPolicy:
 def test_task_exact_policy_acts_like_exact_policy(map_name):
     cfg = config(map_name, 3)
     env = DeliveryEnv(cfg, batch_size=16, seed=5)
-    ref = ExactPolicy(env)
+    ref = exact_policy(env)
     scenarios = [
         Scenario(*(env.xy(a[b]) for a in (env.cell, env.task_packet, env.task_dest)))
         for b in range(16)
     ]
-    mine = TaskExactPolicy.for_scenarios(scenarios, cfg)
+    mine = exact_policy_for(scenarios, cfg)
     while not env.done().all() and env.t.max() < cfg.horizon:
         a = ref.act(env)
         np.testing.assert_array_equal(mine.act(env), a)
         env.step(a)
-    with pytest.raises(ValueError, match="not solved"):
-        TaskExactPolicy(cfg, [0], [1]).act(DeliveryEnv(cfg, batch_size=2, seed=0))
+    with pytest.raises(ValueError, match="no table"):
+        TablePolicy.optimal(cfg, [0], [1]).act(DeliveryEnv(cfg, batch_size=2, seed=0))
 
 
-def test_rollout_returns_match_evaluation_rollout():
-    # Same drift draws: the GA's rollout loop reproduces dronelib.evaluation.rollout exactly.
+def test_rollout_with_noise_matches_the_env_generator():
+    # The same drift draws, given explicitly (the GA's common random numbers), give the same
+    # returns as drawing them from the env's generator.
     cfg, scenario, policy = scenario_and_policy("delivery_10x10", 4, 11)
     b = 32
     env = DeliveryEnv(cfg, batch_size=b, seed=9)
@@ -229,7 +227,8 @@ def test_rollout_returns_match_evaluation_rollout():
     noise = np.random.default_rng()
     noise.bit_generator.state = saved["rng"]
     draws = noise.random((cfg.horizon, b, cfg.n_agents))
-    np.testing.assert_allclose(rollout_returns(env, policy, draws, np.arange(b)), ref)
+    got = rollout(env, policy, noise=draws, streams=np.arange(b)).returns
+    np.testing.assert_allclose(got, ref)
 
 
 @pytest.mark.parametrize("map_name", MAPS)
@@ -252,7 +251,7 @@ class CountingFactory:
     """A policy factory recording the assignment of every episode it is asked to simulate."""
 
     def __init__(self, scenario, cfg, eps=0.0):
-        self.scenario, self.base = scenario, TaskExactPolicy.for_scenarios([scenario], cfg)
+        self.scenario, self.base = scenario, exact_policy_for([scenario], cfg)
         self.eps, self.width, self.simulated = eps, cfg.grid.width, Counter()
 
     def __call__(self, env):
@@ -304,7 +303,7 @@ def test_ga_search_finds_best_of_120_with_small_population(map_name):
     perms = np.array(list(permutations(range(5))))
     hits, evaluations = 0, []
     for seed, scenario in enumerate(random_scenarios(cfg, 12, 50)):
-        policy = TaskExactPolicy.for_scenarios([scenario], cfg)
+        policy = exact_policy_for([scenario], cfg)
         ga = GAConfig(population=8, generations=60, patience=60, rollouts=8, seed=seed)
         result = evolve(scenario, policy, ga, cfg)
         f = fitness(scenario, perms, policy, cfg, rollouts=8, seed=seed)
@@ -335,7 +334,7 @@ def test_ga_beats_as_given_for_ten_drones():
     cfg = config("delivery_10x10", 10)
     gains = []
     for scenario in random_scenarios(cfg, 3, 5):
-        policy = TaskExactPolicy.for_scenarios([scenario], cfg)
+        policy = exact_policy_for([scenario], cfg)
         result = evolve(scenario, policy, GAConfig(seed=0), cfg)
         values = exact_values(scenario, cfg)
         optimum = values[np.arange(10), exact_optimal(scenario, cfg)].sum()
@@ -351,8 +350,8 @@ def test_ga_deterministic_and_factory_equals_policy_object():
     two = evolve(scenario, policy, FAST, cfg)
     assert one.perm.tolist() == two.perm.tolist() and one.cache == two.cache
     np.testing.assert_array_equal(one.history, two.history)
-    # ExactPolicy as a factory (solved on each batched env) picks the same actions.
-    three = evolve(scenario, ExactPolicy, FAST, cfg)
+    # exact_policy as a factory (solved on each batched env) picks the same actions.
+    three = evolve(scenario, exact_policy, FAST, cfg)
     assert three.perm.tolist() == one.perm.tolist() and three.cache == one.cache
     other = evolve(scenario, policy, GAConfig(generations=15, patience=5, seed=4), cfg)
     assert other.cache != one.cache  # another seed, other noise
@@ -454,7 +453,7 @@ def test_baselines_are_permutations():
 def test_evaluate_assignments():
     cfg = config("delivery_10x10", 4)
     scenarios = random_scenarios(cfg, 5, 1)
-    policy = TaskExactPolicy.for_scenarios(scenarios, cfg)
+    policy = exact_policy_for(scenarios, cfg)
     given_perms = np.stack([as_given(s) for s in scenarios])
     best = np.stack([exact_optimal(s, cfg) for s in scenarios])
     methods = {"given": given_perms, "again": given_perms.copy(), "optimal": best}

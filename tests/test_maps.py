@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dronelib.delivery import DeliveryConfig
-from dronelib.maps import TEMPLATES, GridMap, as_map, load_template, parse_map
-from dronelib.moves import DELTAS, OUTCOMES, outcome_probs, realized_action
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.env.maps import TEMPLATES, GridMap, as_map, load_template, parse_map
+from dronelib.env.moves import DELTAS, OUTCOMES, outcome_probs, realized_action
 
 # The 10x10 template exactly as printed in STUDY.md (Fig. 18a).
 STUDY_10X10 = [

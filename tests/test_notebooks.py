@@ -8,7 +8,7 @@ import json
 import nbformat
 import pytest
 
-from dronelib.study import NOTEBOOK_FILE, REPO_ROOT, run_notebooks
+from dronelib.study.pipeline import NOTEBOOK_FILE, REPO_ROOT, run_notebooks
 
 NOTEBOOKS_DIR = REPO_ROOT / "notebooks"
 ALL_NOTEBOOKS = sorted(NOTEBOOKS_DIR.glob("*.ipynb"))

@@ -10,9 +10,12 @@ import nbformat
 import numpy as np
 import pytest
 
-from dronelib import results, study
-from dronelib.results import StudyRun, mean_ci95, to_jsonable
-from dronelib.study import StudyRunError, render_table, run_notebooks, update_readme
+from dronelib.common import io as common_io
+from dronelib.common.io import to_jsonable
+from dronelib.common.stats import mean_ci95
+from dronelib.study import pipeline as study
+from dronelib.study.pipeline import StudyRunError, render_table, run_notebooks, update_readme
+from dronelib.study.results import StudyRun
 
 CONTRACT_KEYS = {"notebook", "profile", "seeds", "wall_s", "metrics", "claims"}
 
@@ -21,7 +24,7 @@ RECORDING_CELL = """\
 import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-from dronelib.results import StudyRun
+from dronelib.study.results import StudyRun
 
 run = StudyRun("{stem}", profile, out_dir, seeds=[0, 1])
 fig, ax = plt.subplots(figsize=(2, 2))
@@ -242,7 +245,7 @@ def test_write_is_atomic_and_plain_json(tmp_path, monkeypatch):
     def broken_dump(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(results.json, "dump", broken_dump)
+    monkeypatch.setattr(common_io.json, "dump", broken_dump)
     with pytest.raises(OSError, match="disk full"):
         run.write()
     assert json.loads(path.read_text()) == data
@@ -279,7 +282,7 @@ def test_to_jsonable_rejects_unknown_types():
 
 
 def test_update_json_keeps_other_keys_and_is_readable(tmp_path):
-    from dronelib.results import update_json
+    from dronelib.common.io import update_json
 
     path = tmp_path / "bench.json"
     update_json(path, {"a": 1, "b": {"x": 2}})
@@ -290,7 +293,7 @@ def test_update_json_keeps_other_keys_and_is_readable(tmp_path):
 
 
 def test_render_policy_tables(tmp_path):
-    from dronelib.study import render_policy
+    from dronelib.study.pipeline import render_policy
 
     assert "not been run" in render_policy(tmp_path)
     policy = {

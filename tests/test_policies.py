@@ -8,12 +8,14 @@ import pytest
 import torch
 from torch import nn
 
-from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.encoders import onehot_sizes
-from dronelib.evaluation import rollout
-from dronelib.exact import ExactPolicy, task_values
-from dronelib.moves import NOOP
-from dronelib.policies import QPolicy, TaskSet, evaluate_on_tasks, greedy_policy_values
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.encoders import onehot_sizes
+from dronelib.env.moves import NOOP
+from dronelib.env.rollout import rollout
+from dronelib.learn.policy import QPolicy, greedy_policy_values
+from dronelib.solve.exact import task_values
+from dronelib.solve.table_policy import exact_policy
+from dronelib.solve.taskset import TaskSet, evaluate_on_tasks
 
 CFG5 = DeliveryConfig("delivery_5x5")
 
@@ -128,7 +130,7 @@ def test_qpolicy_raw_observations():
 
 # ----------------------------------------------------------------------------- evaluation
 def test_evaluate_on_tasks_of_the_exact_policy_reaches_the_optimum():
-    out = evaluate_on_tasks(ExactPolicy, CFG5, n_tasks=2000, seed=4)
+    out = evaluate_on_tasks(exact_policy, CFG5, n_tasks=2000, seed=4)
     assert out["n_tasks"] == 2000
     lo, hi = out["return_ci95"]
     assert lo <= out["optimum_mean"] <= hi  # the rollouts estimate the exact value
@@ -182,15 +184,15 @@ def test_greedy_policy_values_match_monte_carlo_and_stay_below_the_optimum():
 
 
 def test_greedy_table_policy_acts_like_the_network_and_start_values_agree():
-    from dronelib.dqn import QNetwork
-    from dronelib.encoders import onehot_size
-    from dronelib.policies import GreedyTablePolicy, greedy_start_values
+    from dronelib.env.encoders import onehot_size
+    from dronelib.learn.dqn import QNetwork
+    from dronelib.learn.policy import greedy_start_values, greedy_table_policy
 
     config = DeliveryConfig("delivery_5x5", n_agents=3)
     torch.manual_seed(0)
     net = QNetwork(onehot_size(5, 5, config.f_max), 5, (16,))
     env = DeliveryEnv(config, batch_size=16, seed=4)
-    table = GreedyTablePolicy(net, config, env.task_packet, env.task_dest)
+    table = greedy_table_policy(net, config, env.task_packet, env.task_dest)
     network = QPolicy(net, config)
     while not env.done().all() and env.t[0] < config.horizon:
         actions = network.act(env)

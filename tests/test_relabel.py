@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.relabel import relabel
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.learn.relabel import relabel
 
 CONFIGS = {
     "full": DeliveryConfig("delivery_10x10"),

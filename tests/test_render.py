@@ -8,10 +8,12 @@ import pytest
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
-from dronelib import render
-from dronelib.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.exact import ExactPolicy
-from dronelib.tabular import GridWorld, Rendezvous, value_iteration
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.rollout import rollout
+from dronelib.env.tabular import GridWorld, Rendezvous
+from dronelib.solve.table_policy import exact_policy
+from dronelib.solve.value_iteration import value_iteration
+from dronelib.viz import render
 
 
 @pytest.fixture(autouse=True)
@@ -151,7 +153,8 @@ def test_draw_delivery_with_picked_delivered_and_shared_cells():
 
 def test_record_episode_and_strip_restore_the_env():
     env = DeliveryEnv(DeliveryConfig("delivery_5x5", n_agents=2), seed=4)
-    states, rewards = render.record_episode(env, ExactPolicy(env))
+    recorded = rollout(env, exact_policy(env), record=True)
+    states, rewards = recorded.states, recorded.rewards
     assert len(states) == len(rewards) + 1 and rewards.shape[1] == 1
     assert (
         states[-1]["delivered"].all()
@@ -216,7 +219,7 @@ def test_plot_learning_curve_labels_the_optimum_once():
 
 # --------------------------------------------------------------------------------- widgets
 def test_delivery_explorer_builds_and_steps():
-    from dronelib import widgets
+    from dronelib.viz import widgets
 
     box = widgets.delivery_explorer(map="delivery_5x5", n_agents=2, seed=3)
     c = box.controls
@@ -234,7 +237,7 @@ def test_delivery_explorer_builds_and_steps():
 
 
 def test_gridworld_explorer_redraws():
-    from dronelib import widgets
+    from dronelib.viz import widgets
 
     box = widgets.gridworld_explorer()
     c = box.controls

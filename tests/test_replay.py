@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from dronelib.replay import PrioritizedReplayBuffer, ReplayBuffer
+from dronelib.learn.replay import PrioritizedReplayBuffer, ReplayBuffer
 
 OBS_SHAPE = (3,)
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from dronelib.sumtree import SumTree
+from dronelib.learn.sumtree import SumTree
 
 
 def reference_find(leaves: np.ndarray, values: np.ndarray) -> np.ndarray:

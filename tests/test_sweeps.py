@@ -7,10 +7,10 @@ import functools
 
 import pytest
 
-from dronelib.dqn import DQNConfig, train
-from dronelib.sweeps import run_sweep
-from dronelib.tabular import Rendezvous
-from dronelib.tasks import RendezvousTask
+from dronelib.env.tabular import Rendezvous
+from dronelib.learn.dqn import DQNConfig, train
+from dronelib.learn.tasks import RendezvousTask
+from dronelib.study.sweeps import run_sweep
 
 
 def power_or_crash(config: dict, seed: int) -> dict:

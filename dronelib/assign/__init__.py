@@ -1,0 +1,1 @@
+"""Packet assignment: scenarios, the paper's GA, and the baselines it is measured against."""

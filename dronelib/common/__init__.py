@@ -1,0 +1,1 @@
+"""Shared plumbing with no knowledge of the study: boundary checks, atomic writes, statistics."""

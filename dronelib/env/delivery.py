@@ -1,0 +1,352 @@
+"""Batched multi-agent delivery by drone (paper Section 4, STUDY.md "Delivery by drone").
+
+Description
+    ``n_agents`` drones fly on a grid with blocked cells (no-fly zones) and fuel stations. Each
+    drone has its own packet to pick up and a delivery point to bring it to. Drones do not
+    interact (no collisions), so rewards add up. ``DeliveryEnv`` holds ``batch_size``
+    independent episodes x ``n_agents`` drones in numpy arrays; one ``step`` advances all of them
+    with no Python loop over agents or episodes.
+
+Actions (per drone, 4.1.2)
+    ``0`` do nothing, ``1`` up, ``2`` down, ``3`` left, ``4`` right. While a drone has not
+    delivered and has fuel, only the four moves are allowed; otherwise only do-nothing.
+    ``action_mask()`` gives the allowed set as a (B, n, 5) bool array; a step with a forbidden
+    action raises ValueError. A move goes the intended way with probability ``p_act`` and to each
+    perpendicular direction with ``(1 - p_act) / 2``; into a wall or a blocked cell it stays.
+
+Observations (eq. 16)
+    ``state()`` is (B, n, 7) int64: ``x, y, f, px, py, dx, dy`` per drone, with ``px = py = -1``
+    once the packet is picked up and ``dx = dy = -1`` once delivered. ``dronelib.encoders`` turns
+    it into the raw float vector or the one-hot encoding used by networks.
+
+Dynamics (4.1.3)
+    Fuel drops by 1 only when the drone changes cell. On a fuel station fuel becomes ``F_max``.
+    At ``f = 0`` (off a station) the drone is stuck for good. Reaching the packet picks it up;
+    reaching the delivery point with the packet delivers it, and the drone stays there.
+
+Rewards (eq. 19), summed over drones; each term is also reported per drone in ``info``
+    ``r_deliver = +1.0`` per delivery, ``r_pick = +0.1`` per pick-up, ``r_refuel = +0.05`` per
+    arrival at a station that raises the fuel (after the move's cost), ``r_move = -0.04`` per move
+    action (a move into a wall counts; do-nothing does not).
+
+Episode end
+    A drone is done when it has delivered or is out of fuel. The episode is *terminated* when
+    every drone is done, *truncated* at the horizon ``T`` otherwise.
+
+Starting state
+    Drones, packets and delivery points on distinct free cells drawn from a seeded
+    ``numpy.random.Generator`` (fuel stations count as free), every drone at ``F_max``; or given
+    explicitly to ``reset``.
+
+Arguments (``DeliveryConfig``)
+    ``map`` (GridMap, template name or text), ``n_agents``, ``f_max`` (default ``max(W, H)``:
+    10 on 10x10, 5 on 5x5), ``horizon`` (default ``10 * max(W, H)``: 100 on 10x10, 50 on 5x5),
+    ``p_act = 0.8``, ``gamma = 0.99``, the four reward weights, and two switches for the
+    curriculum: ``fuel_limit = False`` (moves burn no fuel) and ``start_carrying = True`` (the
+    packet starts picked up, so the task is to navigate to the delivery point).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from dronelib.common.checks import check_gamma, check_int
+from dronelib.env.maps import GridMap, as_map
+from dronelib.env.moves import N_ACTIONS, NOOP, check_p_act, realized_action
+
+REWARD_TERMS = ("deliver", "pick", "refuel", "move")
+
+
+@dataclass(frozen=True)
+class DeliveryConfig:
+    """Every constant of the delivery problem; defaults follow STUDY.md."""
+
+    map: GridMap | str = "delivery_10x10"
+    """GridMap, template name (see ``dronelib.maps.TEMPLATES``) or ASCII map text."""
+    n_agents: int = 1
+    """Number of drones, each with its own packet."""
+    f_max: int | None = None
+    """Fuel capacity F_max; None: max(width, height) (10 on 10x10, 5 on 5x5)."""
+    horizon: int | None = None
+    """Horizon T (steps); None: 10 * max(width, height) (100 on 10x10, 50 on 5x5)."""
+    p_act: float = 0.8
+    """Probability that a move goes the intended way."""
+    gamma: float = 0.99
+    """Discount factor of returns and exact values."""
+    r_deliver: float = 1.0
+    """R_d, per delivery."""
+    r_pick: float = 0.1
+    """R_p, per pick-up."""
+    r_refuel: float = 0.05
+    """R_f, per refuel that raises fuel."""
+    r_move: float = -0.04
+    """R_m, per move action."""
+    fuel_limit: bool = True
+    """False: moves burn no fuel (curriculum level 2); fuel stays at F_max."""
+    start_carrying: bool = False
+    """True: every drone starts with its packet picked up (curriculum level 1: navigate to a
+    cell, the delivery point)."""
+    grid: GridMap = field(init=False, repr=False, compare=False)
+    _given: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        # f_max / horizon as given (None = map default), so that with_(map=...) re-derives them.
+        object.__setattr__(self, "_given", (self.f_max, self.horizon))
+        grid = as_map(self.map)
+        object.__setattr__(self, "grid", grid)
+        check_int("n_agents", self.n_agents, 1)
+        side = max(grid.width, grid.height)
+        f_max = side if self.f_max is None else check_int("f_max", self.f_max, 1)
+        horizon = 10 * side if self.horizon is None else check_int("horizon", self.horizon, 1)
+        object.__setattr__(self, "f_max", f_max)
+        object.__setattr__(self, "horizon", horizon)
+        object.__setattr__(self, "p_act", check_p_act(self.p_act))
+        object.__setattr__(self, "gamma", check_gamma(self.gamma))
+        need = 3 * self.n_agents
+        if grid.n_free < need:
+            raise ValueError(
+                f"n_agents={self.n_agents} needs {need} distinct free cells (a start, a packet "
+                f"and a delivery point each) but the map has {grid.n_free}"
+            )
+
+    def with_(self, **changes) -> DeliveryConfig:
+        """A copy with some fields changed (the map stays parsed)."""
+        if "map" in changes:
+            changes.setdefault("f_max", self._given[0])
+            changes.setdefault("horizon", self._given[1])
+        changes.setdefault("map", self.grid)
+        return replace(self, **changes)
+
+
+class DeliveryEnv:
+    """B independent delivery episodes x n drones, stepped together (see the module docstring).
+
+    Cells are held as flat indices ``y * width + x``; packets and delivery points as the task
+    (never overwritten) plus ``picked`` / ``delivered`` flags, from which ``state()`` builds the
+    -1 sentinels of eq. 16.
+    """
+
+    def __init__(self, config: DeliveryConfig | None = None, batch_size: int = 1, seed=None):
+        self.config = config if config is not None else DeliveryConfig()
+        self.batch_size = check_int("batch_size", batch_size, 1)
+        grid = self.config.grid
+        self.grid = grid
+        self.n_agents = self.config.n_agents
+        self._next_cell = grid.next_cell
+        self._station = grid.fuel.reshape(-1)
+        self._free_flat = grid.free_cells[:, 1] * grid.width + grid.free_cells[:, 0]
+        self.rng = np.random.default_rng(seed)
+        shape = (self.batch_size, self.n_agents)
+        self.cell = np.zeros(shape, np.int64)
+        self.fuel = np.zeros(shape, np.int64)
+        self.task_packet = np.zeros(shape, np.int64)
+        self.task_dest = np.zeros(shape, np.int64)
+        self.picked = np.zeros(shape, bool)
+        self.delivered = np.zeros(shape, bool)
+        self.t = np.zeros(self.batch_size, np.int64)
+        self.reset()
+
+    # ----------------------------------------------------------------------------- reset
+    def reset(
+        self, seed=None, mask=None, starts=None, packets=None, destinations=None, observe=True
+    ):
+        """Start new episodes; returns ``state()`` (None with ``observe=False``, which saves
+        building it when only a few episodes restart).
+
+        ``seed`` reseeds the generator. ``mask`` (B,) bool restarts only those episodes (the rest
+        keep going). ``starts``, ``packets``, ``destinations``: explicit (x, y) cells, shape
+        (n, 2) for every restarted episode or (k, n, 2) for the k restarted episodes in order;
+        all three or none.
+        """
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        if mask is None:
+            rows, k = slice(None), self.batch_size
+        else:
+            mask = np.asarray(mask, bool)
+            if mask.shape != (self.batch_size,):
+                raise ValueError(f"mask must have shape ({self.batch_size},), got {mask.shape}")
+            rows = np.flatnonzero(mask)  # integer rows: far cheaper to assign than a bool mask
+            k = rows.size
+        if k == 0:
+            return self.state() if observe else None
+        given = [x is not None for x in (starts, packets, destinations)]
+        if any(given) and not all(given):
+            raise ValueError("give starts, packets and destinations together, or none of them")
+        if all(given):
+            start = self._explicit_cells("starts", starts, k)
+            packet = self._explicit_cells("packets", packets, k)
+            dest = self._explicit_cells("destinations", destinations, k)
+            if np.any(start == packet) or np.any(start == dest) or np.any(packet == dest):
+                raise ValueError(
+                    "starts, packets and destinations: each drone needs three different cells"
+                )
+        else:
+            start, packet, dest = self._random_cells(k)
+        self.cell[rows] = start
+        self.task_packet[rows] = packet
+        self.task_dest[rows] = dest
+        self.fuel[rows] = self.config.f_max
+        self.picked[rows] = self.config.start_carrying
+        self.delivered[rows] = False
+        self.t[rows] = 0
+        return self.state() if observe else None
+
+    def _random_cells(self, k: int):
+        # 3n distinct free cells per episode, drawn column by column: each column uniform over
+        # the cells its row has not used yet (redraw on a clash), i.e. sampling without
+        # replacement, vectorized over episodes (much cheaper than a per-row permutation).
+        n, m = self.n_agents, self._free_flat.size
+        idx = np.empty((k, 3 * n), np.int64)
+        for j in range(3 * n):
+            col = self.rng.integers(0, m, size=k)
+            clash = (idx[:, :j] == col[:, None]).any(axis=1)
+            while clash.any():
+                col[clash] = self.rng.integers(0, m, size=int(clash.sum()))
+                clash = (idx[:, :j] == col[:, None]).any(axis=1)
+            idx[:, j] = col
+        cells = self._free_flat[idx]
+        return cells[:, :n], cells[:, n : 2 * n], cells[:, 2 * n :]
+
+    def _explicit_cells(self, name: str, value, k: int) -> np.ndarray:
+        xy = np.asarray(value)
+        n = self.n_agents
+        if xy.shape == (n, 2):
+            xy = np.broadcast_to(xy, (k, n, 2))
+        if xy.shape != (k, n, 2) or not np.issubdtype(xy.dtype, np.integer):
+            raise ValueError(
+                f"{name} must be integer (x, y) cells of shape ({n}, 2) or "
+                f"({k}, {n}, 2), got shape {xy.shape} dtype {xy.dtype}"
+            )
+        x, y = xy[..., 0], xy[..., 1]
+        g = self.grid
+        bad = (x < 0) | (x >= g.width) | (y < 0) | (y >= g.height)
+        if not bad.any():
+            bad = g.blocked[y, x]
+        if bad.any():
+            b, i = map(int, np.argwhere(bad)[0])
+            raise ValueError(
+                f"{name}[{b}, {i}] = ({x[b, i]}, {y[b, i]}) is not a free cell of "
+                f"the {g.width}x{g.height} map"
+            )
+        return (y * g.width + x).astype(np.int64)
+
+    # ------------------------------------------------------------------------------ step
+    def active(self) -> np.ndarray:
+        """(B, n) bool: drones that may still move (not delivered, fuel left)."""
+        return ~self.delivered & (self.fuel > 0)
+
+    def action_mask(self) -> np.ndarray:
+        """(B, n, 5) bool: allowed actions per 4.1.2 (moves while active, else do-nothing)."""
+        active = self.active()[..., None]
+        mask = np.empty((self.batch_size, self.n_agents, N_ACTIONS), bool)
+        mask[..., NOOP : NOOP + 1] = ~active
+        mask[..., 1:] = active
+        return mask
+
+    def step(self, actions, draws=None):
+        """Advance every episode one step.
+
+        ``actions``: (B, n) ints allowed by ``action_mask()``. ``draws``: optional (B, n) uniforms
+        in [0, 1) deciding the drift (drawn from the env's generator when None).
+        Returns ``reward`` (B,), ``terminated`` (B,), ``truncated`` (B,), ``info`` with the
+        per-drone terms ``reward_deliver``, ``reward_pick``, ``reward_refuel``, ``reward_move``
+        (B, n) and ``agent_done`` (B, n).
+        """
+        cfg = self.config
+        actions = np.asarray(actions)
+        shape = (self.batch_size, self.n_agents)
+        if actions.shape != shape or not np.issubdtype(actions.dtype, np.integer):
+            raise ValueError(
+                f"actions must be integers of shape {shape}, got shape "
+                f"{actions.shape} dtype {actions.dtype}"
+            )
+        active = self.active()
+        allowed = np.where(active, (actions >= 1) & (actions <= 4), actions == NOOP)
+        if not allowed.all():
+            b, i = map(int, np.argwhere(~allowed)[0])
+            legal = "1-4 (up, down, left, right)" if active[b, i] else "0 (do nothing)"
+            raise ValueError(
+                f"actions[{b}, {i}] = {actions[b, i]} is not allowed: drone {i} of "
+                f"episode {b} may only take {legal} (see action_mask())"
+            )
+        if draws is None:
+            draws = self.rng.random(shape)
+        elif np.shape(draws) != shape:
+            raise ValueError(f"draws must have shape {shape}, got {np.shape(draws)}")
+        real = realized_action(actions, draws, cfg.p_act)
+        new = self._next_cell[self.cell, real]
+        fuel = self.fuel - (new != self.cell) if cfg.fuel_limit else self.fuel.copy()
+        at_station = self._station[new]
+        refuel = at_station & (fuel < cfg.f_max)
+        fuel[at_station] = cfg.f_max
+        pick = ~self.picked & (new == self.task_packet)
+        deliver = self.picked & ~self.delivered & (new == self.task_dest)
+        self.cell, self.fuel = new, fuel
+        self.picked |= pick
+        self.delivered |= deliver
+
+        terms = {
+            "reward_deliver": cfg.r_deliver * deliver,
+            "reward_pick": cfg.r_pick * pick,
+            "reward_refuel": cfg.r_refuel * refuel,
+            "reward_move": cfg.r_move * (actions != NOOP),
+        }
+        reward = sum(terms.values()).sum(axis=1)
+        agent_done = ~self.active()
+        terminated = agent_done.all(axis=1)
+        self.t += 1
+        # Truncation only where the episode did not also terminate on this step.
+        truncated = (self.t >= cfg.horizon) & ~terminated
+        info = dict(terms, agent_done=agent_done)
+        return reward, terminated, truncated, info
+
+    # -------------------------------------------------------------------------- views
+    @property
+    def horizon(self) -> int:
+        """T, the step at which an episode is truncated."""
+        return self.config.horizon
+
+    @property
+    def gamma(self) -> float:
+        """The discount of returns and exact values."""
+        return self.config.gamma
+
+    def outcome(self) -> dict:
+        """What a rollout keeps of each episode's end: ``delivered`` and ``picked`` (B, n)."""
+        return {"delivered": self.delivered, "picked": self.picked}
+
+    def xy(self, flat: np.ndarray) -> np.ndarray:
+        """(..., 2) (x, y) cells of flat indices."""
+        y, x = np.divmod(flat, self.grid.width)
+        return np.stack([x, y], axis=-1)
+
+    def state(self) -> np.ndarray:
+        """(B, n, 7) int64 state of eq. 16: x, y, f, px, py, dx, dy (-1 once picked/delivered)."""
+        out = np.empty((self.batch_size, self.n_agents, 7), np.int64)
+        out[..., 0:2] = self.xy(self.cell)
+        out[..., 2] = self.fuel
+        out[..., 3:5] = np.where(self.picked[..., None], -1, self.xy(self.task_packet))
+        out[..., 5:7] = np.where(self.delivered[..., None], -1, self.xy(self.task_dest))
+        return out
+
+    def done(self) -> np.ndarray:
+        """(B,) bool: every drone of the episode is done (the episode has terminated)."""
+        return ~self.active().any(axis=1)
+
+    def get_state(self) -> dict:
+        """A copy of the full mutable state (for snapshots, checkpoints and tests)."""
+        names = ("cell", "fuel", "task_packet", "task_dest", "picked", "delivered", "t")
+        out = {k: getattr(self, k).copy() for k in names}
+        out["rng"] = self.rng.bit_generator.state
+        return out
+
+    def set_state(self, saved: dict) -> None:
+        """Restore a ``get_state()`` copy."""
+        for k, v in saved.items():
+            if k == "rng":
+                self.rng.bit_generator.state = v
+            else:
+                setattr(self, k, np.array(v, copy=True))

@@ -1,0 +1,612 @@
+"""Deep Q-learning (STUDY.md 5.1) with optional prioritized replay (5.2), in CleanRL style.
+
+Read top to bottom: the config, the network, the two pure pieces the tests pin down (masked
+action selection and the TD target), n-step assembly, the training loop, checkpoints.
+
+The learner trains on any task of ``dronelib.tasks`` (batched episodes, joint actions, action
+masks). Each loop iteration steps ``num_envs`` episodes at once with one network forward; an
+"env step" is one transition, so a loop iteration adds ``num_envs`` of them.
+
+Determinism: the seed fixes the network init (torch's generator is used for nothing else), the
+task, replay sampling and exploration (numpy generators); on CPU torch runs with deterministic
+algorithms, so a seeded run repeats bit for bit at a given thread count.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm.auto import tqdm
+
+from dronelib.common.io import atomic_write
+from dronelib.env.rollout import rollout
+from dronelib.learn.replay import PrioritizedReplayBuffer, ReplayBuffer
+
+CHECKPOINT = "checkpoint.pt"
+
+
+# ----------------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class DQNConfig:
+    """Every knob of a DQN run; the defaults are a small, sane starting point."""
+
+    seed: int = 0
+    """Seeds the network init, the training task, replay sampling and exploration."""
+    total_env_steps: int = 100_000
+    """Transitions to collect (rounded up to a multiple of num_envs)."""
+    num_envs: int = 16
+    """Episodes stepped together per loop iteration (the task's batch size)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Widths of the MLP's hidden layers (ReLU)."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    gamma: float = 0.99
+    """Discount factor of the TD target and of the evaluation return."""
+    batch_size: int = 32
+    """Transitions per gradient step."""
+    buffer_size: int = 100_000
+    """Replay capacity in transitions."""
+    learning_starts: int = 1_000
+    """Env steps collected before the first gradient step."""
+    train_every: int = 1
+    """Env steps between training rounds."""
+    gradient_steps: int = 1
+    """Gradient steps per training round (the paper's "epochs" when train_every=1)."""
+    target_update_every: int = 500
+    """Gradient steps between target updates."""
+    tau: float = 1.0
+    """Target update ``target <- tau * online + (1 - tau) * target``; 1.0 is a hard copy."""
+    double_dqn: bool = False
+    """Pick the bootstrap action with the online network, value it with the target."""
+    huber_delta: float = 1.0
+    """Huber loss threshold between its quadratic and linear parts."""
+    max_grad_norm: float = 10.0
+    """Clip the gradient's global L2 norm to this."""
+    eps_start: float = 1.0
+    """Exploration rate at env step 0."""
+    eps_end: float = 0.05
+    """Exploration rate after the decay."""
+    eps_decay_fraction: float = 0.5
+    """Fraction of total_env_steps over which epsilon falls linearly to eps_end."""
+    n_step: int = 1
+    """Steps of reward summed before bootstrapping (1: plain one-step DQN)."""
+    prioritized: bool = False
+    """Proportional prioritized replay instead of uniform."""
+    per_alpha: float = 0.6
+    """PER priority exponent (0: uniform)."""
+    per_beta0: float = 0.4
+    """PER importance-weight exponent at the start, annealed to 1 over the run."""
+    per_eps: float = 1e-6
+    """PER constant added to |TD| so that no transition gets probability 0."""
+    eval_every: int = 10_000
+    """Env steps between log rows (each row runs the evaluation)."""
+    eval_episodes: int = 100
+    """Greedy episodes of the default evaluation (0: skip it)."""
+    checkpoint_every: int = 0
+    """Env steps between checkpoints in log_dir (0: only at the end)."""
+    device: str = "cpu"
+    """Torch device of the networks."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        positive = (
+            "total_env_steps num_envs batch_size buffer_size train_every gradient_steps "
+            "target_update_every n_step eval_every"
+        )
+        for name in positive.split():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        for name in ("learning_starts", "eval_episodes", "checkpoint_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+        for name in ("gamma", "tau", "eps_start", "eps_end", "eps_decay_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if not (self.lr > 0 and self.huber_delta > 0 and self.max_grad_norm > 0):
+            raise ValueError("lr, huber_delta and max_grad_norm must be > 0")
+
+
+# ---------------------------------------------------------------------------------- network
+class QNetwork(nn.Module):
+    """MLP from an observation to one Q-value per (joint) action."""
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...]):
+        super().__init__()
+        layers, width = [], obs_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        layers.append(nn.Linear(width, n_actions))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+
+# ----------------------------------------------------------------------------- pure pieces
+def select_actions(
+    q: np.ndarray, mask: np.ndarray, epsilon: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Epsilon-greedy over VALID actions: greedy = argmax of ``q`` where ``mask``; with
+    probability ``epsilon`` an action drawn uniformly among the valid ones instead."""
+    if not mask.any(axis=1).all():
+        raise ValueError("every row of the action mask needs at least one valid action")
+    actions = np.where(mask, q, -np.inf).argmax(axis=1)
+    explore = rng.random(len(actions)) < epsilon
+    if explore.any():
+        # The argmax of iid uniform keys over the valid slots is a uniform valid action.
+        keys = np.where(mask[explore], rng.random((int(explore.sum()), mask.shape[1])), -1.0)
+        actions[explore] = keys.argmax(axis=1)
+    return actions
+
+
+def td_target(
+    reward: torch.Tensor,
+    discount: torch.Tensor,
+    terminated: torch.Tensor,
+    next_mask: torch.Tensor,
+    next_q_target: torch.Tensor,
+    next_q_online: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``r + discount * max_{a valid} Q_target(s', a)``, 0 bootstrap where terminated.
+
+    With ``next_q_online`` (double DQN) the action is the online argmax over valid actions,
+    valued by the target network.
+    """
+    masked = next_q_target.masked_fill(~next_mask, -math.inf)
+    if next_q_online is None:
+        next_v = masked.max(dim=1).values
+    else:
+        best = next_q_online.masked_fill(~next_mask, -math.inf).argmax(dim=1, keepdim=True)
+        next_v = next_q_target.gather(1, best)[:, 0]
+    # Only termination cuts the bootstrap: a time-limit truncation still bootstraps from s'.
+    # (A row with no valid action would give -inf; treat it as terminal, never as NaN.)
+    bootstrap = ~terminated & next_mask.any(dim=1)
+    return reward + discount * torch.where(bootstrap, next_v, 0.0)
+
+
+class GreedyQ:
+    """The greedy policy of a Q-network over a training task's observations and joint mask."""
+
+    def __init__(self, q_network: nn.Module):
+        self.q_network = q_network
+        self.device = next(q_network.parameters()).device
+
+    def act(self, task) -> np.ndarray:
+        with torch.no_grad():
+            q = self.q_network(torch.from_numpy(task.observe()).to(self.device)).cpu().numpy()
+        return np.where(task.action_mask(), q, -np.inf).argmax(axis=1)
+
+
+def greedy_returns(q_network: nn.Module, task, gamma: float | None = None) -> np.ndarray:
+    """(B,) discounted returns of greedy rollouts of every episode of ``task`` from its
+    current state to its end (``dronelib.env.rollout``)."""
+    return rollout(task, GreedyQ(q_network), gamma).returns
+
+
+# --------------------------------------------------------------------------------- n-step
+class NStep:
+    """Turns the batched one-step stream into n-step transitions, vectorized over episodes.
+
+    A ring of n slots x num_envs: slot ``t % n`` holds the transition starting at step t (its
+    obs, action and discounted reward sum so far). Each step adds ``gamma**lag * r`` to every
+    open slot; a slot is emitted when it spans n steps, or earlier when its episode ends (then
+    with the shorter return). The bootstrap discount is ``gamma**length``.
+    """
+
+    def __init__(self, n: int, gamma: float, num_envs: int, obs_dim: int):
+        self.n = n
+        self.powers = gamma ** np.arange(n + 1)
+        self.obs = np.zeros((n, num_envs, obs_dim), np.float32)
+        self.action = np.zeros((n, num_envs), np.int64)
+        self.ret = np.zeros((n, num_envs))
+        self.open = np.zeros((n, num_envs), bool)
+        self.t = 0
+
+    def push(self, obs, action, reward, next_obs, next_mask, terminated, done) -> dict:
+        """Add one batched step; returns the transitions completed by it (replay fields)."""
+        s = self.t % self.n
+        self.obs[s], self.action[s], self.ret[s], self.open[s] = obs, action, 0.0, True
+        lag = (self.t - np.arange(self.n)) % self.n  # steps since each slot started
+        self.ret += np.where(self.open, self.powers[lag][:, None] * reward, 0.0)
+        emit = self.open & ((lag == self.n - 1)[:, None] | done)
+        slot, env = np.nonzero(emit)
+        self.open &= ~emit
+        self.t += 1
+        return {
+            "obs": self.obs[slot, env],
+            "action": self.action[slot, env],
+            "reward": self.ret[slot, env],
+            "next_obs": next_obs[env],
+            "terminated": terminated[env],
+            "next_mask": next_mask[env],
+            "discount": self.powers[lag[slot] + 1],
+        }
+
+    def state_dict(self) -> dict:
+        return {k: np.copy(getattr(self, k)) for k in ("obs", "action", "ret", "open", "t")}
+
+    def load_state_dict(self, state: dict) -> None:
+        for k, v in state.items():
+            setattr(self, k, np.array(v, copy=True) if k != "t" else int(v))
+
+
+# ---------------------------------------------------------------------------------- result
+@dataclass
+class TrainResult:
+    """A finished (or stopped) run: its config, log rows and trained network (eval mode)."""
+
+    config: DQNConfig
+    log: list[dict]
+    q_network: nn.Module
+    wall_s: float
+    optimizer_state: dict | None = None
+    """The Adam state at the end (``init_state["optimizer"]`` of a follow-up run)."""
+
+    def q_values(self, obs, mask=None) -> np.ndarray:
+        """(B, A) Q-values of observations; -inf where ``mask`` is False."""
+        device = next(self.q_network.parameters()).device
+        with torch.no_grad():
+            obs = torch.as_tensor(np.asarray(obs, np.float32), device=device)
+            q = self.q_network(obs).cpu().numpy()
+        return q if mask is None else np.where(mask, q, -np.inf)
+
+    def greedy_policy(self, obs, mask=None) -> np.ndarray:
+        """(B,) greedy actions, over valid actions only when ``mask`` is given."""
+        return self.q_values(obs, mask).argmax(axis=1)
+
+
+# ------------------------------------------------------------------------------- training
+def _seeds(seed: int) -> list[int]:
+    """Independent seeds for the task, replay, exploration and evaluation."""
+    return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(4)]
+
+
+class _Run:
+    """The state of one training run and the loop's steps; ``train`` drives it."""
+
+    def __init__(self, config: DQNConfig, make_task, eval_fn, init_state=None):
+        cfg = self.config = config
+        self.make_task, self.eval_fn = make_task, eval_fn
+        task_seed, replay_seed, explore_seed, self.eval_seed = _seeds(cfg.seed)
+        self.task = make_task(seed=task_seed, batch_size=cfg.num_envs)
+        if self.task.batch_size != cfg.num_envs:
+            raise ValueError(f"make_task gave batch_size {self.task.batch_size}, not num_envs")
+        obs_dim, n_actions = int(self.task.obs_dim), int(self.task.n_actions)
+        self.device = torch.device(cfg.device)
+        with torch.random.fork_rng(devices=[]):  # seed the init without touching global state
+            torch.manual_seed(cfg.seed)
+            self.q = QNetwork(obs_dim, n_actions, cfg.hidden).to(self.device)
+        if init_state is not None:  # start from given weights (a curriculum's next level)
+            self.q.load_state_dict(init_state["q"])
+        self.target = QNetwork(obs_dim, n_actions, cfg.hidden).to(self.device)
+        self.target.load_state_dict(self.q.state_dict())
+        self.target.requires_grad_(False)
+        # The fused kernel: about twice as fast as the per-tensor loop for small MLPs.
+        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr, fused=True)
+        if init_state is not None and init_state.get("optimizer") is not None:
+            self.optimizer.load_state_dict(init_state["optimizer"])
+            for group in self.optimizer.param_groups:
+                group["lr"] = cfg.lr  # this run's learning rate, not the saved one
+        # A task that relabels (DeliveryTask(relabel > 0)) has the replay keep its raw states
+        # and turns each sampled batch into network inputs itself.
+        self.relabels = float(getattr(self.task, "relabel", 0.0)) > 0
+        if self.relabels and cfg.n_step != 1:
+            raise ValueError(f"a relabeling task needs n_step=1, got n_step={cfg.n_step}")
+        store_dim = int(self.task.state_dim) if self.relabels else obs_dim
+        self.relabel_rng = np.random.default_rng([cfg.seed, 7])
+        kw = dict(n_actions=n_actions, store_discount=True, seed=replay_seed)
+        if cfg.prioritized:
+            expected = cfg.gradient_steps * max(cfg.total_env_steps - cfg.learning_starts, 1)
+            self.replay = PrioritizedReplayBuffer(
+                cfg.buffer_size,
+                (store_dim,),
+                alpha=cfg.per_alpha,
+                beta0=cfg.per_beta0,
+                eps=cfg.per_eps,
+                beta_steps=max(expected // cfg.train_every, 1),
+                **kw,
+            )
+        else:
+            self.replay = ReplayBuffer(cfg.buffer_size, (store_dim,), **kw)
+        self.nstep = NStep(cfg.n_step, cfg.gamma, cfg.num_envs, store_dim)
+        self.rng = np.random.default_rng(explore_seed)
+        self.obs, self.mask = self.task.observe(), self.task.action_mask()
+        self.counters = dict(
+            env_steps=0, gradient_steps=0, ticks=0, loss_sum=0.0, loss_count=0,
+            return_sum=0.0, return_count=0, episodes=0, next_eval=0,
+            next_checkpoint=cfg.checkpoint_every,
+        )  # fmt: skip
+        self.episode_return = np.zeros(cfg.num_envs)
+        self.log: list[dict] = []
+        self.wall_before = 0.0  # seconds spent before a resume
+        self.started = time.perf_counter()
+
+    # --------------------------------------------------------------------- one iteration
+    def epsilon(self) -> float:
+        cfg = self.config
+        decay = cfg.eps_decay_fraction * cfg.total_env_steps
+        frac = 1.0 if decay == 0 else min(1.0, self.counters["env_steps"] / decay)
+        return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+    def collect(self) -> None:
+        """One batched env step: act, store the completed transitions, restart ended episodes."""
+        c = self.counters
+        with torch.inference_mode():
+            q = self.q(torch.from_numpy(self.obs).to(self.device)).cpu().numpy()
+        actions = select_actions(q, self.mask, self.epsilon(), self.rng)
+        stored = self.task.replay_state() if self.relabels else self.obs
+        reward, terminated, truncated = self.task.step(actions)
+        next_obs, next_mask = self.task.observe(), self.task.action_mask()
+        next_stored = self.task.replay_state() if self.relabels else next_obs
+        done = terminated | truncated
+        batch = self.nstep.push(stored, actions, reward, next_stored, next_mask, terminated, done)
+        self.replay.add_batch(**batch)
+        self.episode_return += reward
+        if done.any():
+            c["return_sum"] += float(self.episode_return[done].sum())
+            c["return_count"] += int(done.sum())
+            c["episodes"] += int(done.sum())
+            self.episode_return[done] = 0.0
+            self.task.reset(mask=done)
+            next_obs, next_mask = self.task.observe(), self.task.action_mask()
+        self.obs, self.mask = next_obs, next_mask
+        c["env_steps"] += self.config.num_envs
+
+    def learn(self) -> None:
+        """The gradient steps that the env steps collected so far are due."""
+        cfg, c = self.config, self.counters
+        ticks = c["env_steps"] // cfg.train_every
+        due = (ticks - c["ticks"]) * cfg.gradient_steps
+        c["ticks"] = ticks
+        if c["env_steps"] < cfg.learning_starts or len(self.replay) == 0:
+            return
+        for _ in range(due):
+            self.gradient_step()
+
+    def gradient_step(self) -> None:
+        cfg, c = self.config, self.counters
+        sample = self.replay.sample(cfg.batch_size)
+        if self.relabels:
+            sample = self.task.prepare_batch(sample, self.relabel_rng)
+        b = {
+            k: torch.from_numpy(np.ascontiguousarray(v)).to(self.device) for k, v in sample.items()
+        }
+        q = self.q(b["obs"]).gather(1, b["action"][:, None])[:, 0]
+        with torch.no_grad():
+            online_next = self.q(b["next_obs"]) if cfg.double_dqn else None
+            y = td_target(
+                b["reward"],
+                b["discount"],
+                b["terminated"],
+                b["next_mask"],
+                self.target(b["next_obs"]),
+                online_next,
+            )
+        # PER importance weights scale each transition's loss (all ones for uniform replay).
+        loss = (b["weights"] * F.huber_loss(q, y, reduction="none", delta=cfg.huber_delta)).mean()
+        value = loss.item()
+        if not math.isfinite(value):
+            raise FloatingPointError(
+                f"loss is {value} at gradient step {c['gradient_steps'] + 1} "
+                f"(env step {c['env_steps']}); lower lr or check the rewards"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.q.parameters(), cfg.max_grad_norm)
+        self.optimizer.step()
+        if cfg.prioritized:
+            td = (y - q).detach().abs().cpu().numpy()
+            self.replay.update_priorities(b["indices"].cpu().numpy(), td)
+        c["gradient_steps"] += 1
+        c["loss_sum"] += value
+        c["loss_count"] += 1
+        if c["gradient_steps"] % cfg.target_update_every == 0:
+            with torch.no_grad():
+                for t, p in zip(self.target.parameters(), self.q.parameters(), strict=True):
+                    t.lerp_(p, cfg.tau)
+
+    # --------------------------------------------------------------------- log rows
+    def wall_s(self) -> float:
+        return self.wall_before + time.perf_counter() - self.started
+
+    def evaluate(self) -> dict:
+        cfg, c = self.config, self.counters
+        self.q.eval()
+        eval_return = math.nan
+        if cfg.eval_episodes:
+            # A fresh task with the same seed: every row is scored on the same starts.
+            task = self.make_task(seed=self.eval_seed, batch_size=cfg.eval_episodes)
+            eval_return = float(greedy_returns(self.q, task, cfg.gamma).mean())
+        extra = {}
+        if self.eval_fn is not None:
+            with torch.no_grad():
+                extra = {k: float(v) for k, v in self.eval_fn(self.q).items()}
+        self.q.train()
+
+        def mean(total, count):
+            return total / count if count else math.nan
+
+        row = {
+            "env_steps": c["env_steps"],
+            "gradient_steps": c["gradient_steps"],
+            "bellman_updates": c["gradient_steps"] * cfg.batch_size,
+            "loss": mean(c["loss_sum"], c["loss_count"]),
+            "epsilon": self.epsilon(),
+            "eval_return": eval_return,
+            "train_return": mean(c["return_sum"], c["return_count"]),
+            "episodes": c["episodes"],
+            "wall_s": self.wall_s(),
+            **extra,
+        }
+        c["loss_sum"], c["loss_count"], c["return_sum"], c["return_count"] = 0.0, 0, 0.0, 0
+        self.log.append(row)
+        return row
+
+    # --------------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        return {
+            "config": asdict(self.config),
+            "q": self.q.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "replay": self.replay.state_dict(),
+            "task": self.task.state_dict(),
+            "nstep": self.nstep.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "relabel_rng": self.relabel_rng.bit_generator.state,
+            "counters": dict(self.counters),
+            "episode_return": self.episode_return.copy(),
+            "log": [dict(r) for r in self.log],
+            "wall_s": self.wall_s(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["config"] != asdict(self.config):
+            raise ValueError("the checkpoint was written by a run with a different DQNConfig")
+        self.q.load_state_dict(state["q"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.replay.load_state_dict(state["replay"])
+        self.task.load_state_dict(state["task"])
+        self.nstep.load_state_dict(state["nstep"])
+        self.rng.bit_generator.state = state["rng"]
+        if "relabel_rng" in state:  # checkpoints from before relabeling lack it
+            self.relabel_rng.bit_generator.state = state["relabel_rng"]
+        self.counters = dict(state["counters"])
+        self.episode_return = np.array(state["episode_return"], copy=True)
+        self.log = [dict(r) for r in state["log"]]
+        self.wall_before, self.started = float(state["wall_s"]), time.perf_counter()
+        self.obs, self.mask = self.task.observe(), self.task.action_mask()
+
+
+def _write_log(log_dir: Path, log: list[dict]) -> None:
+    """Rows as log.json (NaN as null, strict JSON) and log.csv."""
+
+    def finite(v):
+        return None if isinstance(v, float) and not math.isfinite(v) else v
+
+    clean = [{k: finite(v) for k, v in row.items()} for row in log]
+    atomic_write(
+        log_dir / "log.json", lambda f: f.write(json.dumps(clean, indent=1).encode()), True
+    )
+    keys = list(dict.fromkeys(k for row in log for k in row))
+
+    def write_csv(f):
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(log)
+        f.write(text.getvalue().encode())
+
+    atomic_write(log_dir / "log.csv", write_csv, binary=True)
+
+
+@contextlib.contextmanager
+def _deterministic(device: torch.device):
+    # On CPU this costs nothing measurable. On CUDA cuBLAS would also need
+    # CUBLAS_WORKSPACE_CONFIG set before start-up, so GPU runs are left to the defaults.
+    previous = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(previous or device.type == "cpu")
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous)
+
+
+def train(
+    config: DQNConfig,
+    make_task,
+    eval_fn=None,
+    log_dir=None,
+    resume: bool = True,
+    progress: bool = True,
+    stop_after_env_steps: int | None = None,
+    init_state: dict | None = None,
+    stop_when=None,
+) -> TrainResult:
+    """Train a DQN on the task that ``make_task(seed=..., batch_size=...)`` builds.
+
+    ``make_task`` is called with keywords, so ``functools.partial(DeliveryTask, config)`` works;
+    it builds the training task (``batch_size=num_envs``) and, with the evaluation seed, the
+    default evaluation task (``batch_size=eval_episodes``, greedy, mean discounted return).
+    Every ``eval_every`` env steps (and at steps 0 and the end) a log row is appended:
+    env_steps, gradient_steps, bellman_updates, loss (mean since the last row), epsilon,
+    eval_return, train_return (mean undiscounted return of episodes ended since the last row),
+    episodes, wall_s, plus the numbers ``eval_fn(q_network)`` returns.
+
+    With ``log_dir``, rows go to ``log.json`` / ``log.csv`` and a checkpoint of the whole run
+    to ``checkpoint.pt`` every ``checkpoint_every`` env steps and at the end; ``resume`` picks
+    it up and ends bit-identical to an uninterrupted run (only ``wall_s`` differs).
+    ``stop_after_env_steps`` simulates a kill: the loop stops there without a checkpoint.
+    ``init_state`` starts the network (key ``"q"``: a state_dict) and optionally Adam
+    (``"optimizer"``: ``TrainResult.optimizer_state``) from given states instead of the seeded
+    init. ``stop_when(row)``, called on every log row, ends the run early when it is true
+    (a curriculum's promotion); the final checkpoint is still written.
+    Raises FloatingPointError, naming the gradient and env step, on a NaN or infinite loss.
+    """
+    with _deterministic(torch.device(config.device)):
+        run = _Run(config, make_task, eval_fn, init_state)
+        path = None
+        if log_dir is not None:
+            log_dir = Path(log_dir)
+            log_dir.mkdir(parents=True, exist_ok=True)
+            path = log_dir / CHECKPOINT
+            if resume and path.exists():
+                run.load_state_dict(torch.load(path, weights_only=False))
+        _loop(run, log_dir, path, progress, stop_after_env_steps, stop_when)
+    run.q.eval()
+    return TrainResult(config, run.log, run.q, run.wall_s(), run.optimizer.state_dict())
+
+
+def _loop(run: _Run, log_dir, path, progress: bool, stop_after, stop_when=None) -> None:
+    cfg, c = run.config, run.counters
+    bar = tqdm(total=cfg.total_env_steps, initial=c["env_steps"], disable=not progress, unit="step")
+
+    def log_row():
+        row = run.evaluate()
+        c["next_eval"] = (c["env_steps"] // cfg.eval_every + 1) * cfg.eval_every
+        bar.set_postfix(eval_return=f"{row['eval_return']:.3f}", eps=f"{row['epsilon']:.2f}")
+        if log_dir is not None:
+            _write_log(log_dir, run.log)
+
+    def save():
+        atomic_write(path, lambda f: torch.save(run.state_dict(), f), binary=True)
+
+    def stop() -> bool:
+        return stop_when is not None and bool(stop_when(run.log[-1]))
+
+    with bar:
+        if not run.log:
+            log_row()
+        stopped = stop()
+        while not stopped and c["env_steps"] < cfg.total_env_steps:
+            run.collect()
+            run.learn()
+            bar.update(cfg.num_envs)
+            if c["env_steps"] >= c["next_eval"] or c["env_steps"] >= cfg.total_env_steps:
+                log_row()
+                stopped = stop()
+            finished = c["env_steps"] >= cfg.total_env_steps
+            if path and cfg.checkpoint_every and c["env_steps"] >= c["next_checkpoint"]:
+                every = cfg.checkpoint_every
+                c["next_checkpoint"] = (c["env_steps"] // every + 1) * every
+                if not finished:  # the final checkpoint follows the loop
+                    save()
+            if stop_after is not None and c["env_steps"] >= stop_after:
+                return
+    if path is not None:
+        save()

@@ -1,0 +1,236 @@
+"""A single-drone Q-network as a policy of the batched delivery env, and its evaluation.
+
+``QPolicy`` is the frozen drone policy of the later notebooks (deep correction, GA): the same
+single-agent network flies every drone of a ``DeliveryEnv`` independently. Each call encodes
+the eq. 16 state of every *active* drone in one batched call, runs one forward pass for all of
+them, and takes the argmax over the actions ``env.action_mask()`` allows; drones that are done
+(delivered or out of fuel) do nothing without touching the network.
+
+``greedy_table`` tabulates the network's greedy policy for given tasks in the solver's policy
+table format; ``greedy_table_policy`` flies it as a ``TablePolicy`` and ``greedy_policy_values``
+evaluates it *exactly* with ``dronelib.solve.single_drone.SingleDroneModel.evaluate`` (the
+backward induction that finds the optimum, with the greedy move in place of the max), which
+removes the rollouts' sampling noise from a ratio to the optimum.
+
+``save_q_network`` / ``load_q_network``: a network with what rebuilds it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from dronelib.common.io import atomic_write, to_jsonable
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.encoders import check_obs, encode, obs_size
+from dronelib.env.moves import N_ACTIONS, NOOP
+from dronelib.learn.dqn import QNetwork
+from dronelib.solve.single_drone import SingleDroneModel
+from dronelib.solve.table_policy import TablePolicy, distinct_tasks, task_keys
+
+
+def _device(module: nn.Module) -> torch.device:
+    try:
+        return next(module.parameters()).device
+    except StopIteration:  # a parameter-free module (tests): CPU
+        return torch.device("cpu")
+
+
+class QPolicy:
+    """Greedy policy of a single-drone Q-network (5 outputs), applied to every drone.
+
+    ``obs`` is the encoding the network was trained on (one of ``OBS_KINDS``, as in
+    ``dronelib.tasks.DeliveryTask`` with one drone). The network is only read (no mode change,
+    no gradients), so a training loop can keep using it.
+    """
+
+    def __init__(self, q_network: nn.Module, config: DeliveryConfig, obs: str = "onehot"):
+        check_obs(obs)
+        self.q_network = q_network
+        self.config = config
+        self.obs = obs
+        g = config.grid
+        self._shape = (g.width, g.height, config.f_max)
+
+    def q_of_states(self, states: np.ndarray) -> np.ndarray:
+        """(K, 5) float32 Q-values of (K, 7) eq. 16 states: one forward pass."""
+        obs = torch.from_numpy(encode(states, self.obs, *self._shape))
+        device = _device(self.q_network)
+        with torch.inference_mode():
+            q = self.q_network(obs if device.type == "cpu" else obs.to(device)).cpu().numpy()
+        if q.shape != (len(states), N_ACTIONS):
+            raise ValueError(
+                f"the network must map one drone's observation to {N_ACTIONS} Q-values, "
+                f"got output shape {q.shape}"
+            )
+        return q
+
+    def q_values(self, env: DeliveryEnv) -> np.ndarray:
+        """(B, n, 5) float32 Q-values of every drone's current state; -inf where not allowed."""
+        mask = env.action_mask().reshape(-1, N_ACTIONS)
+        q = self.q_of_states(env.state().reshape(-1, 7))
+        return np.where(mask, q, -np.inf).reshape(env.batch_size, env.n_agents, N_ACTIONS)
+
+    def act(self, env: DeliveryEnv) -> np.ndarray:
+        """(B, n) greedy valid actions; do-nothing for drones that are done."""
+        active = env.active().reshape(-1)
+        actions = np.full(active.shape, NOOP, np.int64)
+        rows = np.flatnonzero(active)
+        if rows.size:
+            q = self.q_of_states(env.state().reshape(-1, 7)[rows])
+            mask = env.action_mask().reshape(-1, N_ACTIONS)[rows]
+            actions[rows] = np.where(mask, q, -np.inf).argmax(axis=1)
+        return actions.reshape(env.batch_size, env.n_agents)
+
+    def q_start_values(self, env: DeliveryEnv) -> np.ndarray:
+        """(B, n) max over allowed actions of Q at every drone's current state (the start
+        state after a reset: the network's own estimate of the value of each drone's task)."""
+        return self.q_values(env).max(axis=2).astype(np.float64)
+
+
+# ------------------------------------------------------------------- exact policy evaluation
+def _greedy_moves(policy: QPolicy, cfg: DeliveryConfig, packets, dests, chunk: int):
+    """(F, C, K) greedy moves (0..3 for up..right) at every active (fuel, cell) of K tasks.
+
+    ``packets[k] = -1`` means the packet is picked up (the carrying phase: the drone sees the
+    picked sentinel). Blocked cells keep a dummy move; they are never reached.
+    """
+    g = cfg.grid
+    n_cells, f_max, k = g.n_cells, cfg.f_max, len(packets)
+    y, x = np.divmod(np.arange(n_cells), g.width)
+    carrying = packets < 0
+    py, px = np.divmod(packets, g.width)
+    py, px = np.where(carrying, -1, py), np.where(carrying, -1, px)
+    dy, dx = np.divmod(dests, g.width)
+    table = np.zeros((f_max, n_cells, k), np.int64)
+    free = np.flatnonzero(~g.blocked.reshape(-1))
+    fu, ce = (a.reshape(-1) for a in np.meshgrid(np.arange(1, f_max + 1), free, indexing="ij"))
+    for start in range(0, k, chunk):
+        tasks = np.arange(start, min(start + chunk, k))
+        t = np.repeat(tasks, fu.size)
+        f, c = np.tile(fu, len(tasks)), np.tile(ce, len(tasks))
+        states = np.stack([x[c], y[c], f, px[t], py[t], dx[t], dy[t]], axis=1)
+        table[f - 1, c, t] = policy.q_of_states(states)[:, 1:].argmax(axis=1)
+    return table
+
+
+def greedy_table(
+    q_network: nn.Module, config: DeliveryConfig, packets, destinations, obs="onehot", chunk=256
+) -> np.ndarray:
+    """(K, 2, F + 1, C) the network's greedy actions for K tasks (flat cells): the policy
+    table of ``dronelib.solve.single_drone``. The carrying phase sees only the delivery point
+    (the picked sentinel), so it is tabulated once per distinct one."""
+    cfg = config
+    packets = np.asarray(packets, np.int64).reshape(-1)
+    dests = np.asarray(destinations, np.int64).reshape(-1)
+    policy = QPolicy(q_network, cfg.with_(n_agents=1), obs)
+    unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
+    before = _greedy_moves(policy, cfg, packets, dests, chunk)  # (F, C, K)
+    carrying = _greedy_moves(policy, cfg, np.full(len(unique_dests), -1), unique_dests, chunk)
+    table = np.zeros((len(packets), 2, cfg.f_max + 1, cfg.grid.n_cells), np.int8)
+    table[:, 0, 1:] = before.transpose(2, 0, 1) + 1
+    table[:, 1, 1:] = carrying[:, :, dest_of_task].transpose(2, 0, 1) + 1
+    return table
+
+
+def greedy_table_policy(
+    q_network, config: DeliveryConfig, packets, destinations, obs="onehot"
+) -> TablePolicy:
+    """The network's greedy policy tabulated for the distinct tasks among these: the same
+    actions as ``QPolicy`` (the network is a fixed function of the state), looked up instead
+    of computed, on any env whose drones each hold one of these tasks."""
+    packets, dests = distinct_tasks(packets, destinations, config.grid.n_cells)
+    table = greedy_table(q_network, config, packets, dests, obs)
+    return TablePolicy(config, packets, dests, table)
+
+
+def _greedy_start_values(q_network, config, packets, destinations, obs, chunk) -> np.ndarray:
+    """(..., C) exact value of the greedy policy for each task (any shape) from every start
+    cell with full fuel; the distinct tasks are tabulated and evaluated once."""
+    n_cells = config.grid.n_cells
+    keys = task_keys(packets, destinations, n_cells)
+    unique, inverse = np.unique(keys.reshape(-1), return_inverse=True)
+    packets, dests = unique // n_cells, unique % n_cells
+    table = greedy_table(q_network, config, packets, dests, obs, chunk)
+    values = SingleDroneModel.of(config).evaluate(packets, dests, table).start_values()
+    return values[inverse].reshape(*keys.shape, n_cells)
+
+
+def greedy_policy_values(
+    q_network: nn.Module,
+    config: DeliveryConfig,
+    starts,
+    packets,
+    destinations,
+    obs: str = "onehot",
+    chunk: int = 256,
+) -> np.ndarray:
+    """Exact expected discounted return of the network's greedy policy on single-drone tasks
+    (flat cells, any shape: one value per task).
+
+    The policy is tabulated (``greedy_table``) and evaluated by the solver's backward
+    induction (``SingleDroneModel.evaluate``). Costs one forward pass over every active state
+    of every distinct task (about 900 per 10x10 task, plus as many per distinct delivery
+    point), ``chunk`` tasks at a time.
+    """
+    starts = np.asarray(starts, np.int64)
+    values = _greedy_start_values(q_network, config, packets, destinations, obs, chunk)
+    return np.take_along_axis(values, starts[..., None], axis=-1)[..., 0]
+
+
+def greedy_start_values(
+    q_network, config: DeliveryConfig, packets, destinations, obs="onehot", chunk=256
+) -> np.ndarray:
+    """(K, C) exact value of the network's greedy policy for each task (flat packet and
+    delivery cells) from every start cell with full fuel; distinct tasks are solved once."""
+    packets = np.asarray(packets, np.int64).reshape(-1)
+    dests = np.asarray(destinations, np.int64).reshape(-1)
+    return _greedy_start_values(q_network, config, packets, dests, obs, chunk)
+
+
+# ------------------------------------------------------------------------- saved networks
+def _delivery_fields(config: DeliveryConfig) -> dict:
+    """Every init field of the config, the map as its text (so a load needs no template)."""
+    out = {f.name: getattr(config, f.name) for f in fields(config) if f.init}
+    return {**out, "map": config.grid.text()}
+
+
+def config_hash(payload: dict) -> str:
+    """First 16 hex digits of the SHA-256 of ``payload`` as sorted, compact JSON."""
+    text = json.dumps(to_jsonable(payload), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def save_q_network(
+    path, q_network: nn.Module, delivery: DeliveryConfig, dqn_config, obs="onehot", **extra
+):
+    """Save a single-drone network with what rebuilds it: its DQNConfig (as a dict), the
+    delivery problem it was trained on, the observation kind, ``extra`` (JSON-able notes) and
+    ``config_hash`` of the two configs. Returns the metadata written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    dqn = asdict(dqn_config) if not isinstance(dqn_config, dict) else dict(dqn_config)
+    meta = {"dqn_config": dqn, "delivery": _delivery_fields(delivery), "obs": obs, **extra}
+    meta["config_hash"] = config_hash({"dqn_config": dqn, "delivery": meta["delivery"]})
+    state = {k: v.detach().cpu() for k, v in q_network.state_dict().items()}
+    # Atomic: a reader (another notebook, a parallel test) sees the old file or the new one.
+    atomic_write(path, lambda f: torch.save({"meta": meta, "state_dict": state}, f), binary=True)
+    return meta
+
+
+def load_q_network(path) -> tuple[nn.Module, DeliveryConfig, dict]:
+    """The network saved by ``save_q_network`` (eval mode), its DeliveryConfig and metadata."""
+    saved = torch.load(path, weights_only=False)
+    meta = saved["meta"]
+    delivery = DeliveryConfig(**meta["delivery"])
+    g = delivery.grid
+    obs_dim = obs_size(meta["obs"], g.width, g.height, delivery.f_max)
+    net = QNetwork(obs_dim, N_ACTIONS, tuple(meta["dqn_config"]["hidden"]))
+    net.load_state_dict(saved["state_dict"])
+    return net.eval(), delivery, meta

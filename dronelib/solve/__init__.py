@@ -1,0 +1,3 @@
+"""Exact references: value iteration on tables, the single-drone MDP model (optimal values and
+the exact value of any policy table), the table policy, joint optimum, value matrices and
+the optimal assignment, and fixed task sets scored against their optimum."""

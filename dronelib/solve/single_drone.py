@@ -1,0 +1,202 @@
+"""The single-drone delivery MDP as a public, inspectable model: its optimal values, and the
+exact value of any given policy table.
+
+States
+    One drone with a given task (packet cell, delivery cell) is in ``(phase, fuel, cell)``:
+    phase 0 before the pick-up, 1 while carrying; fuel 0 to ``F_max``. Delivered (and fuel 0,
+    stuck for good) is absorbing with value 0. The time step t matters too: the horizon T is
+    finite, so the optimal policy may depend on t.
+
+Transitions
+    From an active state (fuel >= 1), move ``a`` in 1..4 goes to outcome k (the intended
+    direction or one of the two perpendicular drifts) with probability ``probs[k]``, reaching the
+    flat ``(fuel, cell)`` index ``next_state[k, f - 1, c, a - 1] = fuel' * C + cell'``;
+    ``expected_base[f - 1, c, a - 1]`` is the expected move and refuel reward of that move. These
+    arrays do not depend on the task. What does: arriving on the packet in phase 0 picks it up
+    (``r_pick``, phase 1), arriving on the delivery point in phase 1 delivers (``r_deliver``,
+    absorbing).
+
+Policy tables
+    A policy for K tasks is an int array ``table[k, phase, fuel, cell]`` of actions (time-
+    independent), or ``table[k, t, phase, fuel, cell]`` (time-dependent), with moves 1..4 where
+    fuel >= 1 (do-nothing elsewhere); ``dronelib.solve.table_policy.TablePolicy`` flies one.
+
+Values
+    ``values[k, phase, f, cell]``: expected discounted return ``sum_{t<T} gamma^t r_t`` of the
+    T steps from that state at t = 0, the same definition as ``dronelib.env.rollout``'s returns.
+    Backward induction is vectorized over tasks, cells, fuel and actions; the only loop is over
+    the T steps. The carrying phase depends on the task only through the delivery point (and,
+    for a given policy, through that phase's table), so it is solved once per distinct one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.env.moves import OUTCOMES, outcome_probs
+
+
+@dataclass
+class SingleAgentSolution:
+    """Exact finite-horizon values (and optionally the optimal policy) of K single-drone tasks.
+
+    ``values[k, phase, f, cell]`` (see the module docstring); ``policy[k, t, phase, f, cell]``:
+    an optimal action at step t (int8, do-nothing where the drone is out of fuel), or None.
+    """
+
+    config: DeliveryConfig
+    packets: np.ndarray  # (K,) flat cells
+    destinations: np.ndarray  # (K,) flat cells
+    values: np.ndarray
+    policy: np.ndarray | None
+
+    def start_value(self, starts: np.ndarray) -> np.ndarray:
+        """(K,) value of each task from its flat start cell with full fuel."""
+        return self.start_values()[np.arange(len(self.packets)), np.asarray(starts)]
+
+    def start_values(self) -> np.ndarray:
+        """(K, C) value of each task from every start cell with full fuel, in the start phase
+        of the config (carrying when ``start_carrying``)."""
+        return self.values[:, int(self.config.start_carrying), self.config.f_max]
+
+
+def _task_cells(packets, destinations, n_cells: int) -> tuple[np.ndarray, np.ndarray]:
+    packets = np.atleast_1d(np.asarray(packets))
+    dests = np.atleast_1d(np.asarray(destinations))
+    if packets.shape != dests.shape or packets.ndim != 1:
+        raise ValueError("packets and destinations must be 1-D arrays of the same length")
+    return packets.astype(np.int64), dests.astype(np.int64)
+
+
+@dataclass(frozen=True)
+class SingleDroneModel:
+    """The task-independent arrays of one config's single-drone MDP (module docstring)."""
+
+    config: DeliveryConfig
+    next_state: np.ndarray
+    """(3, F, C, 4) flat ``fuel' * C + cell'`` after outcome k of move a from (f, c)."""
+    expected_base: np.ndarray
+    """(F, C, 4) expected move and refuel reward of move a from (f, c)."""
+    probs: np.ndarray
+    """(3,) probability of each outcome: intended, then the two perpendicular drifts."""
+
+    @classmethod
+    def of(cls, config: DeliveryConfig) -> SingleDroneModel:
+        grid = config.grid
+        n_cells, f_max = grid.n_cells, config.f_max
+        moves = OUTCOMES[1:].T  # (3, 4): realized move of outcome k for intended move a
+        next_cell = grid.next_cell[:, moves].transpose(1, 0, 2)  # (3, C, 4)
+        moved = next_cell != np.arange(n_cells)[None, :, None]
+        burn = moved[:, None] if config.fuel_limit else 0  # no fuel limit: moves are free
+        fuel = np.arange(1, f_max + 1)[None, :, None, None] - burn  # (3, F, C, 4)
+        station = grid.fuel.reshape(-1)[next_cell][:, None]
+        refuel = station & (fuel < f_max)
+        fuel = np.where(station, f_max, fuel)
+        probs = outcome_probs(config.p_act)[1]
+        base = config.r_move + config.r_refuel * refuel
+        return cls(
+            config=config,
+            next_state=fuel * n_cells + next_cell[:, None],
+            expected_base=np.tensordot(probs, base, axes=1),
+            probs=probs,
+        )
+
+    def backup(self, arrive: np.ndarray) -> np.ndarray:
+        """(F, C, 4, K) expected value of each move, given arrival values ``arrive``
+        (((F+1) C, K): what landing on each flat (fuel, cell) is worth). Tasks are the last
+        axis so that each gather copies contiguous rows."""
+        out = self.probs[0] * arrive[self.next_state[0]]
+        for k in (1, 2):
+            out += self.probs[k] * arrive[self.next_state[k]]
+        return out + self.expected_base[..., None]
+
+    def _induction(self, packets, dests, carry_dests, carry_of_task, choose):
+        """Backward induction; ``choose(t, q0, q1)`` turns the (F, C, 4, .) move values of
+        each phase into state values (F, C, .) at step t. The carrying phase runs over the
+        columns ``carry_dests`` (U,), task k using column ``carry_of_task[k]``."""
+        cfg = self.config
+        n_cells, f_max, gamma = cfg.grid.n_cells, cfg.f_max, cfg.gamma
+        n_tasks, n_carry = len(packets), len(carry_dests)
+        cells = np.tile(np.arange(n_cells), f_max + 1)[:, None]
+        at_dest = cells == carry_dests[None]  # ((F+1) C, U)
+        at_packet = cells == packets[None]  # ((F+1) C, K)
+        # Values over flat (fuel, cell) x task; fuel 0 (stuck) keeps value 0 throughout.
+        v0 = np.zeros(((f_max + 1) * n_cells, n_tasks))
+        v1 = np.zeros(((f_max + 1) * n_cells, n_carry))
+        for t in range(cfg.horizon - 1, -1, -1):
+            # What arriving somewhere is worth: a delivery ends the drone's episode, a pick-up
+            # switches it to the carrying phase.
+            arrive1 = np.where(at_dest, cfg.r_deliver, gamma * v1)
+            arrive0 = np.where(at_packet, cfg.r_pick + gamma * v1[:, carry_of_task], gamma * v0)
+            value0, value1 = choose(t, self.backup(arrive0), self.backup(arrive1))
+            v1[n_cells:] = value1.reshape(-1, n_carry)
+            v0[n_cells:] = value0.reshape(-1, n_tasks)
+        values = np.stack([v0, v1[:, carry_of_task]]).reshape(2, f_max + 1, n_cells, n_tasks)
+        return values.transpose(3, 0, 1, 2)
+
+    def optimal(self, packets, destinations, with_policy: bool = False) -> SingleAgentSolution:
+        """Optimal values (and with ``with_policy`` an optimal time-dependent policy table) for
+        tasks given as flat cells ``packets[k]``, ``destinations[k]``."""
+        cfg = self.config
+        packets, dests = _task_cells(packets, destinations, cfg.grid.n_cells)
+        unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
+        policy = None
+        if with_policy:
+            shape = (cfg.horizon, 2, cfg.f_max + 1, cfg.grid.n_cells, len(packets))
+            policy = np.zeros(shape, np.int8)
+
+        def best(t, q0, q1):
+            if policy is not None:
+                policy[t, 0, 1:] = q0.argmax(axis=2) + 1
+                policy[t, 1, 1:] = q1.argmax(axis=2)[..., dest_of_task] + 1
+            return q0.max(axis=2), q1.max(axis=2)
+
+        values = self._induction(packets, dests, unique_dests, dest_of_task, best)
+        if policy is not None:
+            policy = np.ascontiguousarray(policy.transpose(4, 0, 1, 2, 3))
+        return SingleAgentSolution(cfg, packets, dests, values, policy)
+
+    def evaluate(self, packets, destinations, table) -> SingleAgentSolution:
+        """The exact values of the policy ``table`` (module docstring: (K, 2, F+1, C) or
+        (K, T, 2, F+1, C) actions) on tasks given as flat cells."""
+        cfg = self.config
+        packets, dests = _task_cells(packets, destinations, cfg.grid.n_cells)
+        table = np.asarray(table)
+        f1, n_cells, k = cfg.f_max + 1, cfg.grid.n_cells, len(packets)
+        timed = table.ndim == 5
+        expected = (k, cfg.horizon, 2, f1, n_cells) if timed else (k, 2, f1, n_cells)
+        if table.shape != expected:
+            raise ValueError(f"table must have shape {expected}, got {table.shape}")
+        moves = table[..., 1:, :].astype(np.int64) - 1  # (K, [T,] 2, F, C) move index 0..3
+        if moves.min(initial=0) < 0 or moves.max(initial=0) > 3:
+            raise ValueError("table must hold moves 1..4 wherever the drone has fuel")
+        moves = np.moveaxis(moves, 0, -1)[..., None, :]  # ([T,] 2, F, C, 1, K)
+        # The carrying phase: one column per distinct (delivery point, carrying table).
+        carrying = moves[:, 1] if timed else moves[1]
+        rows = np.moveaxis(carrying, -1, 0).reshape(k, -1).astype(np.uint8)
+        keyed = np.ascontiguousarray(np.concatenate([dests[:, None].view(np.uint8), rows], 1))
+        # Each row as one opaque byte string: a cheap sort even for time-dependent tables.
+        keys = keyed.view(np.dtype((np.void, keyed.shape[1])))[:, 0]
+        _, first, carry_of_task = np.unique(keys, return_index=True, return_inverse=True)
+        carry = carrying[..., first]
+        before = moves[:, 0] if timed else moves[0]
+
+        def follow(t, q0, q1):
+            m0, m1 = (before[t], carry[t]) if timed else (before, carry)
+            return (
+                np.take_along_axis(q0, m0, axis=2)[:, :, 0],
+                np.take_along_axis(q1, m1, axis=2)[:, :, 0],
+            )
+
+        values = self._induction(packets, dests, dests[first], carry_of_task.ravel(), follow)
+        return SingleAgentSolution(cfg, packets, dests, values, None)
+
+
+def solve_single_agent(
+    config: DeliveryConfig, packets, destinations, with_policy: bool = False
+) -> SingleAgentSolution:
+    """``SingleDroneModel.of(config).optimal(packets, destinations, with_policy)``."""
+    return SingleDroneModel.of(config).optimal(packets, destinations, with_policy)

@@ -1,0 +1,416 @@
+"""The study's pipeline: run the notebooks, then rebuild the README's reproduction table.
+
+    python -m dronelib.study run --profile full|smoke [--only 01 02 ...]
+    python -m dronelib.study report [--results-dir results] [--readme README.md]
+
+Each notebook gets three papermill parameters: ``profile``, ``INTERACTIVE = False`` (no widgets
+headless) and ``out_dir`` (an absolute path:
+the repo root for full, ``<repo>/build/smoke`` for smoke), and writes its figures and its
+results file under ``out_dir`` through ``dronelib.results.StudyRun``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+from dronelib.study.results import CLAIM_IDS, PROFILES
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+NOTEBOOK_FILE = re.compile(r"^(\d{2})_\w+\.ipynb$")
+RESULTS_FILE = re.compile(r"^\d{2}_\w+\.json$")
+TABLE_START = "<!-- reproduction-table:start -->"
+TABLE_END = "<!-- reproduction-table:end -->"
+# Where headless runs keep Jupyter/IPython/matplotlib state, when the Makefile has not said.
+CONFIG_DIRS = {
+    "MPLCONFIGDIR": "matplotlib",
+    "IPYTHONDIR": "ipython",
+    "JUPYTER_CONFIG_DIR": "jupyter",
+    "JUPYTER_DATA_DIR": "jupyter-data",
+    "JUPYTER_RUNTIME_DIR": "jupyter-runtime",
+}
+
+# STUDY.md's claims table: id -> (the paper's claim, where the paper shows it).
+CLAIMS = {
+    "C1": (
+        "a DQN with 56% and one with 15% of the tabular parameter count both learn the 5x5 "
+        "rendezvous; the smaller one later",
+        "Fig. 8",
+    ),
+    "C2": (
+        "grid search of 36 configs (batch 16/32, buffer 128/512/4096, hidden 16/32/64, "
+        "epochs 1/16); best: batch 32, buffer 128, hidden 64, epochs 16",
+        "Table 2, Fig. 9",
+    ),
+    "C3": ("PER converges faster as alpha goes from 0 to 1", "Fig. 10"),
+    "C4": ("deep correction learns 5x5 delivery for 1-4 agents", "Fig. 11"),
+    "C5": (
+        "single agent 10x10 with DQN+PER converges, after 1.2e9 Bellman updates",
+        "Fig. 12a",
+    ),
+    "C6": (
+        "10x10, 3 agents: DQN+PER fails; deep correction converges in < 2e6 Bellman updates",
+        "Fig. 12b",
+    ),
+    "C7": ("10x10, 5 agents: deep correction converges at about 3.5e7 Bellman updates", "Fig. 12b"),
+    "C8": ("curriculum learning beats plain DQN", "Fig. 13"),
+    "C9": (
+        "GA packet distribution beats as-given and random assignment for 2, 3 and 4 agents",
+        "Figs. 14, 15",
+    ),
+    "C10": ("10 agents: GA improves the return by about 15%", "Fig. 16"),
+    "C11": ("GA assignment for 10 agents takes 5.74 min; inference takes milliseconds", "Fig. 17"),
+    "C12": ("10 agents on 10x10 at t = 14: all packets picked, 8 of 10 delivered", "Fig. 18"),
+}
+assert tuple(CLAIMS) == CLAIM_IDS
+
+
+class StudyRunError(RuntimeError):
+    """A notebook failed, or did not write the results file the contract asks for."""
+
+
+# ---------------------------------------------------------------------------------------- run
+
+
+def find_notebooks(notebooks_dir: Path, only=None) -> list[Path]:
+    """``NN_*.ipynb`` in ``notebooks_dir`` by number; ``only`` keeps numbers like "01" or 1."""
+    found = {}
+    for path in sorted(notebooks_dir.glob("*.ipynb")):
+        match = NOTEBOOK_FILE.match(path.name)
+        if match:
+            found.setdefault(match.group(1), []).append(path)
+    duplicated = {number: paths for number, paths in found.items() if len(paths) > 1}
+    if duplicated:
+        raise StudyRunError(f"two notebooks share a number: {duplicated}")
+    if only is None:
+        return [found[number][0] for number in sorted(found)]
+    wanted = [f"{int(str(item).split('_')[0]):02d}" for item in only]
+    missing = [number for number in wanted if number not in found]
+    if missing:
+        raise StudyRunError(f"no notebook numbered {missing} in {notebooks_dir}")
+    return [found[number][0] for number in sorted(set(wanted))]
+
+
+@contextlib.contextmanager
+def kernel_environment(repo_root: Path):
+    """Let kernels import the working tree's dronelib and keep their state out of ``$HOME``."""
+    saved = dict(os.environ)
+    # The repo under run first, then the tree this runner comes from (they differ in tests).
+    paths = [str(repo_root), str(REPO_ROOT), *os.environ.get("PYTHONPATH", "").split(os.pathsep)]
+    os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(path for path in paths if path))
+    for variable, folder in CONFIG_DIRS.items():
+        os.environ.setdefault(variable, str(repo_root / "build" / ".config" / folder))
+    try:
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def output_root(profile: str, repo_root: Path) -> Path:
+    """Full results go to the repo root (committed); smoke results stay under build/smoke."""
+    return repo_root if profile == "full" else repo_root / "build" / "smoke"
+
+
+def run_one(notebook: Path, profile: str, out_dir: Path, executed: Path) -> None:
+    import papermill  # deferred: `report` and the tests of it need no Jupyter stack
+
+    number = notebook.name[:2]
+    # Stale outputs of an earlier run must not pass for this run's.
+    for old_figure in (out_dir / "figures").glob(f"{number}_*.png"):
+        old_figure.unlink()
+    results_file = out_dir / "results" / f"{notebook.stem}.json"
+    results_file.unlink(missing_ok=True)
+    executed.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        papermill.execute_notebook(
+            str(notebook),
+            str(executed),
+            # Headless: no widgets (a person who opens the notebook gets them by default).
+            parameters={"profile": profile, "out_dir": str(out_dir), "INTERACTIVE": False},
+            kernel_name="python3",
+            language="python",  # notebooks saved without kernel metadata run too
+            cwd=str(notebook.parent),
+            progress_bar=True,
+        )
+    except papermill.PapermillExecutionError as error:
+        raise StudyRunError(
+            f"notebook {notebook.name} failed in cell {error.cell_index} "
+            f"(In [{error.exec_count}]) of {executed}: {error.ename}: {error.evalue}"
+        ) from error
+    if not results_file.is_file():
+        raise StudyRunError(
+            f"notebook {notebook.name} ran but did not write {results_file} "
+            f"(StudyRun's notebook must be {notebook.stem!r}, and write() must be called)"
+        )
+
+
+def run_notebooks(profile: str, only=None, repo_root=None) -> list[dict]:
+    """Execute the notebooks in order; a failing notebook stops the run with StudyRunError."""
+    if profile not in PROFILES:
+        raise ValueError(f"profile must be one of {list(PROFILES)}, got {profile!r}")
+    repo_root = Path(repo_root or REPO_ROOT).resolve()
+    out_dir = output_root(profile, repo_root)
+    notebooks = find_notebooks(repo_root / "notebooks", only)
+    done = []
+    try:
+        with kernel_environment(repo_root):
+            for notebook in notebooks:
+                executed = repo_root / "build" / profile / "notebooks" / notebook.name
+                started = time.perf_counter()
+                run_one(notebook, profile, out_dir, executed)
+                done.append(
+                    {
+                        "notebook": notebook.stem,
+                        "executed": executed,
+                        "results": out_dir / "results" / f"{notebook.stem}.json",
+                        "wall_s": time.perf_counter() - started,
+                    }
+                )
+    finally:
+        print_summary(done, profile, len(notebooks))
+    return done
+
+
+def print_summary(done: list[dict], profile: str, planned: int) -> None:
+    print(f"\n{profile} run: {len(done)} of {planned} notebooks done")
+    for entry in done:
+        print(f"  {entry['notebook']:<32} {entry['wall_s']:9.1f} s")
+    print(f"  {'total':<32} {sum(entry['wall_s'] for entry in done):9.1f} s")
+
+
+# ------------------------------------------------------------------------------------- report
+
+
+def format_value(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, list):
+        return "[" + ", ".join(format_value(item) for item in value) + "]"
+    if isinstance(value, dict):
+        return ", ".join(f"{key}: {format_value(item)}" for key, item in value.items())
+    return str(value)
+
+
+def table_cell(text: str) -> str:
+    return " ".join(str(text).split()).replace("|", "\\|")
+
+
+def load_results(results_dir: Path) -> list[tuple[Path, dict]]:
+    """The notebooks' results files (``NN_*.json``); other JSON, e.g. benchmarks, is not one."""
+    files = sorted(path for path in results_dir.glob("*.json") if RESULTS_FILE.match(path.name))
+    return [(path, json.loads(path.read_text())) for path in files]
+
+
+def claim_row(cid: str, claim: dict | None, source: str) -> str:
+    text, figure = CLAIMS[cid]
+    paper = f"{text} ({figure})"
+    if claim is None:
+        cells = [cid, paper, "not run yet", "", "not run yet", ""]
+    else:
+        extra = format_value(claim.get("paper"))
+        if extra and extra not in paper:  # the results file may repeat STUDY.md's text
+            paper += f"; paper: {extra}"
+        ours = format_value(claim.get("ours"))
+        if claim.get("ci95") is not None:
+            ours += f" (95% CI {format_value(claim['ci95'])})"
+        verdict = claim["verdict"]
+        if claim.get("note"):
+            verdict += f": {claim['note']}"
+        cells = [cid, paper, ours, format_value(claim.get("optimum")), verdict, source]
+    return "| " + " | ".join(table_cell(cell) for cell in cells) + " |"
+
+
+def render_table(results_dir) -> str:
+    """The reproduction table (C1..C12) and the list of results files, as Markdown."""
+    results_dir = Path(results_dir)
+    results = load_results(results_dir)
+    claims, sources = {}, {}
+    for path, data in results:
+        for cid, claim in data.get("claims", {}).items():
+            if cid in claims:
+                raise ValueError(f"claim {cid} is in both {sources[cid]} and {path.name}")
+            claims[cid] = claim
+            sources[cid] = path.name
+    unknown = sorted(set(claims) - set(CLAIMS))
+    if unknown:
+        raise ValueError(f"results carry claims that STUDY.md does not list: {unknown}")
+    lines = [
+        "| claim | paper | ours (95% CI) | exact optimum | verdict | source |",
+        "|---|---|---|---|---|---|",
+    ]
+    for cid in CLAIMS:
+        source = ""
+        if cid in claims:
+            notebook = Path(sources[cid]).stem
+            source = f"`{results_dir.name}/{sources[cid]}` from `notebooks/{notebook}.ipynb`"
+        lines.append(claim_row(cid, claims.get(cid), source))
+    lines += ["", "Results files:", ""]
+    for path, data in results:
+        lines.append(
+            f"- `{results_dir.name}/{path.name}`: profile {data.get('profile')}, "
+            f"wall time {format_value(data.get('wall_s'))} s, seeds {data.get('seeds')}"
+        )
+    if not results:
+        lines.append("- none yet")
+    return "\n".join(lines)
+
+
+BENCH_START, BENCH_END = "<!-- benchmarks:start -->", "<!-- benchmarks:end -->"
+
+#: benchmarks.json key -> (label, unit, format); only the keys present are shown.
+BENCHMARK_ROWS = {
+    "env_agent_steps_per_s": ("delivery env, best batch size", "agent-steps/s", "{:,.0f}"),
+    "sync_vector_env_steps_per_s": ("Gymnasium SyncVectorEnv baseline", "steps/s", "{:,.0f}"),
+    "speedup_vs_sync_vector_env": ("speed-up over SyncVectorEnv", "x", "{:,.0f}"),
+    "train_env_steps_per_s": ("DQN training, 10x10", "env steps/s", "{:,.0f}"),
+    "train_gradient_steps_per_s": ("DQN training, 10x10", "gradient steps/s", "{:,.0f}"),
+    "ga_10_agents_s": ("GA assignment, 10 drones, learned policy", "s", "{:.3g}"),
+    "ga_10_agents_fraction_of_optimum": (
+        "GA assignment, 10 drones: expected return / exact optimum",
+        "fraction",
+        "{:.3f}",
+    ),
+    "hungarian_10_agents_s": (
+        "Hungarian on exact values, 10 drones (solve + assign)",
+        "s",
+        "{:.3g}",
+    ),
+    "hungarian_q_10_agents_s": ("Hungarian on the network's Q, 10 drones", "s", "{:.3g}"),
+    "inference_10_agents_ms": ("joint decision, 10 drones", "ms", "{:.3g}"),
+    "inference_1000_agents_ms": ("joint decision, 1000 drones", "ms", "{:.3g}"),
+}
+
+
+def render_benchmarks(results_dir) -> str:
+    """The headline figures of ``benchmarks.json`` as a Markdown table."""
+    path = Path(results_dir) / "benchmarks.json"
+    if not path.exists():
+        return "No benchmark has been run yet (`make bench`)."
+    data = json.loads(path.read_text())
+    lines = ["| benchmark | figure | unit |", "|---|---|---|"]
+    for key, (label, unit, fmt) in BENCHMARK_ROWS.items():
+        if isinstance(data.get(key), int | float):
+            lines.append(f"| {label} | {fmt.format(data[key])} | {unit} |")
+    machine = data.get("machine")
+    if machine:
+        lines += ["", f"Measured on: {format_value(machine)}; {data.get('date', '')}."]
+    return "\n".join(lines)
+
+
+POLICY_START, POLICY_END = "<!-- drone-policy:start -->", "<!-- drone-policy:end -->"
+
+
+def render_policy(results_dir) -> str:
+    """The drone policy's quality (``05_curriculum.json``, metric ``policy``) and every
+    assignment method as a fraction of the exact optimum (``06_ga.json``, ``assignment``)."""
+    from dronelib.study.assignment import (
+        LABELS,  # imported here: the rest of the report needs no torch
+    )
+
+    results_dir = Path(results_dir)
+    lines = []
+    path = results_dir / "05_curriculum.json"
+    policy = (
+        json.loads(path.read_text()).get("metrics", {}).get("policy") if path.exists() else None
+    )
+    if policy:
+        lo, hi = policy.get("return_ci95", [None, None])
+        lines += [
+            f"Drone policy (`{results_dir.name}/05_curriculum.json`, metric `policy`), over "
+            f"{policy.get('n_tasks')} fixed random 10x10 tasks:",
+            "",
+            "| return (95% CI) | exact optimum | ratio to optimum | success rate | optimal "
+            "success rate | training wall time | Bellman updates |",
+            "|---|---|---|---|---|---|---|",
+            f"| {format_value(policy.get('return_mean'))} ({format_value(lo)} to "
+            f"{format_value(hi)}) | {format_value(policy.get('optimum_mean'))} | "
+            f"{format_value(policy.get('ratio_to_optimum'))} | "
+            f"{format_value(policy.get('success_rate'))} | "
+            f"{format_value(policy.get('optimal_success_rate'))} | "
+            f"{format_value(policy.get('train_wall_s'))} s | "
+            f"{policy.get('bellman_updates', float('nan')):.3g} |",
+        ]
+    path = results_dir / "06_ga.json"
+    table = (
+        json.loads(path.read_text()).get("metrics", {}).get("assignment") if path.exists() else None
+    )
+    if table:
+        counts = list(table)
+        lines += [
+            "",
+            f"Expected return of each assignment method flown by the drone policy, as a fraction "
+            f"of the exact optimum (`{results_dir.name}/06_ga.json`, metric `assignment`):",
+            "",
+            "| method | " + " | ".join(f"{n} drones" for n in counts) + " |",
+            "|---|" + "---|" * len(counts),
+        ]
+        for key, label in LABELS.items():
+            cells = [format_value(table[n].get(key, {}).get("fraction_of_optimum")) for n in counts]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        optimum = [format_value(table[n]["optimum"]["return_mean"]) for n in counts]
+        lines.append("| exact optimum (return) | " + " | ".join(optimum) + " |")
+    return "\n".join(lines) if lines else "Notebooks 05 and 06 have not been run yet."
+
+
+def _replace_between(text: str, start_marker: str, end_marker: str, body: str, where) -> str:
+    start, end = text.find(start_marker), text.find(end_marker)
+    if start < 0 or end < start:
+        raise ValueError(f"{where} needs the lines {start_marker} and then {end_marker}")
+    return f"{text[: start + len(start_marker)]}\n{body}\n{text[end:]}"
+
+
+def update_readme(readme_path, results_dir) -> None:
+    """Replace the text between the README's reproduction-table markers with a fresh table,
+    and between the benchmark and drone-policy markers (when present) with their figures."""
+    readme_path = Path(readme_path)
+    text = readme_path.read_text()
+    text = _replace_between(text, TABLE_START, TABLE_END, render_table(results_dir), readme_path)
+    if BENCH_START in text:
+        body = render_benchmarks(results_dir)
+        text = _replace_between(text, BENCH_START, BENCH_END, body, readme_path)
+    if POLICY_START in text:
+        body = render_policy(results_dir)
+        text = _replace_between(text, POLICY_START, POLICY_END, body, readme_path)
+    readme_path.write_text(text)
+
+
+# ---------------------------------------------------------------------------------------- CLI
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m dronelib.study",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+    run = commands.add_parser("run", help="execute the notebooks with papermill")
+    run.add_argument("--profile", required=True, choices=PROFILES)
+    run.add_argument("--only", nargs="+", metavar="NN", help="notebook numbers, e.g. 01 03")
+    report = commands.add_parser("report", help="rebuild README.md's reproduction table")
+    report.add_argument("--results-dir", type=Path, default=REPO_ROOT / "results")
+    report.add_argument("--readme", type=Path, default=REPO_ROOT / "README.md")
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "run":
+            run_notebooks(args.profile, only=args.only)
+        else:
+            update_readme(args.readme, args.results_dir)
+            print(f"updated the reproduction table in {args.readme}")
+    except (StudyRunError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

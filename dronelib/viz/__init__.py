@@ -1,0 +1,1 @@
+"""Pictures of the study: matplotlib rendering and the notebooks' ipywidgets explorers."""
