@@ -9,6 +9,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 from gymnasium.wrappers.vector import RecordEpisodeStatistics
@@ -22,8 +23,10 @@ from dronelib.env.adapters import (
     GridWorldGymEnv,
 )
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import onehot_observation
+from dronelib.env.encoders import encode, obs_size, onehot_observation
 from dronelib.env.tabular import GridWorld
+from dronelib.learn.policy import QPolicy, load_q_network
+from dronelib.study.pipeline import REPO_ROOT
 
 NOOP, UP, DOWN, LEFT, RIGHT = range(5)
 MOVING = np.array([0, 1, 1, 1, 1], np.int8)
@@ -45,6 +48,7 @@ def random_valid(rng: np.random.Generator, mask: np.ndarray) -> np.ndarray:
     [
         ("dronelib/Delivery-v0", {"obs": "raw"}),
         ("dronelib/Delivery-v0", {"obs": "onehot"}),
+        ("dronelib/Delivery-v0", {"obs": "relative"}),
         ("dronelib/Delivery5x5-v0", {"obs": "raw"}),
         ("dronelib/GridWorld-v0", {}),
         ("dronelib/GridWorld-v0", {"map": "gridworld_5x5"}),
@@ -158,6 +162,48 @@ def test_gym_env_onehot_is_the_encoding_of_the_raw_state():
         np.testing.assert_array_equal(o_hot, onehot_observation(o_raw, 10, 10, 10))
         o_raw = raw.step(action)[0]
         o_hot = hot.step(action)[0]
+
+
+@pytest.mark.parametrize("obs", ["onehot", "relative"])
+def test_every_adapter_encodes_like_the_study(obs):
+    def code(state):
+        return encode(np.asarray(state), obs, 10, 10, 10)
+
+    raw, coded = DeliveryGymEnv(), DeliveryGymEnv(obs=obs)
+    assert coded.observation_space.shape == (obs_size(obs, 10, 10, 10),)
+    o_raw, _ = raw.reset(seed=3)
+    o_coded, _ = coded.reset(seed=3)
+    np.testing.assert_array_equal(o_coded, code(o_raw))
+    assert coded.observation_space.contains(o_coded)
+    vec = DeliveryVectorEnv(2, obs=obs)
+    obs_v, _ = vec.reset(seed=1)
+    np.testing.assert_array_equal(obs_v, code(vec.core.state()[:, 0]))
+    par = DeliveryParallelEnv(DeliveryConfig(n_agents=2), obs=obs)
+    obs_p, _ = par.reset(seed=2)
+    np.testing.assert_array_equal(obs_p["drone_1"], code(par.core.state()[0, 1]))
+
+
+def test_the_study_drone_policy_flies_in_the_gymnasium_env():
+    """The committed drone policy (relative encoding), flown greedily through the Gymnasium
+    env, takes the actions and earns the return it does on the study's own env."""
+    net, delivery, meta = load_q_network(REPO_ROOT / "models" / "drone_policy.pt")
+    assert meta["obs"] == "relative"
+    env = DeliveryGymEnv(delivery, obs="relative")
+    core = DeliveryEnv(delivery, batch_size=1, seed=11)
+    policy = QPolicy(net, delivery, "relative")
+    obs, info = env.reset(seed=11)
+    done, total = False, 0.0
+    while not done:
+        with torch.no_grad():
+            q = net(torch.as_tensor(obs)[None]).numpy()[0]
+        action = int(np.where(info["action_mask"].astype(bool), q, -np.inf).argmax())
+        assert action == policy.act(core)[0, 0]
+        obs, reward, terminated, truncated, info = env.step(action)
+        core_reward = core.step(np.array([[action]]))[0][0]
+        assert reward == core_reward
+        total += reward
+        done = terminated or truncated
+    assert np.array_equal(env.core.state(), core.state())
 
 
 def test_gym_env_rejects_invalid_actions():

@@ -29,3 +29,18 @@ def check_bool(name: str, value) -> bool:
     if isinstance(value, bool | np.bool_):
         return bool(value)
     raise ValueError(f"{name} must be True or False, got {value!r}")
+
+
+def check_indices(indices, capacity: int, name: str = "indices") -> np.ndarray:
+    """``indices`` as a flat int64 array, or a ValueError naming ``name`` if any is invalid."""
+    arr = np.asarray(indices)
+    if arr.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if arr.dtype.kind not in "iu":
+        raise ValueError(f"{name} must be integers, got dtype {arr.dtype}")
+    arr = arr.astype(np.int64, copy=False).ravel()
+    if arr.min() < 0 or arr.max() >= capacity:
+        raise ValueError(
+            f"{name} must be in [0, {capacity}), got values in [{arr.min()}, {arr.max()}]"
+        )
+    return arr

@@ -1,14 +1,16 @@
 """Gymnasium and PettingZoo interfaces over the study's environments.
 
-The adapters add no dynamics: every transition is made by ``dronelib.delivery.DeliveryEnv`` or
-drawn from ``dronelib.tabular.GridWorld.table()``, so their returns are the study's returns.
+The adapters add no dynamics: every transition is made by ``dronelib.env.delivery.DeliveryEnv`` or
+drawn from ``dronelib.env.tabular.GridWorld.table()``, so their returns are the study's returns.
 
 ``DeliveryGymEnv`` (``gymnasium.Env``, id ``"dronelib/Delivery-v0"``)
     One drone (``DeliveryConfig`` with ``n_agents = 1``). Actions: ``Discrete(5)``, ``0`` do
     nothing, ``1`` up, ``2`` down, ``3`` left, ``4`` right; ``info["action_mask"]`` (int8, 5) is
     ``[0, 1, 1, 1, 1]`` while the drone can fly and ``[1, 0, 0, 0, 0]`` once it is done.
     Observations: ``obs="raw"`` the eq. 16 vector ``x, y, f, px, py, dx, dy`` as int64 with
-    ``-1`` sentinels; ``obs="onehot"`` its float32 one-hot code (``dronelib.encoders``).
+    ``-1`` sentinels; ``obs="onehot"`` its float32 one-hot code, ``obs="relative"`` the one-hot code
+    plus one-hot offsets to the packet and the delivery point (the study's drone policy's
+    encoding, so that policy flies here as it was trained; ``dronelib.env.encoders``).
     Rewards: eq. 19, with each term in ``info`` (``reward_deliver``, ``reward_pick``,
     ``reward_refuel``, ``reward_move``). Episode end: *terminated* when the drone has delivered
     or is out of fuel, *truncated* at the horizon ``T``. ``reset(options=...)`` takes an
@@ -25,11 +27,12 @@ drawn from ``dronelib.tabular.GridWorld.table()``, so their returns are the stud
 
 ``DeliveryParallelEnv`` (``pettingzoo.ParallelEnv``)
     ``n`` drones ``"drone_0"`` .. ``"drone_{n-1}"``. Each agent observes its own eq. 16 vector
-    (raw or one-hot), because drones do not interact: a drone's optimal action depends on its
-    own state only, which is what the utility decomposition ``Q = sum_i Q_i(s_i, a_i)`` uses;
-    ``state()`` gives the joint (n * 7,) vector for centralised critics such as the deep
-    correction. Reward of an agent: its own sum of the eq. 19 terms. An agent *terminates* when
-    its drone is done and leaves ``agents``; every remaining agent is *truncated* at ``T``.
+    (raw, one-hot or relative), because drones do not interact: a drone's optimal action
+    depends on its own state only, which is what the utility decomposition
+    ``Q = sum_i Q_i(s_i, a_i)`` uses; ``state()`` gives the joint (n * 7,) vector for
+    centralised critics such as the deep correction. Reward of an agent: its own sum of the
+    eq. 19 terms. An agent *terminates* when its drone is done and leaves ``agents``; every
+    remaining agent is *truncated* at ``T``.
 
 ``GridWorldGymEnv`` (``gymnasium.Env``, id ``"dronelib/GridWorld-v0"``)
     The grid world of Fig. 3a. Observation: the state index (``Discrete(n_states)``). Actions:
@@ -64,9 +67,10 @@ from gymnasium.vector.utils import batch_space
 from pettingzoo import ParallelEnv
 
 from dronelib.env.delivery import REWARD_TERMS, DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import onehot_observation, onehot_size
+from dronelib.env.encoders import OBS_KINDS, encode, obs_size
 from dronelib.env.moves import N_ACTIONS, NOOP
 from dronelib.env.tabular import GridWorld
+from dronelib.env.text import text_delivery
 
 __all__ = [
     "DeliveryGymEnv",
@@ -76,7 +80,6 @@ __all__ = [
     "register_envs",
 ]
 
-OBS_KINDS = ("raw", "onehot")
 INVALID_ACTION_MODES = ("raise", "random")
 TASK_KEYS = ("starts", "packets", "destinations")
 _TERM_KEYS = tuple(f"reward_{term}" for term in REWARD_TERMS)
@@ -108,10 +111,11 @@ def _check_choice(name: str, value, choices) -> str:
 
 
 def _observation_space(cfg: DeliveryConfig, obs: str) -> spaces.Box:
-    """The Box of one drone's observation: eq. 16 (int64) or its one-hot code (float32)."""
+    """The Box of one drone's observation: eq. 16 (int64), or a float32 0/1 code of it
+    (``onehot``, or ``relative``: one-hot plus the offsets to the packet and delivery point)."""
     g = cfg.grid
-    if obs == "onehot":
-        size = onehot_size(g.width, g.height, cfg.f_max)
+    if obs != "raw":
+        size = obs_size(obs, g.width, g.height, cfg.f_max)
         return spaces.Box(0.0, 1.0, shape=(size,), dtype=np.float32)
     w, h = g.width - 1, g.height - 1
     # x, y and f are never sentinels; packet and delivery cells are -1 once done.
@@ -122,9 +126,9 @@ def _observation_space(cfg: DeliveryConfig, obs: str) -> spaces.Box:
 
 def _encode(state: np.ndarray, cfg: DeliveryConfig, obs: str) -> np.ndarray:
     """(..., 7) int64 states to observations of ``_observation_space`` (always a new array)."""
-    if obs == "onehot":
-        return onehot_observation(state, cfg.grid.width, cfg.grid.height, cfg.f_max)
-    return np.array(state, dtype=np.int64)
+    if obs == "raw":
+        return np.array(state, dtype=np.int64)
+    return encode(state, obs, cfg.grid.width, cfg.grid.height, cfg.f_max)
 
 
 def _check_action_values(actions: np.ndarray, what: str) -> None:
@@ -187,10 +191,10 @@ class DeliveryGymEnv(gymnasium.Env):
 
     Args:
         config: a ``DeliveryConfig`` with ``n_agents = 1``, or None for the defaults.
-        obs: ``"raw"`` (eq. 16, int64) or ``"onehot"`` (float32).
+        obs: ``"raw"`` (eq. 16, int64), ``"onehot"`` or ``"relative"`` (float32).
         invalid_action: ``"raise"`` or ``"random"`` (module docstring, "Invalid actions").
         render_mode: None or ``"ansi"`` (``render()`` returns the text picture of
-            ``dronelib.render.text_delivery``).
+            ``dronelib.env.text.text_delivery``).
         **overrides: ``DeliveryConfig`` fields, e.g. ``map="delivery_5x5"``, ``f_max=5``.
     """
 
@@ -252,10 +256,6 @@ class DeliveryGymEnv(gymnasium.Env):
         """The episode as text (``render_mode="ansi"``); None without a render mode."""
         if self.render_mode != "ansi":
             return None
-        from dronelib.viz.render import (
-            text_delivery,  # matplotlib-heavy module: imported on first use
-        )
-
         return text_delivery(self.core, 0)
 
 
@@ -383,8 +383,6 @@ class DeliveryVectorEnv(VectorEnv):
         """One text picture per episode (``render_mode="ansi"``); None without a render mode."""
         if self.render_mode != "ansi":
             return None
-        from dronelib.viz.render import text_delivery
-
         return tuple(text_delivery(self.core, b) for b in range(self.num_envs))
 
 
@@ -505,8 +503,6 @@ class DeliveryParallelEnv(ParallelEnv):
         """The episode as text (``render_mode="ansi"``); None without a render mode."""
         if self.render_mode != "ansi":
             return None
-        from dronelib.viz.render import text_delivery
-
         return text_delivery(self.core, 0)
 
 

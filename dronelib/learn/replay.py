@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from dronelib.common.checks import check_int
-from dronelib.learn.sumtree import SumTree, _as_indices
+from dronelib.common.checks import check_indices, check_int
+from dronelib.learn.sumtree import SumTree
 
 _FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "next_mask")
 
@@ -231,7 +231,7 @@ class ReplayBuffer:
         self._check_update(indices, td_errors)
 
     def _check_update(self, indices, td_errors) -> tuple[np.ndarray, np.ndarray]:
-        idx = _as_indices(indices, self._size if self._size else 1)
+        idx = check_indices(indices, self._size if self._size else 1)
         if self._size == 0 and idx.size:
             raise ValueError("indices must be written slots, and the buffer is empty")
         td = np.asarray(td_errors, dtype=np.float64).ravel()

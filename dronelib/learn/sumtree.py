@@ -14,20 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def _as_indices(indices, capacity: int, name: str = "indices") -> np.ndarray:
-    """``indices`` as a flat int64 array, or a ValueError naming ``name`` if any is invalid."""
-    arr = np.asarray(indices)
-    if arr.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    if arr.dtype.kind not in "iu":
-        raise ValueError(f"{name} must be integers, got dtype {arr.dtype}")
-    arr = arr.astype(np.int64, copy=False).ravel()
-    if arr.min() < 0 or arr.max() >= capacity:
-        raise ValueError(
-            f"{name} must be in [0, {capacity}), got values in [{arr.min()}, {arr.max()}]"
-        )
-    return arr
+from dronelib.common.checks import check_indices
 
 
 class SumTree:
@@ -67,7 +54,7 @@ class SumTree:
     def get(self, indices) -> np.ndarray:
         """Float64 priorities of leaves ``indices`` (same shape as ``indices``)."""
         shape = np.shape(indices)
-        flat = _as_indices(indices, self._capacity)
+        flat = check_indices(indices, self._capacity)
         return self._sum[self._n_leaves + flat].reshape(shape)
 
     def set(self, indices, priorities) -> None:
@@ -75,7 +62,7 @@ class SumTree:
 
         With repeated indices the last write wins, as a sequence of single writes would.
         """
-        idx = _as_indices(indices, self._capacity)
+        idx = check_indices(indices, self._capacity)
         pri = np.asarray(priorities, dtype=np.float64)
         try:
             pri = np.broadcast_to(pri, np.shape(indices)).ravel()
