@@ -1,7 +1,7 @@
 """Replay throughput: add_batch, and sample + update_priorities, in transitions per second.
 
 Prints a table for the uniform and prioritized buffers at capacity 1e5 and 1e6, batch 256.
-Observations are the raw delivery state (7 float32 values, ``dronelib.encoders``). Each figure
+Observations are the raw delivery state (7 float32 values, ``dronelib.env.encoders``). Each figure
 is the best of a few repeats, so a busy machine shows less of its noise. Writes no file.
 
 Run: ``python benchmarks/replay_throughput.py``

@@ -1,6 +1,6 @@
 """Packet-assignment baselines for the GA (paper Figs. 14-16) and their batched evaluation.
 
-Each baseline maps a ``dronelib.ga.Scenario`` to ``perm`` (n,): drone i carries packet
+Each baseline maps a ``dronelib.assign.scenario.Scenario`` to ``perm`` (n,): drone i carries packet
 ``perm[i]``. ``as_given`` and ``random_assignment`` are the paper's baselines; ``greedy_nearest``
 is a cheap heuristic; ``hungarian_on_values`` solves the linear assignment problem on any value
 matrix (e.g. a policy's own Q estimates), and ``exact_optimal`` on the exact single-drone values,
@@ -103,8 +103,9 @@ def evaluate_assignments(
     batched env (split by scenarios above ``max_episodes`` episodes). Rollout r of scenario s
     uses the same drift draws for every method (common random numbers, so differences between
     methods are paired), drawn from ``[seed, s]``, so results do not depend on the chunking.
-    ``policy``: an object with ``act(env)`` or a factory ``policy(env)`` (see ``dronelib.ga``);
-    a factory such as ``exact_policy`` solves every episode's tasks, so keep chunks small for it.
+    ``policy``: an object with ``act(env)`` or a factory ``policy(env)`` (see
+    ``dronelib.assign.ga``); a factory such as ``exact_policy`` solves every episode's tasks, so
+    keep chunks small for it.
     """
     names = list(perms_by_method)
     s_count = len(scenarios)

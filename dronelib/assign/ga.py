@@ -19,8 +19,8 @@ Common random numbers
     rather than a frozen first sample, and two chromosomes are compared on the same K noise
     streams, which removes most of the noise from their difference. The price: the GA optimizes
     the average over these K streams, so the winner's fitness is biased upwards; judge it on
-    fresh rollouts (``dronelib.assignment.evaluate_assignments``) or exact values. A stochastic
-    policy's own random choices are not covered.
+    fresh rollouts (``dronelib.assign.baselines.evaluate_assignments``) or exact values. A
+    stochastic policy's own random choices are not covered.
 
 Operators
     Rank-based parent selection (probability proportional to the fitness rank), order-one

@@ -16,8 +16,8 @@ Actions (per drone, 4.1.2)
 
 Observations (eq. 16)
     ``state()`` is (B, n, 7) int64: ``x, y, f, px, py, dx, dy`` per drone, with ``px = py = -1``
-    once the packet is picked up and ``dx = dy = -1`` once delivered. ``dronelib.encoders`` turns
-    it into the raw float vector or the one-hot encoding used by networks.
+    once the packet is picked up and ``dx = dy = -1`` once delivered. ``dronelib.env.encoders``
+    turns it into the raw float vector or the one-hot encoding used by networks.
 
 Dynamics (4.1.3)
     Fuel drops by 1 only when the drone changes cell. On a fuel station fuel becomes ``F_max``.
@@ -64,7 +64,7 @@ class DeliveryConfig:
     """Every constant of the delivery problem; defaults follow STUDY.md."""
 
     map: GridMap | str = "delivery_10x10"
-    """GridMap, template name (see ``dronelib.maps.TEMPLATES``) or ASCII map text."""
+    """GridMap, template name (see ``dronelib.env.maps.TEMPLATES``) or ASCII map text."""
     n_agents: int = 1
     """Number of drones, each with its own packet."""
     f_max: int | None = None

@@ -3,7 +3,7 @@
 Grid world (Fig. 3a)
     Description: one agent on a grid with blocked cells, a ``G`` goal (+1) and a ``P`` penalty
     (-1) cell, both terminal. Actions: ``0`` do nothing, ``1`` up, ``2`` down, ``3`` left,
-    ``4`` right, all always allowed; moves slip as in ``dronelib.moves``. Observations: the
+    ``4`` right, all always allowed; moves slip as in ``dronelib.env.moves``. Observations: the
     index of the agent's free cell (row-major over free cells). Rewards: ``step_reward = -0.04``
     every step, plus +1 / -1 on entering the goal / penalty. Episode end: on reaching G or P.
     Arguments: ``map`` (default AIMA 4x3), ``p_act``, ``gamma`` (1.0 works: every optimal

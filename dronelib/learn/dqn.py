@@ -3,7 +3,7 @@
 Read top to bottom: the config, the network, the two pure pieces the tests pin down (masked
 action selection and the TD target), n-step assembly, the training loop, checkpoints.
 
-The learner trains on any task of ``dronelib.tasks`` (batched episodes, joint actions, action
+The learner trains on any task of ``dronelib.learn.tasks`` (batched episodes, joint actions, action
 masks). Each loop iteration steps ``num_envs`` episodes at once with one network forward; an
 "env step" is one transition, so a loop iteration adds ``num_envs`` of them.
 

@@ -46,7 +46,7 @@ class QPolicy:
     """Greedy policy of a single-drone Q-network (5 outputs), applied to every drone.
 
     ``obs`` is the encoding the network was trained on (one of ``OBS_KINDS``, as in
-    ``dronelib.tasks.DeliveryTask`` with one drone). The network is only read (no mode change,
+    ``dronelib.learn.tasks.DeliveryTask`` with one drone). The network is only read (no mode change,
     no gradients), so a training loop can keep using it.
     """
 

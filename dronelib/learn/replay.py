@@ -2,7 +2,7 @@
 
 Storage is separate from sampling: :class:`ReplayBuffer` keeps transitions in preallocated
 numpy arrays and samples uniformly; :class:`PrioritizedReplayBuffer` keeps the same storage and
-samples through a :class:`~dronelib.sumtree.SumTree`.
+samples through a :class:`~dronelib.learn.sumtree.SumTree`.
 
 A transition stores ``terminated``, not ``truncated``: a transition cut by a time limit still
 bootstraps from ``next_obs``, so the learner's target is

@@ -1,7 +1,7 @@
 """A vectorized float64 sum tree for proportional prioritized replay (STUDY.md, "PER").
 
 In the style of Dopamine's numpy sum tree: the tree only stores priorities and answers
-prefix-sum queries; the transitions live in :mod:`dronelib.replay`. Every batch operation is a
+prefix-sum queries; the transitions live in :mod:`dronelib.learn.replay`. Every batch operation is a
 numpy expression per tree level, so a call costs ``O(batch * log2(capacity))`` with no Python
 loop per item.
 

@@ -127,11 +127,11 @@ class DeliveryTask(_EnvTask):
     """Delivery by drone (Section 4) on ``DeliveryEnv``, the n drones as one joint agent.
 
     Observation: the concatenation of each drone's encoding (``obs`` one of
-    ``dronelib.encoders.OBS_KINDS``). Joint action ``a = sum_i a_i 5**i`` (5 actions for one
+    ``dronelib.env.encoders.OBS_KINDS``). Joint action ``a = sum_i a_i 5**i`` (5 actions for one
     drone); the joint mask is allowed where every drone's own action is allowed.
 
     ``relabel`` (one drone only): the fraction of each sampled training batch whose transitions
-    get random new tasks (``dronelib.relabel``); the replay then stores eq. 16 states
+    get random new tasks (``dronelib.learn.relabel``); the replay then stores eq. 16 states
     (``replay_state``) and ``prepare_batch`` relabels and encodes them.
     """
 
@@ -183,7 +183,7 @@ class DeliveryTask(_EnvTask):
 
     def prepare_batch(self, batch: dict, rng: np.random.Generator) -> dict:
         """A sampled batch of stored states made ready for the network: a ``relabel`` fraction
-        of its transitions gets random new tasks (``dronelib.relabel``), then every state is
+        of its transitions gets random new tasks (``dronelib.learn.relabel``), then every state is
         encoded. Only used when ``relabel > 0`` (one-step transitions)."""
         state = batch["obs"].astype(np.int64)
         rows = rng.random(len(state)) < self.relabel

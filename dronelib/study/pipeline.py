@@ -6,7 +6,7 @@
 Each notebook gets three papermill parameters: ``profile``, ``INTERACTIVE = False`` (no widgets
 headless) and ``out_dir`` (an absolute path:
 the repo root for full, ``<repo>/build/smoke`` for smoke), and writes its figures and its
-results file under ``out_dir`` through ``dronelib.results.StudyRun``.
+results file under ``out_dir`` through ``dronelib.study.results.StudyRun``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Text and matplotlib renderings of the problems, in the style of the paper's Figs. 3, 4 and 18.
 
 Every function here is plain: it takes an environment (or a problem and its values) and draws it,
-so figures never need widgets (``dronelib.widgets`` only wraps these).
+so figures never need widgets (``dronelib.viz.widgets`` only wraps these).
 
 Delivery pictures (Figs. 4, 18)
     Row 0 at the top, ``(x, y)`` = (column, row). Blocked cells are dark, fuel stations pale

@@ -1,6 +1,6 @@
 """ipywidgets explorers for the notebooks (used only when ``INTERACTIVE`` is on).
 
-They only wrap the plain drawing functions of ``dronelib.render``: no figure of the study needs
+They only wrap the plain drawing functions of ``dronelib.viz.render``: no figure of the study needs
 them. Each explorer returns an ``ipywidgets.VBox`` whose ``controls`` attribute maps names to its
 widgets, so that tests (and curious users) can drive it programmatically. Pictures are PNGs in an
 ``ipywidgets.Image``, which renders the same in JupyterLab, in Voila and headless.
