@@ -377,6 +377,21 @@ def _value_text(value: float) -> str:
     return f"{value:.3f}" if abs(value) < 10 else f"{value:.1f}"
 
 
+def _value_image(ax, on_grid: np.ndarray, cmap, norm, colorbar: bool) -> None:
+    """Values per cell as a colour image under the board, with an optional V* colour bar."""
+    h, w = on_grid.shape
+    image = ax.imshow(
+        on_grid,
+        cmap=cmap,
+        norm=norm,
+        extent=(-0.5, w - 0.5, h - 0.5, -0.5),
+        zorder=0.5,
+        interpolation="nearest",
+    )
+    if colorbar:
+        ax.figure.colorbar(image, ax=ax, fraction=0.046, pad=0.03, label="V*(s)")
+
+
 def draw_gridworld(ax, gridworld, values=None, policy=None, title=None, colorbar: bool = True):
     """The grid world of Fig. 3a: blocked cells, goal (+1) and penalty (-1) cells, values and
     policy arrows (``1`` up, ``2`` down, ``3`` left, ``4`` right, ``0`` a dot).
@@ -384,7 +399,6 @@ def draw_gridworld(ax, gridworld, values=None, policy=None, title=None, colorbar
     ``values`` and ``policy`` are per state (``value_iteration``'s V and policy). Returns ``ax``.
     """
     grid = gridworld.grid
-    w, h = grid.width, grid.height
     cell_pt = _draw_board(ax, grid, fuel_letter=False)
     terminal = set(gridworld.goal_states) | set(gridworld.penalty_states)
     live = np.array([s not in terminal for s in range(gridworld.n_states)])
@@ -396,16 +410,7 @@ def draw_gridworld(ax, gridworld, values=None, policy=None, title=None, colorbar
         lo, hi = np.nanmin(shown), np.nanmax(shown)
         norm = Normalize(lo, hi if hi > lo else lo + 1e-9)
         cmap = colormaps["Blues"]
-        image = ax.imshow(
-            gridworld.values_on_grid(shown),
-            cmap=cmap,
-            norm=norm,
-            extent=(-0.5, w - 0.5, h - 0.5, -0.5),
-            zorder=0.5,
-            interpolation="nearest",
-        )
-        if colorbar:
-            ax.figure.colorbar(image, ax=ax, fraction=0.046, pad=0.03, label="V*(s)")
+        _value_image(ax, gridworld.values_on_grid(shown), cmap, norm, colorbar)
     if policy is not None:
         policy = np.asarray(policy)
         if policy.shape != (gridworld.n_states,):
@@ -509,16 +514,7 @@ def draw_rendezvous_values(ax, rendezvous, V, fixed_agent_cell=None, title=None,
     cell_pt = _draw_board(ax, grid, fuel_letter=False)
     cmap = colormaps["viridis"]
     norm = Normalize(np.nanmin(values), max(np.nanmax(values), np.nanmin(values) + 1e-9))
-    image = ax.imshow(
-        on_grid,
-        cmap=cmap,
-        norm=norm,
-        extent=(-0.5, w - 0.5, h - 0.5, -0.5),
-        zorder=0.5,
-        interpolation="nearest",
-    )
-    if colorbar:
-        ax.figure.colorbar(image, ax=ax, fraction=0.046, pad=0.03, label="V*(s)")
+    _value_image(ax, on_grid, cmap, norm, colorbar)
     font = max(6.0, min(11.0, 0.2 * cell_pt))
     for c in range(n_cells):
         x, y = cells[c]
