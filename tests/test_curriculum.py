@@ -13,6 +13,7 @@ from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.learn import curriculum as cur
 from dronelib.learn.curriculum import (
     CurriculumConfig,
+    CurriculumRunConfig,
     level_configs,
     level_dqn_configs,
     load_or_train,
@@ -108,6 +109,22 @@ def test_level_budgets_seeds_and_exploration():
         TINY.with_(level_steps=(200, 120))
     with pytest.raises(ValueError, match="entries"):
         TINY.with_(thresholds=(0.9,))
+
+
+def test_config_checks_name_the_field_and_the_allowed_values():
+    for changes, message in (
+        (dict(level_steps=(80, 0)), r"level_steps\[1\] must be an integer >= 1"),
+        (dict(thresholds=(0.9, -0.1)), r"thresholds\[1\] must be in \[0.0, inf\]"),
+        (dict(level_eps_start=(1.5, 0.2)), r"level_eps_start\[0\] must be in \[0.0, 1.0\]"),
+        (dict(curriculum="no"), "curriculum must be True or False"),
+        (dict(eval_tasks=0), "eval_tasks must be an integer >= 1"),
+        (dict(dqn={"total_env_steps": 1}), "leave env steps"),
+        (dict(obs="pixels"), "obs must be one of"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            TINY.with_(**changes)
+    with pytest.raises(ValueError, match="dqn must be a DQNConfig"):
+        CurriculumConfig(dqn=dataclasses.asdict(TINY_DQN))
 
 
 # ------------------------------------------------------------------------------- promotion
@@ -228,31 +245,19 @@ def test_load_or_train_loads_on_a_matching_hash_and_retrains_otherwise(tmp_path,
 
 
 def test_run_curriculum_for_sweeps(tmp_path):
-    config = {
-        **{k: v for k, v in TINY.to_dict().items() if k != "dqn"},
-        "dqn": dataclasses.asdict(TINY_DQN),
-        "model_path": str(tmp_path / "p.pt"),
-    }
+    config = CurriculumRunConfig(TINY, model_path=str(tmp_path / "p.pt"))
     row = run_curriculum(config, 0)
     assert (tmp_path / "p.pt").is_file() and not row["loaded"]
     assert row["final"]["env_steps"] == TINY_DQN.total_env_steps
+    assert row["curriculum_hash"] == TINY.with_(dqn={"seed": 0}).hash()
     assert set(row["state_dict"]) == set(weights(read_policy(tmp_path / "p.pt")[0]))
     assert run_curriculum(config, 0)["loaded"]  # seed 0's run is now read from the file
     assert not run_curriculum(config, 1)["loaded"]  # other seeds always train
-
-
-def test_study_config_profiles_share_the_learner_and_differ_in_size():
-    full, smoke = cur.study_config("full"), cur.study_config("smoke")
-    assert full.dqn.total_env_steps == cur.STUDY_PROFILES["full"]["total_env_steps"]
-    assert smoke.dqn.total_env_steps < full.dqn.total_env_steps
-    same = ("hidden", "lr", "batch_size", "prioritized", "double_dqn", "n_step", "num_envs")
-    assert all(getattr(full.dqn, k) == getattr(cur.STUDY_DQN, k) for k in same)
-    assert all(getattr(smoke.dqn, k) == getattr(cur.STUDY_DQN, k) for k in same)
-    assert cur.study_config("full").hash() == full.hash() != cur.study_config("full", 1).hash()
-    with pytest.raises(ValueError, match="profile must be one of"):
-        cur.study_config("medium")
-    with pytest.raises(ValueError, match="obs must be one of"):
-        full.with_(obs="pixels")
+    assert not run_curriculum(CurriculumRunConfig(TINY), 0)["loaded"]  # no file: it trains
+    with pytest.raises(ValueError, match="curriculum must be a CurriculumConfig"):
+        CurriculumRunConfig(TINY.to_dict())
+    with pytest.raises(ValueError, match="model_seed must be an integer >= 0"):
+        CurriculumRunConfig(TINY, model_seed=-1)
 
 
 def test_policy_path_is_under_models(tmp_path):

@@ -1,5 +1,5 @@
-"""Notebook 03's library side: curve aggregation, steps to a threshold, the C3 rule, the ratio
-interval, a tiny rendezvous run through run_sweep, and saved single-drone networks."""
+"""Notebook 03's library side: the C3 rule, the ratio interval, single-drone training and saved
+single-drone networks (its rendezvous runs and curves: test_rendezvous.py, test_curves.py)."""
 
 from __future__ import annotations
 
@@ -13,47 +13,6 @@ from dronelib.learn.dqn import DQNConfig, QNetwork
 from dronelib.learn.policy import QPolicy, load_q_network, save_q_network
 from dronelib.solve.taskset import TaskSet
 from dronelib.study import per
-from dronelib.study.sweeps import run_sweep
-
-
-def log_of(xs, ys, y="greedy_return"):
-    return [{"env_steps": x, "bellman_updates": 10 * x, y: v} for x, v in zip(xs, ys, strict=True)]
-
-
-def test_curve_band_mean_and_interval():
-    logs = [log_of([0, 10, 20], [0.0, 1.0, 2.0]), log_of([0, 10, 20], [2.0, 3.0, 4.0])]
-    band = per.curve_band(logs, "env_steps", "greedy_return")
-    np.testing.assert_array_equal(band["x"], [0, 10, 20])
-    np.testing.assert_allclose(band["mean"], [1.0, 2.0, 3.0])
-    half = 12.706204736 * np.sqrt(2.0) / np.sqrt(2)  # t(0.975, 1) * sd / sqrt(n)
-    np.testing.assert_allclose(band["hi"] - band["mean"], half, rtol=1e-6)
-    # Another grid: interpolated, and clipped to what every run covers.
-    short = log_of([0, 10], [0.0, 1.0])
-    band = per.curve_band([logs[0], short], "env_steps", "greedy_return")
-    np.testing.assert_array_equal(band["x"], [0, 10])
-    band = per.curve_band(logs, "env_steps", "greedy_return", grid=[5])
-    np.testing.assert_allclose(band["mean"], [1.5])
-    one = per.curve_band(logs[:1], "env_steps", "greedy_return")
-    np.testing.assert_array_equal(one["lo"], one["hi"])
-
-
-def test_steps_to_threshold_and_summary():
-    log = log_of([0, 10, 20, 30], [-1.0, 0.5, float("nan"), 0.9])
-    assert per.steps_to_threshold(log, 0.5) == {"env_steps": 10}
-    assert per.steps_to_threshold(log, 0.8, keys=("bellman_updates",)) == {"bellman_updates": 300}
-    assert per.steps_to_threshold(log, 2.0) is None
-    logs = {0.0: [log, log_of([0, 10], [0.0, 0.1])], 1.0: [log, log]}
-    out = per.summarize_steps(logs, 0.5)
-    assert out[0.0]["env_steps"] == {
-        "values": [10, None],
-        "n_reached": 1,
-        "n_seeds": 2,
-        "mean": 10.0,
-        "ci95": [10.0, 10.0],
-    }
-    assert out[1.0]["bellman_updates"]["mean"] == 100.0
-    none = per.summarize_steps({0.0: [log]}, 5.0)[0.0]["env_steps"]
-    assert none["mean"] is None and none["n_reached"] == 0
 
 
 def summary_of(values_by_alpha):
@@ -95,45 +54,6 @@ def test_ratio_ci95_is_paired_and_reproducible():
     assert a == b and a[1] < a[0] < a[2]
     with pytest.raises(ValueError):
         per.ratio_ci95(values[:3], optimum)
-
-
-def test_run_rendezvous_dqn_through_run_sweep():
-    config = dict(
-        total_env_steps=320,
-        num_envs=16,
-        hidden=(16,),
-        batch_size=16,
-        buffer_size=500,
-        learning_starts=64,
-        train_every=8,
-        prioritized=True,
-        per_alpha=0.5,
-        eval_every=160,
-        eval_episodes=0,
-        eval_tasks=20,
-    )
-    rows = run_sweep([config], [0, 1], per.run_rendezvous_dqn, executor=_Inline(), progress=False)
-    assert [r["status"] for r in rows] == ["ok", "ok"], rows[0]["error"]
-    log = rows[0]["log"]
-    assert [r["env_steps"] for r in log] == [0, 160, 320]
-    assert all(np.isfinite(r["greedy_return"]) for r in log)
-    assert rows[0]["optimum"] == pytest.approx(per.rendezvous_optimum(20))
-    assert rows[0]["log"] != rows[1]["log"]
-    assert 0 < rows[0]["optimum"] < 1
-
-
-class _Inline:
-    """A minimal in-process Executor (submit -> finished future) for a fast test."""
-
-    def submit(self, fn, *args):
-        from concurrent.futures import Future
-
-        future = Future()
-        future.set_result(fn(*args))
-        return future
-
-    def shutdown(self, wait=True, cancel_futures=False):
-        pass
 
 
 def test_train_single_agent_logs_scores_against_the_optimum():

@@ -10,7 +10,7 @@ import pytest
 from dronelib.env.tabular import Rendezvous
 from dronelib.learn.dqn import DQNConfig, train
 from dronelib.learn.tasks import RendezvousTask
-from dronelib.study.sweeps import run_sweep
+from dronelib.study.sweeps import config_fields, run_sweep
 
 
 def power_or_crash(config: dict, seed: int) -> dict:
@@ -18,6 +18,18 @@ def power_or_crash(config: dict, seed: int) -> dict:
     if config["p"] < 0:
         raise ValueError(f"negative exponent {config['p']}")
     return {"value": seed ** config["p"]}
+
+
+@dataclasses.dataclass(frozen=True)
+class Power:
+    """A typed run config, as the study's runners take: the exponent and the learner."""
+
+    p: int
+    dqn: DQNConfig = DQNConfig(hidden=(8,))
+
+
+def power_of(config: Power, seed: int) -> dict:
+    return {"value": seed**config.p, "hidden": config.dqn.hidden}
 
 
 def tiny_dqn(config: DQNConfig, seed: int) -> dict:
@@ -46,6 +58,20 @@ def test_local_process_pool_reports_the_crash_and_finishes_the_rest():
     # A run the executor itself cannot ship (a lambda does not pickle) is reported too.
     (row,) = run_sweep([{"p": 1}], [0], lambda config, seed: {}, progress=False)
     assert row["status"] == "error" and "pickle" in row["error"]
+
+
+def test_dataclass_configs_go_to_worker_processes_and_flatten_into_columns():
+    rows = run_sweep([Power(2), Power(3, DQNConfig(lr=0.1))], [2, 5], power_of, progress=False)
+    assert [r["value"] for r in rows] == [4, 25, 8, 125]
+    assert all(r["hidden"] == (8,) for r in rows[:2]) and rows[2]["hidden"] == (64, 64)
+    # A nested dataclass's fields become ``outer.inner`` columns; ``seed`` is the sweep's.
+    assert [r["dqn.lr"] for r in rows] == [1e-3, 1e-3, 0.1, 0.1] and "dqn" not in rows[0]
+    assert [r["seed"] for r in rows] == [2, 5, 2, 5] and rows[0]["dqn.seed"] == 0
+    assert config_fields(Power(1)) == {
+        "p": 1,
+        **{f"dqn.{k}": v for k, v in config_fields(DQNConfig(hidden=(8,))).items()},
+    }
+    assert config_fields({"p": 1}) == {"p": 1} and config_fields(7) == {"config": 7}
 
 
 def test_dask_executor_runs_dqn_configs():

@@ -44,3 +44,31 @@ def check_indices(indices, capacity: int, name: str = "indices") -> np.ndarray:
             f"{name} must be in [0, {capacity}), got values in [{arr.min()}, {arr.max()}]"
         )
     return arr
+
+
+def check_float(name: str, value, low: float, high: float) -> float:
+    """``value`` as a float in ``[low, high]`` (bools are refused)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a number in [{low}, {high}], got {value!r}")
+    if not low <= value <= high:
+        raise ValueError(f"{name} must be in [{low}, {high}], got {value!r}")
+    return float(value)
+
+
+def check_type(name: str, value, kind: type):
+    """``value`` itself when it is an instance of ``kind``."""
+    if not isinstance(value, kind):
+        raise ValueError(f"{name} must be a {kind.__name__}, got {type(value).__name__}")
+    return value
+
+
+def check_tuple(name: str, values, length: int, check, *bounds) -> tuple:
+    """``values`` as a tuple of ``length`` entries, each passed through ``check(name[i], value,
+    *bounds)`` (e.g. ``check_int`` with its ``low``)."""
+    try:
+        values = tuple(values)
+    except TypeError:
+        raise ValueError(f"{name} must be a sequence of {length} entries, got {values!r}") from None
+    if len(values) != length:
+        raise ValueError(f"{name} must have {length} entries, got {len(values)}: {values!r}")
+    return tuple(check(f"{name}[{i}]", value, *bounds) for i, value in enumerate(values))

@@ -22,10 +22,12 @@ current level's own tasks (the promotion test). The rows of all levels form one 
 ``level`` column and counters (``env_steps``, ``gradient_steps``, ``bellman_updates``,
 ``wall_s``) summed over the levels, so the switches can be marked on the learning curve.
 
-``run_curriculum(config, seed)`` is the top-level function that ``dronelib.sweeps.run_sweep``
-sends to worker processes; ``load_or_train(config, path)`` keeps the trained drone policy in a
-small ``dronelib.policies.save_q_network`` file (state_dict, the DQN and curriculum configs, the
-SHA-256 of the curriculum config's JSON, the log) and retrains only when the config changed.
+``run_curriculum(config: CurriculumRunConfig, seed)`` is the top-level function that
+``dronelib.study.sweeps.run_sweep`` sends to worker processes; ``load_or_train(config, path)``
+keeps the trained drone policy in a small ``dronelib.learn.policy.save_q_network`` file
+(state_dict, the DQN and curriculum configs, the SHA-256 of the curriculum config's JSON, the
+log) and retrains only when the config changed. The study's own run, with each profile's sizes,
+is ``dronelib.study.profiles.study_config``.
 """
 
 from __future__ import annotations
@@ -34,12 +36,14 @@ import dataclasses
 import functools
 import hashlib
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 
+from dronelib.common.checks import check_bool, check_float, check_int, check_tuple, check_type
 from dronelib.common.io import to_jsonable
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import check_obs, obs_size
@@ -113,22 +117,31 @@ class CurriculumConfig:
     level_eval_tasks: int = 200
     """Fixed tasks of the current level for the promotion test."""
     eval_seed: int = EVAL_SEED
+    """Seed of the fixed level-3 evaluation tasks (level i's promotion tasks: eval_seed + i)."""
 
     def __post_init__(self):
-        if isinstance(self.dqn, dict):
-            object.__setattr__(self, "dqn", DQNConfig(**self.dqn))
-        for name in ("level_steps", "thresholds", "level_eps_start"):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
-        n = len(LEVEL_NAMES) - 1
-        if len(self.level_steps) != n or len(self.thresholds) != n:
-            raise ValueError(f"level_steps and thresholds need {n} entries (levels before last)")
-        if len(self.level_eps_start) != n:
-            raise ValueError(f"level_eps_start needs {n} entries (levels 2..{n + 1})")
-        if any(int(s) < 1 for s in self.level_steps):
-            raise ValueError(f"level_steps must be >= 1, got {self.level_steps}")
+        check_type("dqn", self.dqn, DQNConfig)
+        check_bool("curriculum", self.curriculum)
+        n = len(LEVEL_NAMES) - 1  # levels before the last
+        for name, check, bounds in (
+            ("level_steps", check_int, (1,)),
+            ("thresholds", check_float, (0.0, math.inf)),  # above 1: never promoted
+            ("level_eps_start", check_float, (0.0, 1.0)),
+        ):
+            object.__setattr__(
+                self, name, check_tuple(name, getattr(self, name), n, check, *bounds)
+            )
         if self.curriculum and sum(self.level_steps) >= self.dqn.total_env_steps:
-            raise ValueError("the levels before the last must leave env steps to the last one")
+            raise ValueError(
+                f"the levels before the last must leave env steps to the last one: "
+                f"sum(level_steps) = {sum(self.level_steps)} must be < dqn.total_env_steps = "
+                f"{self.dqn.total_env_steps}"
+            )
+        check_bool("carry_optimizer", self.carry_optimizer)
         check_obs(self.obs)
+        check_int("eval_tasks", self.eval_tasks, 1)
+        check_int("level_eval_tasks", self.level_eval_tasks, 1)
+        check_int("eval_seed", self.eval_seed, 0)
 
     def with_(self, **changes) -> CurriculumConfig:
         """A copy with some fields changed; ``dqn`` may be a dict of DQNConfig changes."""
@@ -286,66 +299,12 @@ def train_curriculum(
     )
 
 
-# ------------------------------------------------------------------------- study config
-STUDY_PROFILES = {
-    "full": dict(
-        total_env_steps=4_000_000,
-        level_steps=(300_000, 800_000),
-        eval_every=100_000,
-        learning_starts=5_000,
-        eval_tasks=300,
-        level_eval_tasks=200,
-    ),
-    "smoke": dict(
-        total_env_steps=5_120,
-        level_steps=(1_024, 1_536),
-        eval_every=1_024,
-        learning_starts=512,
-        eval_tasks=30,
-        level_eval_tasks=30,
-    ),
-}
-"""Sizes of the study's curriculum run in each notebook profile (notebooks 05 and 06)."""
-
-
-def study_config(profile: str, seed: int = 0) -> CurriculumConfig:
-    """The curriculum run that makes the study's drone policy: ``STUDY_DQN`` with the
-    ``profile``'s budget (``STUDY_PROFILES``), the relative observation, promotion at 90%
-    success, seed ``seed``.
-
-    Notebook 05 trains it and saves it; notebook 06 loads it through ``load_or_train``, which
-    retrains when the saved file's hash is not this config's.
-    """
-    if profile not in STUDY_PROFILES:
-        raise ValueError(f"profile must be one of {sorted(STUDY_PROFILES)}, got {profile!r}")
-    sizes = STUDY_PROFILES[profile]
-    dqn = dataclasses.replace(
-        STUDY_DQN,
-        seed=int(seed),
-        total_env_steps=sizes["total_env_steps"],
-        eval_every=sizes["eval_every"],
-        learning_starts=sizes["learning_starts"],
-    )
-    return CurriculumConfig(
-        dqn=dqn,
-        # The relative encoding (one-hot plus offsets to the packet and the delivery point):
-        # on single 4M-step runs it reached a greedy success rate of 0.61-0.67 on the level-3
-        # evaluation tasks where the plain one-hot code reached 0.55 (optimal: 0.72).
-        obs="relative",
-        level_steps=sizes["level_steps"],
-        thresholds=(0.9, 0.9),
-        level_eps_start=(0.3, 0.2),
-        eval_tasks=sizes["eval_tasks"],
-        level_eval_tasks=sizes["level_eval_tasks"],
-    )
-
-
+# -------------------------------------------------------------------------- saved policy
 def policy_path(out_dir) -> Path:
     """Where the study keeps its drone policy: ``<out_dir>/models/drone_policy.pt``."""
     return Path(out_dir).resolve() / "models" / "drone_policy.pt"
 
 
-# -------------------------------------------------------------------------- saved policy
 def build_network(config: CurriculumConfig) -> torch.nn.Module:
     """An untrained network of the shape ``config`` trains (one drone, 5 actions)."""
     delivery = DeliveryConfig(config.map)
@@ -411,24 +370,34 @@ def load_or_train(config: CurriculumConfig, path, progress: bool = False) -> Cur
 
 
 # ----------------------------------------------------------------------------- sweeps
-def run_curriculum(config: dict, seed: int) -> dict:
-    """One run for ``dronelib.sweeps.run_sweep``: ``config`` holds CurriculumConfig fields
-    (``dqn`` as a dict; its seed is replaced by ``seed``), and optionally ``model_path`` with
-    ``model_seed`` (default 0): that seed's run goes through ``load_or_train`` into the file.
+@dataclass(frozen=True)
+class CurriculumRunConfig:
+    """One run of a curriculum sweep (``run_curriculum``)."""
 
-    Returns ``log``, ``switches``, ``wall_s``, ``loaded``, ``final`` (the last row) and the
-    network's ``state_dict`` (CPU tensors, small).
+    curriculum: CurriculumConfig
+    """The run (or the baseline); its ``dqn.seed`` is replaced by the sweep's seed."""
+    model_path: str | None = None
+    """A policy file: the ``model_seed`` run goes through ``load_or_train`` into it, so it is
+    read from there when the file holds this very config (None: every run trains)."""
+    model_seed: int = 0
+    """The seed whose run is kept in ``model_path``."""
+
+    def __post_init__(self):
+        check_type("curriculum", self.curriculum, CurriculumConfig)
+        if self.model_path is not None:
+            check_type("model_path", self.model_path, str)
+        check_int("model_seed", self.model_seed, 0)
+
+
+def run_curriculum(config: CurriculumRunConfig, seed: int) -> dict:
+    """One run for ``dronelib.study.sweeps.run_sweep``: ``config.curriculum`` with seed ``seed``.
+
+    Returns ``log``, ``switches``, ``wall_s``, ``loaded``, ``final`` (the last row),
+    ``curriculum_hash`` and the network's ``state_dict`` (CPU tensors, small).
     """
-    config = dict(config)
-    model_path = config.pop("model_path", None)
-    model_seed = int(config.pop("model_seed", 0))
-    dqn = dict(config.pop("dqn", {}))
-    dqn["seed"] = int(seed)
-    if "hidden" in dqn:
-        dqn["hidden"] = tuple(dqn["hidden"])
-    cfg = CurriculumConfig(dqn=DQNConfig(**dqn), **config)
-    if model_path is not None and int(seed) == model_seed:
-        result = load_or_train(cfg, model_path)
+    cfg = config.curriculum.with_(dqn={"seed": int(seed)})
+    if config.model_path is not None and int(seed) == config.model_seed:
+        result = load_or_train(cfg, config.model_path)
     else:
         result = train_curriculum(cfg)
     return {

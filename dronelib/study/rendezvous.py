@@ -1,24 +1,34 @@
 """The rendezvous experiments of notebooks 02 and 03: DQN runs scored against the exact V*.
 
-``run_rendezvous_dqn(params, seed)`` is a top-level, picklable function, so that
-``dronelib.sweeps.run_sweep`` can run configs x seeds in worker processes or on a Dask cluster.
-Each run logs the greedy evaluation return and the MSE between ``max_a Q(s, a)`` and the exact
-``V*(s)`` over every non-terminal joint state.
+``run_rendezvous_dqn(config, seed)`` is a top-level, picklable function, so that
+``dronelib.study.sweeps.run_sweep`` can run configs x seeds in worker processes or on a Dask
+cluster. Every log row of a run holds, next to the DQN's own columns:
+
+- ``mse``: the mean squared error between ``max_a Q(s, a)`` and the exact ``V*(s)`` over every
+  non-terminal joint state (notebook 02);
+- ``eval_return``: the DQN's default evaluation, greedy episodes from random starts drawn with a
+  seed of the run's own (``dqn.eval_episodes`` of them; NaN with 0; notebook 02);
+- ``greedy_return``: greedy rollouts from a fixed set of starts, the same starts and slip draws
+  in every run of a sweep (``eval_tasks`` of them, only when > 0; notebook 03).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from dronelib.common.stats import mean_ci95
+from dronelib.common.checks import check_int, check_type
 from dronelib.env.tabular import Rendezvous
-from dronelib.learn.dqn import DQNConfig, train
+from dronelib.learn.dqn import DQNConfig, greedy_returns, train
 from dronelib.learn.tasks import RendezvousTask
 from dronelib.solve.value_iteration import value_iteration
+
+RENDEZVOUS_EVAL_SEED = 1_000_003
+"""Seed of the fixed evaluation starts (the same for every run of a sweep)."""
 
 
 @dataclass(frozen=True)
@@ -41,8 +51,12 @@ class RendezvousReference:
     @property
     def optimum(self) -> float:
         """Mean V* over the non-terminal states: the expected optimal return from a uniform
-        random non-terminal start, which is how the evaluation episodes start."""
+        random non-terminal start, which is how the default evaluation episodes start."""
         return float(self.values[self.states].mean())
+
+    def start_optimum(self, task: RendezvousTask) -> float:
+        """Mean V* over the current start states of ``task``."""
+        return float(self.values[task.joint_states()].mean())
 
 
 @functools.lru_cache(maxsize=4)
@@ -54,8 +68,13 @@ def rendezvous_reference(n_agents: int = 2, gamma: float = 0.99, p_act: float = 
     return RendezvousReference(problem, values, observations, states)
 
 
+def fixed_starts(problem: Rendezvous, n_tasks: int, seed: int = RENDEZVOUS_EVAL_SEED):
+    """A fresh evaluation task: the same starts (and slip draws) for the same arguments."""
+    return RendezvousTask(problem, batch_size=n_tasks, seed=seed)
+
+
 def q_network_parameters(obs_dim: int, n_actions: int, hidden: tuple[int, ...]) -> int:
-    """Weights and biases of the MLP ``dronelib.dqn.QNetwork`` builds."""
+    """Weights and biases of the MLP ``dronelib.learn.dqn.QNetwork`` builds."""
     widths = [obs_dim, *hidden, n_actions]
     return sum(a * b + b for a, b in zip(widths[:-1], widths[1:], strict=True))
 
@@ -67,8 +86,7 @@ def value_mse(q_network, reference: RendezvousReference) -> float:
     return float(np.mean((q - reference.values[reference.states]) ** 2))
 
 
-#: Defaults of the rendezvous DQN runs; a sweep's params override them.
-RENDEZVOUS_DEFAULTS = dict(
+RENDEZVOUS_DQN = DQNConfig(
     total_env_steps=5_000,
     num_envs=1,
     hidden=(64, 64),
@@ -83,59 +101,70 @@ RENDEZVOUS_DEFAULTS = dict(
     eval_every=500,
     eval_episodes=200,
 )
+"""The default learner of ``RendezvousConfig``; notebooks 02 and 03 change some of its knobs."""
 
 
-def run_rendezvous_dqn(params: dict, seed: int) -> dict:
-    """One DQN run on the 2-agent 5x5 rendezvous; returns its log and final scores.
+@dataclass(frozen=True)
+class RendezvousConfig:
+    """One DQN run on the n-agent 5x5 rendezvous (``run_rendezvous_dqn``)."""
 
-    ``params`` overrides ``RENDEZVOUS_DEFAULTS`` and may set ``n_agents`` and any DQNConfig
-    field. Torch runs on one thread: the sweeps run one process per core.
+    dqn: DQNConfig = RENDEZVOUS_DQN
+    """The learner. Its ``seed`` is replaced by the sweep's; its ``gamma`` is also the
+    problem's, so that V* and the learner discount alike."""
+    n_agents: int = 2
+    """Agents that must meet on the rendezvous cell."""
+    eval_tasks: int = 0
+    """Fixed evaluation starts: every log row gets ``greedy_return``, the mean discounted
+    return of greedy rollouts from them (0: no such column)."""
+    eval_seed: int = RENDEZVOUS_EVAL_SEED
+    """Seed of the fixed evaluation starts and their slip draws."""
+
+    def __post_init__(self):
+        check_type("dqn", self.dqn, DQNConfig)
+        check_int("n_agents", self.n_agents, 1)
+        check_int("eval_tasks", self.eval_tasks, 0)
+        check_int("eval_seed", self.eval_seed, 0)
+
+    def with_(self, **changes) -> RendezvousConfig:
+        """A copy with some fields changed; ``dqn`` may be a dict of DQNConfig changes."""
+        if isinstance(changes.get("dqn"), dict):
+            changes["dqn"] = dataclasses.replace(self.dqn, **changes["dqn"])
+        return dataclasses.replace(self, **changes)
+
+
+def run_rendezvous_dqn(config: RendezvousConfig, seed: int) -> dict:
+    """One DQN run of ``config`` with seed ``seed``; its log columns are the module docstring's.
+
+    Returns ``log``, ``final_mse`` and ``final_return`` (the last row's ``mse`` and
+    ``eval_return``), ``optimum`` (mean V* over the non-terminal states, the reference of
+    ``eval_return``), ``eval_optimum`` (mean V* over the fixed starts, the reference of
+    ``greedy_return``; None without them), ``parameters`` (of the Q-network) and ``wall_s``.
     """
-    torch.set_num_threads(1)
-    params = dict(params)
-    n_agents = params.pop("n_agents", 2)
-    reference = rendezvous_reference(n_agents)
-    config = DQNConfig(
-        seed=seed, gamma=reference.problem.gamma, **{**RENDEZVOUS_DEFAULTS, **params}
-    )
+    dqn = dataclasses.replace(config.dqn, seed=int(seed))
+    reference = rendezvous_reference(config.n_agents, dqn.gamma)
+
+    def eval_fn(q_network):
+        scores = {"mse": value_mse(q_network, reference)}
+        if config.eval_tasks:
+            task = fixed_starts(reference.problem, config.eval_tasks, config.eval_seed)
+            scores["greedy_return"] = float(greedy_returns(q_network, task, dqn.gamma).mean())
+        return scores
+
     make_task = functools.partial(RendezvousTask, reference.problem)
-    result = train(
-        config,
-        make_task,
-        eval_fn=lambda q: {"mse": value_mse(q, reference)},
-        progress=False,
-    )
+    result = train(dqn, make_task, eval_fn=eval_fn, progress=False)
     last = result.log[-1]
+    eval_optimum = None
+    if config.eval_tasks:
+        starts = fixed_starts(reference.problem, config.eval_tasks, config.eval_seed)
+        eval_optimum = reference.start_optimum(starts)
     return {
         "log": result.log,
         "final_mse": last["mse"],
         "final_return": last["eval_return"],
         "optimum": reference.optimum,
+        "eval_optimum": eval_optimum,
         "parameters": q_network_parameters(
-            reference.observations.shape[1], reference.problem.n_joint_actions, config.hidden
+            reference.observations.shape[1], reference.problem.n_joint_actions, dqn.hidden
         ),
         "wall_s": result.wall_s,
     }
-
-
-def curves(rows: list[dict], key: str, x: str = "bellman_updates") -> tuple[np.ndarray, ...]:
-    """Mean and 95% band over seeds of log column ``key``: ``(x, mean, lo, hi)``.
-
-    The runs of one config log at the same env steps, so their rows line up.
-    """
-    logs = [row["log"] for row in rows if row.get("status", "ok") == "ok"]
-    if not logs:
-        raise ValueError("no successful run to aggregate")
-    length = min(len(log) for log in logs)
-    xs = np.array([entry[x] for entry in logs[0][:length]], dtype=float)
-    ys = np.array([[entry[key] for entry in log[:length]] for log in logs], dtype=float)
-    stats = np.array([mean_ci95(column) for column in ys.T])
-    return xs, stats[:, 0], stats[:, 1], stats[:, 2]
-
-
-def first_reaching(log: list[dict], key: str, threshold: float, x: str = "env_steps"):
-    """The first ``x`` at which column ``key`` reaches ``threshold`` (None if it never does)."""
-    for entry in log:
-        if entry[key] is not None and entry[key] >= threshold:
-            return entry[x]
-    return None

@@ -42,9 +42,17 @@ def _run_one(run_fn, config, seed, caller_pid: int) -> dict:
 
 
 def config_fields(config) -> dict:
-    """The columns a config contributes to a row: a dataclass's fields, a mapping's items."""
+    """The columns a config contributes to a row: a dataclass's fields (a nested dataclass's
+    as ``outer.inner``, e.g. ``dqn.per_alpha``), a mapping's items."""
     if dataclasses.is_dataclass(config) and not isinstance(config, type):
-        return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+        columns = {}
+        for field in dataclasses.fields(config):
+            value = getattr(config, field.name)
+            if dataclasses.is_dataclass(value) and not isinstance(value, type):
+                columns.update({f"{field.name}.{k}": v for k, v in config_fields(value).items()})
+            else:
+                columns[field.name] = value
+        return columns
     if isinstance(config, Mapping):
         return dict(config)
     return {"config": config}
@@ -56,11 +64,13 @@ def run_sweep(
     """Run ``run_fn(config, seed)`` for every pair; one row per pair, in input order.
 
     ``run_fn`` must be a picklable top-level function returning a dict of results (or None);
-    spawned workers import it by name, so it must live in a module, not a notebook cell.
-    A row holds ``config_index``, the config's fields, ``seed`` (the sweep's, over a config
-    field of that name), the result's fields, ``status`` ("ok" / "error") and ``error`` (the
-    traceback text, or None). Without ``executor``, a process pool of ``os.cpu_count()``
-    spawned workers runs the sweep, each torch run on one thread.
+    spawned workers import it by name, so it must live in a module, not a notebook cell. So
+    must the configs' classes: the study's are the frozen dataclass each run function takes
+    (e.g. ``RendezvousConfig``); mappings work too. A row holds ``config_index``, the config's
+    columns (``config_fields``), ``seed`` (the sweep's, over a config column of that name), the
+    result's fields, ``status`` ("ok" / "error") and ``error`` (the traceback text, or None).
+    Without ``executor``, a process pool of ``os.cpu_count()`` spawned workers runs the sweep,
+    each torch run on one thread.
     """
     pairs = [(i, c, s) for i, c in enumerate(configs) for s in seeds]
     own = executor is None

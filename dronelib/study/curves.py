@@ -1,0 +1,82 @@
+"""Learning curves over seeds, as notebooks 02, 03 and 05 show them.
+
+A run's curve is its training log: a list of rows (dicts) with counters such as ``env_steps``
+and ``bellman_updates`` and the scores logged at each row.
+
+- ``curve_band``: the mean curve of several runs and its 95% band, on a common x grid.
+- ``steps_to_threshold``: the counters of the first row where a score reaches a threshold.
+- ``summarize_steps``: those counters per config (e.g. per PER alpha or network size) over
+  seeds: per-seed values, how many seeds got there, and the mean with its 95% interval.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import stats
+
+from dronelib.common.stats import mean_ci95
+
+
+def curve_band(logs: list[list[dict]], x: str, y: str, grid=None) -> dict:
+    """Mean of ``y`` over runs, with its 95% t-interval, on a common grid of ``x``.
+
+    Each run's curve is interpolated linearly onto ``grid`` (default: the x values of the
+    first run, clipped to the range every run covers). Returns ``x``, ``mean``, ``lo``, ``hi``
+    (arrays) and ``n`` (runs).
+    """
+    if not logs:
+        raise ValueError("curve_band needs at least one run")
+    xs = [np.array([row[x] for row in log], np.float64) for log in logs]
+    ys = [np.array([row[y] for row in log], np.float64) for log in logs]
+    if grid is None:
+        lo, hi = max(v[0] for v in xs), min(v[-1] for v in xs)
+        grid = xs[0][(xs[0] >= lo) & (xs[0] <= hi)]
+    grid = np.asarray(grid, np.float64)
+    values = np.stack([np.interp(grid, xv, yv) for xv, yv in zip(xs, ys, strict=True)])
+    mean = values.mean(axis=0)
+    n = len(logs)
+    if n > 1:
+        half = stats.t.ppf(0.975, n - 1) * values.std(axis=0, ddof=1) / math.sqrt(n)
+    else:
+        half = np.zeros_like(mean)
+    return {"x": grid, "mean": mean, "lo": mean - half, "hi": mean + half, "n": n}
+
+
+def steps_to_threshold(
+    log: list[dict], threshold: float, y: str, keys=("env_steps",)
+) -> dict | None:
+    """The ``keys`` counters of the first log row whose ``y`` is >= ``threshold`` (a missing or
+    non-finite ``y`` never is); None if no row reaches it."""
+    for row in log:
+        value = row.get(y)
+        if value is not None and np.isfinite(value) and value >= threshold:
+            return {k: row[k] for k in keys}
+    return None
+
+
+def _stats(values: list) -> dict:
+    reached = [v for v in values if v is not None]
+    out = {"values": values, "n_reached": len(reached), "n_seeds": len(values)}
+    if reached:
+        mean, lo, hi = mean_ci95(reached)
+        out.update(mean=mean, ci95=[lo, hi])
+    else:
+        out.update(mean=None, ci95=None)
+    return out
+
+
+def summarize_steps(
+    logs_by_key: dict, threshold, y: str, keys=("env_steps", "bellman_updates")
+) -> dict:
+    """Per config key (e.g. alpha): for each counter in ``keys``, the per-seed steps until ``y``
+    reaches ``threshold`` (None where a run never did), their mean and 95% interval over the
+    runs that did, ``n_reached`` and ``n_seeds``. ``threshold`` is a number or a dict of numbers
+    by config key."""
+    out = {}
+    for key, logs in logs_by_key.items():
+        level = threshold[key] if isinstance(threshold, dict) else threshold
+        hits = [steps_to_threshold(log, level, y, keys) for log in logs]
+        out[key] = {k: _stats([None if h is None else h[k] for h in hits]) for k in keys}
+    return out

@@ -1,0 +1,224 @@
+"""The sizes of every notebook in each profile: ``full`` (the study) and ``smoke`` (the same cells
+at a size CI runs in seconds; its numbers mean nothing).
+
+``PROFILES[notebook][profile]`` is a frozen dataclass of that notebook's sizes; a notebook reads
+its own with ``sizes(notebook, profile)`` (``notebook`` is the file stem, e.g. ``"02_dqn"``).
+``study_config(profile, seed)`` is the curriculum run that makes the study's drone policy:
+notebook 05 trains it and notebook 06 loads it, so both get the same config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from dronelib.assign.ga import GAConfig
+from dronelib.common.checks import check_int
+from dronelib.learn.curriculum import STUDY_DQN, CurriculumConfig
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """One notebook's sizes in one profile; every field is a count (an int >= 1) or a tuple of
+    them."""
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            for i, item in enumerate(value if isinstance(value, tuple) else (value,)):
+                name = f"{field.name}[{i}]" if isinstance(value, tuple) else field.name
+                check_int(name, item, 1)
+
+
+@dataclass(frozen=True)
+class MDPSizes(Sizes):
+    """Notebook 01: the MDPs and their exact solutions."""
+
+    n_tasks: int
+    """Random 10x10 delivery tasks whose exact optimum is reported."""
+
+
+@dataclass(frozen=True)
+class DQNSizes(Sizes):
+    """Notebook 02: DQN on the rendezvous, two network sizes (C1) and the grid search (C2)."""
+
+    c1_steps: int
+    """Env steps of each network-size run."""
+    c1_seeds: int
+    """Seeds per network size."""
+    c1_every: int
+    """Env steps between log rows of the network-size runs."""
+    grid_steps: int
+    """Env steps of each grid-search run."""
+    grid_seeds: int
+    """Seeds per grid-search config."""
+    grid_every: int
+    """Env steps between log rows of the grid-search runs."""
+    eval_episodes: int
+    """Greedy episodes from random starts at each log row."""
+
+
+@dataclass(frozen=True)
+class PERSizes(Sizes):
+    """Notebook 03: PER on the rendezvous (C3) and one drone on 10x10 (C5)."""
+
+    per_seeds: int
+    """Seeds per PER alpha."""
+    per_env_steps: int
+    """Env steps of each PER run."""
+    per_eval_every: int
+    """Env steps between log rows of the PER runs."""
+    per_eval_tasks: int
+    """Fixed rendezvous starts that score every log row."""
+    d10_env_steps: int
+    """Env steps of the single-drone 10x10 run."""
+    d10_eval_every: int
+    """Env steps between its log rows."""
+    d10_tasks: int
+    """Fixed 10x10 tasks that score it."""
+
+
+@dataclass(frozen=True)
+class CurriculumSizes(Sizes):
+    """Notebook 05: the curriculum against plain DQN (C8), and the study's drone policy (the
+    curriculum run of ``study_config``, which notebook 06 loads)."""
+
+    n_seeds: int
+    """Seeds per method."""
+    policy_tasks: int
+    """Random 10x10 tasks that score the drone policy."""
+    total_env_steps: int
+    """Env steps of each run, all levels together."""
+    level_steps: tuple[int, ...]
+    """Most env steps of each level before the last."""
+    eval_every: int
+    """Env steps between log rows."""
+    learning_starts: int
+    """Env steps before the first gradient step (of each level)."""
+    eval_tasks: int
+    """Fixed level-3 tasks that score every log row."""
+    level_eval_tasks: int
+    """Fixed tasks of the current level for the promotion test."""
+
+
+@dataclass(frozen=True)
+class GASizes(Sizes):
+    """Notebook 06: GA packet distribution for 2 to 10 drones (C9-C12)."""
+
+    scenarios: int
+    """Random scenarios per drone count."""
+    generations: int
+    """GA generations at most (it stops earlier when the best has not improved for
+    ``GAConfig.patience`` generations)."""
+
+
+PROFILES = {
+    "01_mdp": {"full": MDPSizes(n_tasks=1000), "smoke": MDPSizes(n_tasks=100)},
+    "02_dqn": {
+        "full": DQNSizes(
+            c1_steps=20_000,
+            c1_seeds=5,
+            c1_every=1000,
+            grid_steps=2_500,
+            grid_seeds=3,
+            grid_every=500,
+            eval_episodes=200,
+        ),
+        "smoke": DQNSizes(
+            c1_steps=600,
+            c1_seeds=2,
+            c1_every=200,
+            grid_steps=200,
+            grid_seeds=1,
+            grid_every=100,
+            eval_episodes=50,
+        ),
+    },
+    "03_per": {
+        "full": PERSizes(
+            per_seeds=5,
+            per_env_steps=48_000,
+            per_eval_every=1_000,
+            per_eval_tasks=1000,
+            d10_env_steps=5_632_000,
+            d10_eval_every=512_000,
+            d10_tasks=1000,
+        ),
+        "smoke": PERSizes(
+            per_seeds=2,
+            per_env_steps=1_024,
+            per_eval_every=256,
+            per_eval_tasks=50,
+            d10_env_steps=10_240,
+            d10_eval_every=5_120,
+            d10_tasks=50,
+        ),
+    },
+    "05_curriculum": {
+        "full": CurriculumSizes(
+            n_seeds=3,
+            policy_tasks=1000,
+            total_env_steps=4_000_000,
+            level_steps=(300_000, 800_000),
+            eval_every=100_000,
+            learning_starts=5_000,
+            eval_tasks=300,
+            level_eval_tasks=200,
+        ),
+        "smoke": CurriculumSizes(
+            n_seeds=2,
+            policy_tasks=100,
+            total_env_steps=5_120,
+            level_steps=(1_024, 1_536),
+            eval_every=1_024,
+            learning_starts=512,
+            eval_tasks=30,
+            level_eval_tasks=30,
+        ),
+    },
+    "06_ga": {
+        "full": GASizes(scenarios=200, generations=GAConfig.generations),
+        "smoke": GASizes(scenarios=8, generations=4),
+    },
+}
+"""Notebook (file stem) -> profile -> that notebook's sizes."""
+
+
+def sizes(notebook: str, profile: str) -> Sizes:
+    """The sizes of ``notebook`` (e.g. ``"02_dqn"``) in ``profile`` (``"full"`` or ``"smoke"``)."""
+    if notebook not in PROFILES:
+        raise ValueError(f"notebook must be one of {sorted(PROFILES)}, got {notebook!r}")
+    table = PROFILES[notebook]
+    if profile not in table:
+        raise ValueError(f"profile must be one of {sorted(table)}, got {profile!r}")
+    return table[profile]
+
+
+def study_config(profile: str, seed: int = 0) -> CurriculumConfig:
+    """The curriculum run that makes the study's drone policy: ``STUDY_DQN`` with the
+    ``profile``'s sizes of notebook 05, the relative observation, promotion at 90% success,
+    seed ``seed``.
+
+    Notebook 05 trains it and saves it; notebook 06 loads it through ``load_or_train``, which
+    retrains when the saved file's hash is not this config's.
+    """
+    size = sizes("05_curriculum", profile)
+    dqn = dataclasses.replace(
+        STUDY_DQN,
+        seed=int(seed),
+        total_env_steps=size.total_env_steps,
+        eval_every=size.eval_every,
+        learning_starts=size.learning_starts,
+    )
+    return CurriculumConfig(
+        dqn=dqn,
+        # The relative encoding (one-hot plus offsets to the packet and the delivery point):
+        # on single 4M-step runs it reached a greedy success rate of 0.61-0.67 on the level-3
+        # evaluation tasks where the plain one-hot code reached 0.55 (optimal: 0.72).
+        obs="relative",
+        level_steps=size.level_steps,
+        thresholds=(0.9, 0.9),
+        level_eps_start=(0.3, 0.2),
+        eval_tasks=size.eval_tasks,
+        level_eval_tasks=size.level_eval_tasks,
+    )

@@ -1,0 +1,98 @@
+"""The one rendezvous runner of notebooks 02 and 03: its config, its log columns, its references."""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import Future
+
+import numpy as np
+import pytest
+
+from dronelib.study.rendezvous import (
+    RENDEZVOUS_DQN,
+    RendezvousConfig,
+    fixed_starts,
+    q_network_parameters,
+    rendezvous_reference,
+    run_rendezvous_dqn,
+)
+from dronelib.study.sweeps import run_sweep
+
+TINY = RendezvousConfig().with_(
+    dqn=dict(
+        total_env_steps=320,
+        num_envs=16,
+        hidden=(16,),
+        batch_size=16,
+        buffer_size=500,
+        learning_starts=64,
+        train_every=8,
+        prioritized=True,
+        per_alpha=0.5,
+        eval_every=160,
+        eval_episodes=8,
+    ),
+    eval_tasks=20,
+)
+
+
+class _Inline:
+    """A minimal in-process Executor (submit -> finished future) for a fast test."""
+
+    def submit(self, fn, *args):
+        future = Future()
+        future.set_result(fn(*args))
+        return future
+
+    def shutdown(self, wait=True, cancel_futures=False):
+        pass
+
+
+def test_one_run_logs_what_notebooks_02_and_03_read():
+    rows = run_sweep([TINY], [0, 1], run_rendezvous_dqn, executor=_Inline(), progress=False)
+    assert [r["status"] for r in rows] == ["ok", "ok"], rows[0]["error"]
+    row = rows[0]
+    log = row["log"]
+    assert [r["env_steps"] for r in log] == [0, 160, 320]
+    for column in ("mse", "eval_return", "greedy_return"):
+        assert all(np.isfinite(r[column]) for r in log), column
+    assert row["final_mse"] == log[-1]["mse"] and row["final_return"] == log[-1]["eval_return"]
+    reference = rendezvous_reference(2)
+    assert row["optimum"] == pytest.approx(reference.optimum)
+    starts = fixed_starts(reference.problem, 20)
+    assert row["eval_optimum"] == pytest.approx(reference.start_optimum(starts))
+    assert 0 < row["eval_optimum"] < 1
+    assert row["parameters"] == q_network_parameters(50, 25, (16,)) == 50 * 16 + 16 + 16 * 25 + 25
+    # The row's columns: the config's fields, the learner's as dqn.<field>; the sweep's seed.
+    assert [r["dqn.per_alpha"] for r in rows] == [0.5, 0.5]
+    assert [r["seed"] for r in rows] == [0, 1] and rows[0]["eval_tasks"] == 20
+    assert rows[0]["log"] != rows[1]["log"]
+
+
+def test_the_scores_do_not_change_the_training():
+    """The fixed-start rollouts and the MSE read the network only: a run with them trains
+    exactly as a run without (same losses, same default evaluation)."""
+    scored = run_rendezvous_dqn(TINY, 3)
+    plain = run_rendezvous_dqn(TINY.with_(eval_tasks=0), 3)
+    assert plain["eval_optimum"] is None
+    assert all("greedy_return" not in r for r in plain["log"])
+    for a, b in zip(scored["log"], plain["log"], strict=True):
+        for column in ("loss", "eval_return", "mse", "bellman_updates"):
+            assert a[column] == b[column] or (math.isnan(a[column]) and math.isnan(b[column]))
+    quiet = run_rendezvous_dqn(TINY.with_(dqn={"eval_episodes": 0}), 3)
+    assert all(math.isnan(r["eval_return"]) for r in quiet["log"])
+    assert [r["greedy_return"] for r in quiet["log"]] == [r["greedy_return"] for r in scored["log"]]
+
+
+def test_config_defaults_and_checks():
+    assert RendezvousConfig().dqn == RENDEZVOUS_DQN and RendezvousConfig().eval_tasks == 0
+    assert TINY.with_(dqn={"lr": 0.1}).dqn.hidden == (16,)  # a dict changes some knobs only
+    for changes, message in (
+        (dict(n_agents=0), "n_agents must be an integer >= 1"),
+        (dict(eval_tasks=-1), "eval_tasks must be an integer >= 0"),
+        (dict(eval_seed=1.5), "eval_seed must be an integer >= 0"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            TINY.with_(**changes)
+    with pytest.raises(ValueError, match="dqn must be a DQNConfig, got dict"):
+        RendezvousConfig(dqn={"lr": 0.1})
