@@ -1,0 +1,527 @@
+"""The verdict rules of STUDY.md's claims, one pure function per claim.
+
+Each ``cN_verdict`` takes the plain numbers its notebook has at hand (keyword arguments only),
+checks them, and returns a ``Verdict``: the verdict (one of ``results.VERDICTS``), the note
+written beside it, and the ``ours`` / ``ci95`` / ``optimum`` that ``StudyRun.claim`` records. The
+notes are the notebooks' own words, so a notebook that calls these records the same claims as
+before (but for the one-sample sentence below).
+
+The rules, one line each ("interval" is a 95% t-interval of the mean unless said otherwise):
+
+- C1 (02): reproduced when every seed of both networks reaches 95% of the optimum and the small
+  network's mean env steps to it (over the seeds that reached it) is larger; partly when at least
+  one seed of each reaches it; not reproduced when a network has no seed that does.
+- C2 (02): the paper's best configuration ranked by mean final MSE: rank 1 reproduced, ranks 2-6
+  partly, lower not reproduced.
+- C3 (03): ``per.trend_verdict`` (re-used, not re-expressed) on the Bellman updates to 95% of V*
+  by alpha, runs that never get there counted as the budget: a slope below 0 beyond its interval
+  and alpha 1's interval below alpha 0's is reproduced; one of them, or any alpha's interval
+  below alpha 0's, partly; neither, not reproduced.
+- C5 (03): exact value of the greedy policy / exact optimum >= 0.9 reproduced; else partly when
+  the intervals of its exact value and of its rollout return both lie above the random policy's;
+  else not reproduced.
+- C8 (05): final return of the curriculum above plain DQN's in mean and with separated intervals
+  reproduced; above in mean only partly; else not reproduced.
+- C9 (06): the GA wins at n drones when its paired per-scenario gains over as-given and over
+  random both have intervals above 0; wins at every n reproduced, at some partly, at none not.
+- C10 (06): with a positive mean as-given return, the interval of the relative gain contains
+  +15% reproduced, lies above 0 partly, else not; with a non-positive one (no relative gain
+  exists), the interval of the absolute gain above 0 partly, else not reproduced.
+- C11 (06): the upper bound of the interval of GA seconds per 10-drone assignment below the
+  paper's 5.74 min reproduced, else not reproduced.
+- C12 (06): at t = 14 the GA's mean packets picked within 1 of 10 and delivered within 1 of 8
+  reproduced; else mean delivered above 5 partly; else not reproduced.
+
+Edges, decided once for every rule:
+
+- Touching is not separated: "above" and "below" are strict, so an interval whose bound equals
+  the other's (or equals 0) separates nothing. Closeness tests are inclusive: C10's interval
+  contains +15% when a bound is exactly 0.15, C12's counts may be exactly 1 away, C5's ratio
+  may be exactly 0.9.
+- Runs that never reach a threshold are None: C1 compares means over the runs that did reach
+  it (the notebook's rule), C3 counts them as the budget (a lower bound on their steps).
+- One sample (one seed, or for C5 one task, for C9-C12 one scenario) gives no interval: the
+  rule is applied to the point values, the verdict is capped at "partly", and the note says so
+  (``one_sample_note``). Notebook 02's smoke grid search (one seed per configuration) is such a
+  case: its C2 note gains that sentence.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dronelib.common.checks import check_int
+from dronelib.study.per import trend_verdict
+from dronelib.study.results import VERDICTS
+
+PAPER_C2_BEST = {"batch": 32, "buffer": 128, "hidden": 64, "epochs": 16}
+"""The paper's best grid-search configuration (Table 2)."""
+C2_PARTLY_RANK = 6
+"""C2: the paper's configuration within this rank is "partly"."""
+C5_RATIO = 0.9
+"""C5: exact ratio to the optimum from which the single drone counts as converged."""
+PAPER_C10_GAIN = 0.15
+"""C10: the paper's relative gain of the GA over as given, 10 drones."""
+PAPER_C11_SECONDS = 5.74 * 60
+"""C11: the paper's wall time of one 10-drone GA assignment (5.74 min)."""
+PAPER_C12_PICKED, PAPER_C12_DELIVERED, C12_TOLERANCE, C12_PARTLY_DELIVERED = 10, 8, 1, 5
+"""C12: the paper's packets picked and delivered by t = 14 (of 10), how far ours may be from
+them, and the mean delivered above which the claim holds partly."""
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """A claim's verdict with its note, and the numbers ``StudyRun.claim`` records beside it;
+    ``details``: what the rule found on the way (e.g. C1's ``later``, C9's ``wins``)."""
+
+    verdict: str
+    note: str
+    ours: object = None
+    ci95: tuple | None = None
+    optimum: float | None = None
+    details: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.verdict not in VERDICTS:
+            raise ValueError(f"verdict must be one of {list(VERDICTS)}, got {self.verdict!r}")
+        if not isinstance(self.note, str):
+            raise ValueError(f"note must be a str, got {type(self.note).__name__}")
+        if self.ci95 is not None:
+            if len(self.ci95) != 2:
+                raise ValueError(f"ci95 must be (lo, hi) or None, got {self.ci95!r}")
+            object.__setattr__(self, "ci95", tuple(self.ci95))
+
+
+# ------------------------------------------------------------------------ boundary checks
+def _real(name: str, value) -> float:
+    """A finite real number (numpy scalars too; bools refused) as a float."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _pair(name: str, value) -> tuple[float, float]:
+    """``(lo, hi)`` of finite numbers, in no required order (a pass-through to ``ci95``)."""
+    if isinstance(value, str | bytes) or not isinstance(value, Sequence) or len(value) != 2:
+        raise ValueError(f"{name} must be a pair (lo, hi), got {value!r}")
+    return _real(f"{name}[0]", value[0]), _real(f"{name}[1]", value[1])
+
+
+def _bounds(name: str, value) -> tuple[float, float]:
+    """An interval ``(lo, hi)`` with ``lo <= hi``."""
+    lo, hi = _pair(name, value)
+    if lo > hi:
+        raise ValueError(f"{name} must have lo <= hi, got {value!r}")
+    return lo, hi
+
+
+def _mean_interval(name: str, value) -> tuple[float, float, float]:
+    """``(mean, lo, hi)`` as ``common.stats.mean_ci95`` returns it: ``lo <= mean <= hi``."""
+    if isinstance(value, str | bytes) or not isinstance(value, Sequence) or len(value) != 3:
+        raise ValueError(f"{name} must be (mean, lo, hi), got {value!r}")
+    mean, lo, hi = (_real(f"{name}[{i}]", v) for i, v in enumerate(value))
+    if not lo <= mean <= hi:
+        raise ValueError(f"{name} must have lo <= mean <= hi, got {value!r}")
+    return mean, lo, hi
+
+
+def _steps(name: str, values) -> list[float | None]:
+    """Per-seed steps to a threshold: non-negative numbers, None where a run never got there."""
+    if isinstance(values, str | bytes) or not isinstance(values, Sequence) or len(values) == 0:
+        raise ValueError(f"{name} must be a non-empty list of numbers or None, got {values!r}")
+    out = []
+    for i, v in enumerate(values):
+        if v is None:
+            out.append(None)
+            continue
+        v = _real(f"{name}[{i}]", v)
+        if v < 0:
+            raise ValueError(f"{name}[{i}] must be >= 0 (or None), got {v!r}")
+        out.append(v)
+    return out
+
+
+def one_sample_note(verdict: str, note: str, n: int, unit: str) -> tuple[str, str]:
+    """With ``n == 1`` (one seed, task or scenario) there is no interval: cap the verdict at
+    "partly" and say so at the end of the note. Otherwise both unchanged."""
+    if n != 1:
+        return verdict, note
+    capped = "partly" if verdict == "reproduced" else verdict
+    return capped, f"{note}; one {unit}: no 95% interval, so the verdict is at most partly"
+
+
+def _by_rule(reproduced: bool, partly: bool) -> str:
+    return "reproduced" if reproduced else "partly" if partly else "not reproduced"
+
+
+# -------------------------------------------------------------------------- 02: C1, C2
+def c1_verdict(
+    *, large_steps, small_steps, small_final, optimum, large_share, small_share
+) -> Verdict:
+    """C1: both networks learn the 5x5 rendezvous; the smaller one later.
+
+    ``large_steps`` / ``small_steps``: per seed, env steps to 95% of the optimum (None where a
+    seed never got there), the same seeds for both; ``small_final``: (mean, lo, hi) of the small
+    network's final greedy return (``ours``); ``optimum``: the exact optimum (mean V*);
+    ``large_share`` / ``small_share``: parameters as a fraction of the tabular count.
+    """
+    large = _steps("large_steps", large_steps)
+    small = _steps("small_steps", small_steps)
+    if len(large) != len(small):
+        raise ValueError(
+            f"large_steps and small_steps must have one entry per seed each, got "
+            f"{len(large)} and {len(small)}"
+        )
+    final = _mean_interval("small_final", small_final)
+    optimum = _real("optimum", optimum)
+    shares = [
+        _real(name, v) for name, v in (("large_share", large_share), ("small_share", small_share))
+    ]
+    for name, share in zip(("large_share", "small_share"), shares, strict=True):
+        if share <= 0:
+            raise ValueError(f"{name} must be > 0, got {share!r}")
+    large_reached = [v for v in large if v is not None]
+    small_reached = [v for v in small if v is not None]
+    n = len(large)
+    both_learn = len(large_reached) == n and len(small_reached) == n
+    if large_reached and small_reached:
+        later = bool(np.mean(small_reached) > np.mean(large_reached))
+        verdict = _by_rule(both_learn and later, True)
+    else:
+        later, verdict = None, "not reproduced"
+    large_pct, small_pct = (f"{share:.0%}" for share in shares)
+    note = (
+        f"final greedy return of the {small_pct} network; 95% of the optimum reached by "
+        f"{len(large_reached)}/{n} ({large_pct}) and {len(small_reached)}/{n} ({small_pct}) "
+        f"seeds; smaller later: {later}"
+    )
+    verdict, note = one_sample_note(verdict, note, n, "seed")
+    return Verdict(verdict, note, final[0], final[1:], optimum, {"later": later})
+
+
+def c2_verdict(*, paper_rank, n_configs, best, paper_mse_ci95, n_seeds) -> Verdict:
+    """C2: the paper's best of the 36-configuration grid search is ours too.
+
+    ``paper_rank``: 1-based rank of the paper's configuration by mean final MSE among
+    ``n_configs``; ``best``: our rank-1 row (``batch``, ``buffer``, ``hidden``, ``epochs``);
+    ``paper_mse_ci95``: the MSE interval of the paper's configuration (``ci95``); ``n_seeds``:
+    seeds per configuration.
+    """
+    n_configs = check_int("n_configs", n_configs, 1)
+    paper_rank = check_int("paper_rank", paper_rank, 1)
+    if paper_rank > n_configs:
+        raise ValueError(f"paper_rank must be <= n_configs = {n_configs}, got {paper_rank}")
+    if not isinstance(best, Mapping) or any(key not in best for key in PAPER_C2_BEST):
+        raise ValueError(f"best must be a mapping with keys {list(PAPER_C2_BEST)}, got {best!r}")
+    ci95 = _bounds("paper_mse_ci95", paper_mse_ci95)
+    n_seeds = check_int("n_seeds", n_seeds, 1)
+    verdict = _by_rule(paper_rank == 1, paper_rank <= C2_PARTLY_RANK)
+    ours = (
+        f"best: batch {best['batch']}, buffer {best['buffer']}, hidden {best['hidden']}, "
+        f"epochs {best['epochs']}; paper's best ranks {paper_rank}/{n_configs}"
+    )
+    note = (
+        f"rule: rank 1 reproduced, top {C2_PARTLY_RANK} partly; ci95 is the MSE interval of the "
+        "paper's config"
+    )
+    verdict, note = one_sample_note(verdict, note, n_seeds, "seed per config")
+    return Verdict(verdict, note, ours, ci95, 0.0)
+
+
+# -------------------------------------------------------------------------- 03: C3, C5
+def c3_verdict(*, steps_by_alpha, budget) -> Verdict:
+    """C3: prioritized replay converges faster as alpha goes from 0 to 1.
+
+    ``steps_by_alpha``: {alpha: per-seed Bellman updates to 95% of V*, None where a run never
+    got there}, alphas increasing, the same number of seeds each; ``budget``: the Bellman
+    updates of a whole run, counted for the runs that never got there. ``ours`` is the slope of
+    steps against alpha over the mean steps at the first alpha, with its interval.
+    """
+    if not isinstance(steps_by_alpha, Mapping) or len(steps_by_alpha) < 2:
+        raise ValueError(
+            f"steps_by_alpha must map at least two alphas to per-seed steps, got {steps_by_alpha!r}"
+        )
+    alphas = [_real(f"steps_by_alpha key {a!r}", a) for a in steps_by_alpha]
+    if any(b <= a for a, b in zip(alphas, alphas[1:], strict=False)):
+        raise ValueError(f"steps_by_alpha's alphas must increase, got {list(steps_by_alpha)}")
+    budget = check_int("budget", budget, 1)
+    values = {a: _steps(f"steps_by_alpha[{a!r}]", v) for a, v in steps_by_alpha.items()}
+    n_seeds = {len(v) for v in values.values()}
+    if len(n_seeds) != 1:
+        raise ValueError(f"steps_by_alpha must hold as many seeds for every alpha, got {n_seeds}")
+    (n,) = n_seeds
+    for a, vals in values.items():
+        over = [v for v in vals if v is not None and v > budget]
+        if over:
+            raise ValueError(f"steps_by_alpha[{a!r}] has steps {over} above budget {budget}")
+    first, last = list(steps_by_alpha)[0], list(steps_by_alpha)[-1]
+    if all(v == 0 for v in values[first]):
+        raise ValueError(
+            f"steps_by_alpha[{first!r}] is all 0: no slope relative to the first alpha exists"
+        )
+    trend = trend_verdict(
+        {a: {"steps": {"values": v}} for a, v in values.items()}, "steps", budget=budget
+    )
+    base = trend["mean_censored"][first]
+    rel = trend["slope"] / base
+    rel_ci = tuple(c / base for c in trend["slope_ci95"])
+    reached = {a: sum(v is not None for v in values[a]) for a in (first, last)}
+    a0, a1 = f"{alphas[0]:g}", f"{alphas[-1]:g}"
+    note = (
+        f"ours: fractional change of Bellman updates to 95% of V* per unit alpha (least squares "
+        f"over {n} seeds x {len(alphas)} alphas, not reached = budget {budget:,}); "
+        f"alpha {a0}: {reached[first]}/{n} reached, alpha {a1}: {reached[last]}/{n}; "
+        f"alpha {a1} CI below alpha {a0} CI: {trend['ends_separated']}"
+    )
+    verdict, note = one_sample_note(trend["verdict"], note, n, "seed per alpha")
+    return Verdict(verdict, note, rel, rel_ci, None, {"trend": trend})
+
+
+def c5_verdict(
+    *,
+    value,
+    ratio,
+    rollout_return_lo,
+    random_return_hi,
+    optimum,
+    n_tasks,
+    success_rate,
+    optimal_success_rate,
+    bellman_updates,
+    train_wall_s,
+) -> Verdict:
+    """C5: DQN+PER converges on single-drone 10x10 delivery.
+
+    ``value``: (mean, lo, hi) of the greedy policy's exact value over the ``n_tasks`` fixed
+    tasks (``ours``); ``ratio``: (ratio, lo, hi) of its mean to the mean exact ``optimum``
+    (a bootstrap interval, ``per.ratio_ci95``); ``rollout_return_lo``: lower bound of the
+    greedy rollouts' return; ``random_return_hi``: upper bound of the random policy's return;
+    the success rates, Bellman updates and training seconds go into the note.
+    """
+    value = _mean_interval("value", value)
+    if isinstance(ratio, str | bytes) or not isinstance(ratio, Sequence) or len(ratio) != 3:
+        raise ValueError(f"ratio must be (ratio, lo, hi), got {ratio!r}")
+    ratio_mean = _real("ratio[0]", ratio[0])
+    ratio_lo, ratio_hi = _bounds("ratio[1:]", ratio[1:])
+    rollout_lo = _real("rollout_return_lo", rollout_return_lo)
+    random_hi = _real("random_return_hi", random_return_hi)
+    optimum = _real("optimum", optimum)
+    n_tasks = check_int("n_tasks", n_tasks, 1)
+    rates = {}
+    for name, rate in (
+        ("success_rate", success_rate),
+        ("optimal_success_rate", optimal_success_rate),
+    ):
+        rates[name] = _real(name, rate)
+        if not 0.0 <= rates[name] <= 1.0:
+            raise ValueError(f"{name} must be in [0, 1], got {rate!r}")
+    updates = _real("bellman_updates", bellman_updates)
+    wall = _real("train_wall_s", train_wall_s)
+    if updates < 0 or wall < 0:
+        raise ValueError(f"bellman_updates and train_wall_s must be >= 0, got {updates}, {wall}")
+    learned = value[1] > random_hi and rollout_lo > random_hi
+    verdict = _by_rule(ratio_mean >= C5_RATIO, learned)
+    note = (
+        f"exact mean value of the greedy policy over {n_tasks} fixed tasks; ratio to optimum "
+        f"{ratio_mean:.3f} [{ratio_lo:.3f}, {ratio_hi:.3f}] (rule: >= {C5_RATIO:g} reproduced); "
+        f"success {rates['success_rate']:.3f} vs optimal {rates['optimal_success_rate']:.3f}; "
+        f"{updates:.3g} Bellman updates in {wall:.0f} s of training"
+    )
+    verdict, note = one_sample_note(verdict, note, n_tasks, "task")
+    return Verdict(verdict, note, value[0], value[1:], optimum, {"learned": learned})
+
+
+# ------------------------------------------------------------------------------- 05: C8
+def c8_verdict(
+    *,
+    curriculum,
+    plain,
+    n_seeds,
+    curve_mean_curriculum,
+    curve_mean_plain,
+    optimum,
+    eval_tasks,
+    env_steps,
+) -> Verdict:
+    """C8: curriculum learning beats plain DQN.
+
+    ``curriculum`` / ``plain``: (mean, lo, hi) over ``n_seeds`` seeds of the final greedy
+    return on the ``eval_tasks`` level-3 tasks after ``env_steps`` env steps; the curve means
+    (mean return over the whole learning curve) and the exact ``optimum`` go into the note.
+    """
+    cur = _mean_interval("curriculum", curriculum)
+    dqn = _mean_interval("plain", plain)
+    n_seeds = check_int("n_seeds", n_seeds, 1)
+    area_cur = _real("curve_mean_curriculum", curve_mean_curriculum)
+    area_dqn = _real("curve_mean_plain", curve_mean_plain)
+    optimum = _real("optimum", optimum)
+    eval_tasks = check_int("eval_tasks", eval_tasks, 1)
+    env_steps = check_int("env_steps", env_steps, 0)
+    above = cur[0] > dqn[0]
+    verdict = _by_rule(above and cur[1] > dqn[2], above)
+    note = (
+        f"final greedy return on {eval_tasks} level-3 tasks after {env_steps:,} env steps, "
+        f"{n_seeds} seeds; plain DQN {dqn[0]:.4f} [{dqn[1]:.4f}, {dqn[2]:.4f}]; mean over the "
+        f"curve {area_cur:.4f} (curriculum) vs {area_dqn:.4f} (plain DQN)"
+    )
+    verdict, note = one_sample_note(verdict, note, n_seeds, "seed per method")
+    return Verdict(verdict, note, cur[0], cur[1:], optimum)
+
+
+# ---------------------------------------------------------------------- 06: C9 to C12
+def c9_verdict(
+    *, gains_vs_as_given, gains_vs_random, ga_fraction, ga_fraction_ci95, n_scenarios, shown=3
+) -> Verdict:
+    """C9: the GA's assignment beats as-given and random assignment for 2, 3 and 4 drones.
+
+    ``gains_vs_as_given`` / ``gains_vs_random``: {drones: (mean, lo, hi) of the paired
+    per-scenario return GA minus the baseline over ``n_scenarios``}, the same drone counts in
+    the same order; ``ga_fraction`` / ``ga_fraction_ci95``: the GA's return as a fraction of the
+    exact optimum for ``shown`` drones (``ours``).
+    """
+    for name, gains in (
+        ("gains_vs_as_given", gains_vs_as_given),
+        ("gains_vs_random", gains_vs_random),
+    ):
+        if not isinstance(gains, Mapping) or not gains:
+            raise ValueError(f"{name} must map drone counts to (mean, lo, hi), got {gains!r}")
+    if list(gains_vs_as_given) != list(gains_vs_random):
+        raise ValueError(
+            f"gains_vs_as_given and gains_vs_random must have the same drone counts, got "
+            f"{list(gains_vs_as_given)} and {list(gains_vs_random)}"
+        )
+    wins = {}
+    for n, g_as in gains_vs_as_given.items():
+        lo_as = _mean_interval(f"gains_vs_as_given[{n!r}]", g_as)[1]
+        lo_rand = _mean_interval(f"gains_vs_random[{n!r}]", gains_vs_random[n])[1]
+        wins[n] = lo_as > 0 and lo_rand > 0
+    fraction = _real("ga_fraction", ga_fraction)
+    ci95 = _pair("ga_fraction_ci95", ga_fraction_ci95)
+    n_scenarios = check_int("n_scenarios", n_scenarios, 1)
+    shown = check_int("shown", shown, 1)
+    verdict = _by_rule(all(wins.values()), any(wins.values()))
+    note = (
+        f"ours: the GA's expected return as a fraction of the exact optimum, {shown} drones; "
+        "significant wins over both baselines by drone count: "
+        + ", ".join(f"{n}: {'yes' if w else 'no'}" for n, w in wins.items())
+    )
+    verdict, note = one_sample_note(verdict, note, n_scenarios, "scenario")
+    return Verdict(verdict, note, fraction, ci95, 1.0, {"wins": wins})
+
+
+def c10_verdict(
+    *,
+    gain,
+    as_given_mean,
+    optimum,
+    ga_fraction,
+    policy_optimal_fraction,
+    greedy_nearest_fraction,
+    n_scenarios,
+) -> Verdict:
+    """C10: with 10 drones the GA improves the return over as given by about 15%.
+
+    ``gain``: (mean, lo, hi) of the paired per-scenario return GA minus as given over
+    ``n_scenarios``; ``as_given_mean``: the mean as-given return; ``optimum``: the mean exact
+    optimal return (``optimum``); the three fractions of the optimum go into the note. ``ours``
+    is the relative gain (gain over the as-given mean) when that mean is positive, else the
+    absolute gain.
+    """
+    gain, lo, hi = _mean_interval("gain", gain)
+    base = _real("as_given_mean", as_given_mean)
+    optimum = _real("optimum", optimum)
+    fractions = {
+        name: _real(name, v)
+        for name, v in (
+            ("ga_fraction", ga_fraction),
+            ("policy_optimal_fraction", policy_optimal_fraction),
+            ("greedy_nearest_fraction", greedy_nearest_fraction),
+        )
+    }
+    n_scenarios = check_int("n_scenarios", n_scenarios, 1)
+    if base > 0:
+        if optimum == 0:
+            raise ValueError("optimum must not be 0: the note gives the gain as a share of it")
+        rel, rel_lo, rel_hi = gain / base, lo / base, hi / base
+        verdict = _by_rule(rel_lo <= PAPER_C10_GAIN <= rel_hi, rel_lo > 0)
+        note_rel = (
+            f"relative gain of the GA over as given (mean as-given return {base:.3f}); "
+            f"the gain is {gain / optimum:.1%} of the exact optimum's return"
+        )
+    else:  # a relative gain over a non-positive base is meaningless: the absolute gain
+        rel, rel_lo, rel_hi = gain, lo, hi
+        verdict = _by_rule(False, lo > 0)
+        note_rel = (
+            f"absolute gain of the GA over as given: the mean as-given return {base:.3f} "
+            "is not positive, so no relative gain exists"
+        )
+    note = (
+        f"{note_rel}; GA at {fractions['ga_fraction']:.1%} of the exact optimum, "
+        f"best for this policy {fractions['policy_optimal_fraction']:.1%}, "
+        f"greedy nearest {fractions['greedy_nearest_fraction']:.1%}"
+    )
+    verdict, note = one_sample_note(verdict, note, n_scenarios, "scenario")
+    return Verdict(verdict, note, rel, (rel_lo, rel_hi), optimum, {"relative": base > 0})
+
+
+def c11_verdict(
+    *, wall_s, n_scenarios, generations_mean, latency_10_ms, latency_1000_ms
+) -> Verdict:
+    """C11: a 10-drone GA assignment takes (at most) the paper's 5.74 min.
+
+    ``wall_s``: (mean, lo, hi) of the GA's seconds per 10-drone assignment over ``n_scenarios``
+    (``ours``); the mean generations and the latencies of one joint decision for 10 and 1000
+    drones (ms) go into the note.
+    """
+    mean, lo, hi = _mean_interval("wall_s", wall_s)
+    n_scenarios = check_int("n_scenarios", n_scenarios, 1)
+    generations = _real("generations_mean", generations_mean)
+    lat10 = _real("latency_10_ms", latency_10_ms)
+    lat1000 = _real("latency_1000_ms", latency_1000_ms)
+    if min(mean, generations, lat10, lat1000) < 0:
+        raise ValueError("the mean of wall_s, generations_mean and the latencies must be >= 0")
+    verdict = _by_rule(hi < PAPER_C11_SECONDS, False)
+    note = (
+        f"seconds per 10-drone GA assignment on this 2-core CPU, {n_scenarios} scenarios, "
+        f"{generations:.1f} generations on average (the paper: {PAPER_C11_SECONDS:.0f} s); one "
+        f"joint decision takes {lat10:.2f} ms for 10 drones and {lat1000:.2f} ms for 1000 "
+        "(100 episodes of 10, one batch)"
+    )
+    verdict, note = one_sample_note(verdict, note, n_scenarios, "scenario")
+    return Verdict(verdict, note, mean, (lo, hi), None)
+
+
+def c12_verdict(
+    *, picked_mean, delivered, optimum_delivered, optimum_picked, n_scenarios
+) -> Verdict:
+    """C12: 10 drones on 10x10 at t = 14: all 10 packets picked, 8 delivered.
+
+    ``picked_mean``: the GA assignment's mean packets picked by t = 14 over ``n_scenarios``;
+    ``delivered``: (mean, lo, hi) of its packets delivered by then (``ours``);
+    ``optimum_delivered`` / ``optimum_picked``: the same means for the exact assignment flown
+    by the exact policy (``optimum`` is the delivered one).
+    """
+    picked = _real("picked_mean", picked_mean)
+    d_mean, d_lo, d_hi = _mean_interval("delivered", delivered)
+    opt_delivered = _real("optimum_delivered", optimum_delivered)
+    opt_picked = _real("optimum_picked", optimum_picked)
+    n_scenarios = check_int("n_scenarios", n_scenarios, 1)
+    close = (
+        abs(picked - PAPER_C12_PICKED) <= C12_TOLERANCE
+        and abs(d_mean - PAPER_C12_DELIVERED) <= C12_TOLERANCE
+    )
+    verdict = _by_rule(close, d_mean > C12_PARTLY_DELIVERED)
+    note = (
+        f"mean packets delivered at t = 14 with the GA's assignment over {n_scenarios} "
+        f"scenarios; mean picked {picked:.2f}; the exact optimum (exact assignment, exact "
+        f"policy) delivers {opt_delivered:.2f} and picks {opt_picked:.2f} by then"
+    )
+    verdict, note = one_sample_note(verdict, note, n_scenarios, "scenario")
+    return Verdict(verdict, note, d_mean, (d_lo, d_hi), opt_delivered)
