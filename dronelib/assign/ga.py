@@ -46,6 +46,7 @@ import numpy as np
 from scipy.stats import rankdata
 
 from dronelib.assign.scenario import Scenario, assigned_env, is_permutation, scenario_config
+from dronelib.common.checks import check_bool, check_float, check_int
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.rollout import rollout
 
@@ -84,7 +85,9 @@ def simulate(
     One batched env of m x K episodes (split into chunks above ``max_episodes``); episode (c, k)
     starts from the scenario's starts with packets and delivery points permuted by ``perms[c]``.
     """
-    perms = np.atleast_2d(np.asarray(perms, np.int64))
+    perms = np.atleast_2d(np.asarray(perms))
+    if not np.issubdtype(perms.dtype, np.integer):
+        raise ValueError(f"perms must be integer permutations, got dtype {perms.dtype}")
     if perms.shape[1] != scenario.n or not is_permutation(perms):
         raise ValueError(f"perms must be rows of permutations of 0..{scenario.n - 1}")
     cfg = scenario_config(env_config, scenario.n)
@@ -250,13 +253,17 @@ class GAConfig:
 
     def __post_init__(self):
         for name, low in (("population", 2), ("generations", 0), ("patience", 1), ("rollouts", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-        if not 0 <= self.elite < self.population:
-            raise ValueError(f"elite must be in [0, population), got {self.elite!r}")
-        if not 0.0 <= self.mutation_rate <= 1.0:
-            raise ValueError(f"mutation_rate must be in [0, 1], got {self.mutation_rate!r}")
+            check_int(name, getattr(self, name), low)
+        check_int("elite", self.elite, 0)
+        check_int("seed", self.seed, 0)
+        if self.elite >= self.population:
+            raise ValueError(
+                f"population must be greater than elite (the members copied unchanged), so that "
+                f"each generation has room for children: got population={self.population}, "
+                f"elite={self.elite}"
+            )
+        check_float("mutation_rate", self.mutation_rate, 0.0, 1.0)
+        check_bool("seed_as_given", self.seed_as_given)
 
 
 @dataclass

@@ -72,3 +72,27 @@ def check_tuple(name: str, values, length: int, check, *bounds) -> tuple:
     if len(values) != length:
         raise ValueError(f"{name} must have {length} entries, got {len(values)}: {values!r}")
     return tuple(check(f"{name}[{i}]", value, *bounds) for i, value in enumerate(values))
+
+
+def check_positive(name: str, value) -> float:
+    """``value`` as a finite float > 0 (bools are refused)."""
+    value = check_float(name, value, 0.0, float("inf"))
+    if value <= 0 or value == float("inf"):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return value
+
+
+def check_finite(name: str, value) -> float:
+    """``value`` as a finite float (bools are refused)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if not np.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def check_choice(name: str, value, choices) -> str:
+    """``value`` if it is one of ``choices``, else a ValueError listing them."""
+    if isinstance(value, str | int) and value in choices:
+        return value
+    raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")

@@ -52,7 +52,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from dronelib.common.checks import check_gamma, check_int
+from dronelib.common.checks import check_bool, check_finite, check_gamma, check_int
 from dronelib.env.maps import GridMap, as_map
 from dronelib.env.moves import N_ACTIONS, NOOP, check_p_act, realized_action
 
@@ -104,6 +104,11 @@ class DeliveryConfig:
         object.__setattr__(self, "horizon", horizon)
         object.__setattr__(self, "p_act", check_p_act(self.p_act))
         object.__setattr__(self, "gamma", check_gamma(self.gamma))
+        for term in REWARD_TERMS:
+            name = f"r_{term}"
+            object.__setattr__(self, name, check_finite(name, getattr(self, name)))
+        check_bool("fuel_limit", self.fuel_limit)
+        check_bool("start_carrying", self.start_carrying)
         need = 3 * self.n_agents
         if grid.n_free < need:
             raise ValueError(

@@ -73,6 +73,25 @@ class GridMap:
         stay = np.arange(self.n_cells)[:, None].repeat(N_ACTIONS, axis=1)
         return np.where(ok, nyc * self.width + nxc, stay)
 
+    def check_flat(self, name: str, cells) -> np.ndarray:
+        """``cells`` (flat indices ``y * width + x``, any shape) as int64, or a ValueError naming
+        ``name`` and the first cell that is not an integer free cell of this map."""
+        arr = np.asarray(cells)
+        if arr.size and not np.issubdtype(arr.dtype, np.integer):
+            raise ValueError(f"{name} must be integer flat cells y * width + x, got {arr.dtype}")
+        arr = arr.astype(np.int64)
+        outside = (arr < 0) | (arr >= self.n_cells)
+        bad = outside.copy()
+        bad[~outside] = self.blocked.reshape(-1)[arr[~outside]]
+        if bad.any():
+            k = tuple(int(i) for i in np.argwhere(bad)[0])
+            where = f"{name}[{', '.join(map(str, k))}]" if arr.ndim else name
+            raise ValueError(
+                f"{where} = {arr[k]} is not a free cell of the {self.width}x{self.height} map "
+                f"(flat cells are 0..{self.n_cells - 1}, y * {self.width} + x, off blocked cells)"
+            )
+        return arr
+
     def text(self) -> str:
         """The map as ASCII text (marks drawn with their symbols)."""
         rows = np.full((self.height, self.width), ".", dtype="<U1")

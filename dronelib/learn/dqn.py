@@ -29,6 +29,13 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
+from dronelib.common.checks import (
+    check_bool,
+    check_finite,
+    check_float,
+    check_int,
+    check_positive,
+)
 from dronelib.common.io import atomic_write
 from dronelib.env.rollout import rollout
 from dronelib.learn.replay import PrioritizedReplayBuffer, ReplayBuffer
@@ -99,24 +106,33 @@ class DQNConfig:
     """Torch device of the networks."""
 
     def __post_init__(self):
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
-        positive = (
-            "total_env_steps num_envs batch_size buffer_size train_every gradient_steps "
+        for name in (
+            "seed total_env_steps num_envs batch_size buffer_size train_every gradient_steps "
             "target_update_every n_step eval_every"
-        )
-        for name in positive.split():
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        ).split():
+            check_int(name, getattr(self, name), 0 if name == "seed" else 1)
         for name in ("learning_starts", "eval_episodes", "checkpoint_every"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-        for name in ("gamma", "tau", "eps_start", "eps_end", "eps_decay_fraction"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
-        if not (self.lr > 0 and self.huber_delta > 0 and self.max_grad_norm > 0):
-            raise ValueError("lr, huber_delta and max_grad_norm must be > 0")
+            check_int(name, getattr(self, name), 0)
+        if isinstance(self.hidden, str) or not hasattr(self.hidden, "__iter__"):
+            raise ValueError(f"hidden must be a tuple of layer widths >= 1, got {self.hidden!r}")
+        hidden = tuple(check_int(f"hidden[{i}]", h, 1) for i, h in enumerate(self.hidden))
+        object.__setattr__(self, "hidden", hidden)
+        if self.buffer_size < self.batch_size:
+            raise ValueError(
+                f"buffer_size must be >= batch_size ({self.batch_size}), got {self.buffer_size}"
+            )
+        for name in ("gamma", "tau", "eps_start", "eps_end", "eps_decay_fraction", "per_beta0"):
+            check_float(name, getattr(self, name), 0.0, 1.0)
+        for name in ("lr", "huber_delta", "max_grad_norm", "per_eps"):
+            check_positive(name, getattr(self, name))
+        check_float("per_alpha", self.per_alpha, 0.0, float("inf"))
+        check_finite("per_alpha", self.per_alpha)
+        for name in ("double_dqn", "prioritized"):
+            check_bool(name, getattr(self, name))
+        if not isinstance(self.device, str):
+            raise ValueError(
+                f"device must be a torch device name such as 'cpu', got {self.device!r}"
+            )
 
 
 # ---------------------------------------------------------------------------------- network

@@ -20,7 +20,7 @@ from dronelib.solve.single_drone import solve_single_agent
 
 def task_values(config: DeliveryConfig, starts, packets, destinations) -> np.ndarray:
     """Exact value of each drone's task from its start with full fuel; flat cells, any shape."""
-    starts, packets, dests = (np.asarray(a, np.int64) for a in (starts, packets, destinations))
+    starts, packets, dests = (np.asarray(a) for a in (starts, packets, destinations))
     sol = solve_single_agent(config, packets.reshape(-1), dests.reshape(-1))
     return sol.start_value(starts.reshape(-1)).reshape(starts.shape)
 
@@ -37,7 +37,9 @@ def value_matrix(start_values: np.ndarray, starts) -> np.ndarray:
     """(B, n, n) value of drone i (flat start ``starts[b, i]``) carrying packet j of episode b,
     from ``start_values`` (B, n, C): the value of packet j's task from every start cell (the
     exact optimum's, ``exact_start_values``, or a policy's own, e.g. a network's greedy one)."""
-    starts = np.atleast_2d(np.asarray(starts, np.int64))
+    starts = np.atleast_2d(np.asarray(starts))
+    if not np.issubdtype(starts.dtype, np.integer) or starts.min(initial=0) < 0:
+        raise ValueError("starts must be non-negative integer flat cells")
     n = starts.shape[1]
     gathered = np.take_along_axis(start_values, starts[:, None, :].repeat(n, axis=1), axis=2)
     return gathered.transpose(0, 2, 1)
@@ -46,14 +48,15 @@ def value_matrix(start_values: np.ndarray, starts) -> np.ndarray:
 def exact_start_values(config: DeliveryConfig, packets, destinations) -> np.ndarray:
     """(..., C) exact optimal value of each task (flat cells, any shape) from every start cell
     with full fuel, in the config's start phase (carrying when ``start_carrying``)."""
-    packets, dests = np.asarray(packets, np.int64), np.asarray(destinations, np.int64)
+    packets, dests = np.asarray(packets), np.asarray(destinations)
     sol = solve_single_agent(config, packets.reshape(-1), dests.reshape(-1))
     return sol.start_values().reshape(*packets.shape, -1)
 
 
 def exact_value_matrix(config: DeliveryConfig, starts, packets, destinations) -> np.ndarray:
     """(B, n, n) exact value of drone i carrying packet j (flat cells, (B, n) or (n,))."""
-    packets = np.atleast_2d(np.asarray(packets, np.int64))
+    packets = np.atleast_2d(np.asarray(packets))
+    starts = config.grid.check_flat("starts", np.atleast_2d(np.asarray(starts)))
     return value_matrix(exact_start_values(config, packets, np.atleast_2d(destinations)), starts)
 
 

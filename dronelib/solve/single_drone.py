@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dronelib.env.delivery import DeliveryConfig
+from dronelib.env.maps import GridMap
 from dronelib.env.moves import OUTCOMES, outcome_probs
 
 
@@ -55,7 +56,8 @@ class SingleAgentSolution:
 
     def start_value(self, starts: np.ndarray) -> np.ndarray:
         """(K,) value of each task from its flat start cell with full fuel."""
-        return self.start_values()[np.arange(len(self.packets)), np.asarray(starts)]
+        starts = self.config.grid.check_flat("starts", starts)
+        return self.start_values()[np.arange(len(self.packets)), starts]
 
     def start_values(self) -> np.ndarray:
         """(K, C) value of each task from every start cell with full fuel, in the start phase
@@ -63,12 +65,20 @@ class SingleAgentSolution:
         return self.values[:, int(self.config.start_carrying), self.config.f_max]
 
 
-def _task_cells(packets, destinations, n_cells: int) -> tuple[np.ndarray, np.ndarray]:
-    packets = np.atleast_1d(np.asarray(packets))
-    dests = np.atleast_1d(np.asarray(destinations))
+def _task_cells(packets, destinations, grid: GridMap) -> tuple[np.ndarray, np.ndarray]:
+    """Tasks as 1-D int64 flat cells, checked: free cells, a packet apart from its delivery."""
+    packets = grid.check_flat("packets", np.atleast_1d(np.asarray(packets)))
+    dests = grid.check_flat("destinations", np.atleast_1d(np.asarray(destinations)))
     if packets.shape != dests.shape or packets.ndim != 1:
         raise ValueError("packets and destinations must be 1-D arrays of the same length")
-    return packets.astype(np.int64), dests.astype(np.int64)
+    same = np.flatnonzero(packets == dests)
+    if same.size:
+        k = int(same[0])
+        raise ValueError(
+            f"packets[{k}] = destinations[{k}] = {packets[k]}: a packet and its delivery point "
+            "must be different cells"
+        )
+    return packets, dests
 
 
 @dataclass(frozen=True)
@@ -141,7 +151,7 @@ class SingleDroneModel:
         """Optimal values (and with ``with_policy`` an optimal time-dependent policy table) for
         tasks given as flat cells ``packets[k]``, ``destinations[k]``."""
         cfg = self.config
-        packets, dests = _task_cells(packets, destinations, cfg.grid.n_cells)
+        packets, dests = _task_cells(packets, destinations, cfg.grid)
         unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
         policy = None
         if with_policy:
@@ -163,7 +173,7 @@ class SingleDroneModel:
         """The exact values of the policy ``table`` (module docstring: (K, 2, F+1, C) or
         (K, T, 2, F+1, C) actions) on tasks given as flat cells."""
         cfg = self.config
-        packets, dests = _task_cells(packets, destinations, cfg.grid.n_cells)
+        packets, dests = _task_cells(packets, destinations, cfg.grid)
         table = np.asarray(table)
         f1, n_cells, k = cfg.f_max + 1, cfg.grid.n_cells, len(packets)
         timed = table.ndim == 5

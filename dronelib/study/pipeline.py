@@ -90,7 +90,15 @@ def find_notebooks(notebooks_dir: Path, only=None) -> list[Path]:
         raise StudyRunError(f"two notebooks share a number: {duplicated}")
     if only is None:
         return [found[number][0] for number in sorted(found)]
-    wanted = [f"{int(str(item).split('_')[0]):02d}" for item in only]
+    wanted = []
+    for item in only:
+        head = str(item).split("_")[0]
+        if not head.isdigit():
+            raise StudyRunError(
+                f"--only takes notebook numbers such as 01 or 3, got {item!r}; "
+                f"the notebooks are {sorted(found)}"
+            )
+        wanted.append(f"{int(head):02d}")
     missing = [number for number in wanted if number not in found]
     if missing:
         raise StudyRunError(f"no notebook numbered {missing} in {notebooks_dir}")
