@@ -16,11 +16,11 @@ export MPLBACKEND := Agg
 export PYTHONHASHSEED := 0
 
 .DEFAULT_GOAL := help
-.PHONY: help all smoke test lint bench report lab lock clean
+.PHONY: help all smoke test test-browser lint bench report lab lock clean
 
 help:  ## print this help
 	@echo "dronelib targets:"
-	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | awk -F'\t' '{printf "  make %-8s %s\n", $$1, $$2}'
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | awk -F'\t' '{printf "  make %-12s %s\n", $$1, $$2}'
 
 # The virtual environment is rebuilt whenever it is missing or older than the lock file.
 $(STAMP): environment.lock pyproject.toml
@@ -41,6 +41,9 @@ smoke: $(STAMP)  ## run every notebook with the small smoke profile into build/s
 
 test: $(STAMP) lint  ## ruff, then pytest (includes every notebook in the smoke profile)
 	$(PY) -m pytest -n 2 -q
+
+test-browser: $(STAMP)  ## opt-in: notebook 01's widgets in JupyterLab, driven in headless Chromium
+	$(PY) -m pytest -m browser -q
 
 lint: $(STAMP)  ## ruff check and ruff format --check
 	$(VENV)/bin/ruff check .

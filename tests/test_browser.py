@@ -1,0 +1,347 @@
+"""End-to-end: notebook 01 in a real JupyterLab, driven by headless Chromium, as a person sees it.
+
+Opt-in (``pytest -m browser`` or ``make test-browser``); the default run deselects it. It needs
+Debian's ``chromium`` (``apt-get install chromium``) and the ``playwright`` package, and skips
+without them. A copy of the notebook runs in a temporary folder, with every Jupyter, IPython and
+matplotlib folder under it; the screenshot goes to ``build/browser/01_mdp.png``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.browser
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOK = REPO_ROOT / "notebooks" / "01_mdp.ipynb"
+SCREENSHOT = REPO_ROOT / "build" / "browser" / "01_mdp.png"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+SERVER_START_S = 60  # JupyterLab answering /api/status
+RUN_ALL_S = 120  # every cell run in the smoke profile (about 10 s on 2 cores)
+UI_MS = 30_000  # any single page action or wait
+
+# JupyterLab user settings: every cell in the DOM (no virtual scrolling, so that the checks see
+# all outputs), and no news or update checks (no network here).
+LAB_SETTINGS = {
+    "@jupyterlab/notebook-extension/tracker.jupyterlab-settings": {"windowingMode": "none"},
+    "@jupyterlab/apputils-extension/notification.jupyterlab-settings": {
+        "fetchNews": "false",
+        "checkForUpdates": False,
+    },
+}
+
+# True once the notebook's kernel is started, connected and idle (``window.jupyterapp`` is there
+# with --LabApp.expose_app_in_browser). The toolbar's indicator alone says "idle" too early,
+# before the kernel exists, and running then opens a "Select Kernel" dialog.
+KERNEL_IDLE_JS = """() => {
+    const panel = window.jupyterapp && window.jupyterapp.shell.currentWidget;
+    const session = panel && panel.sessionContext;
+    return !!session && session.isReady && !session.hasNoKernel
+        && session.kernelDisplayStatus === 'idle';
+}"""
+
+# True once Run All has begun: some code cell's prompt is no longer blank ("[ ]:").
+EXECUTION_STARTED_JS = """() => [...document.querySelectorAll('.jp-CodeCell .jp-InputArea-prompt')]
+    .some(p => !/\\[ \\]/.test(p.textContent))"""
+
+# True once Run All is over and the kernel idle: every code cell has an execution count, or one
+# failed (Run All stops there; JupyterLab shows an error as stderr with its traceback) and no cell
+# is still running ("[*]:").
+RUN_ALL_DONE_JS = """() => {
+    const nb = document.querySelector('.jp-NotebookPanel:not(.lm-mod-hidden) .jp-Notebook');
+    if (!nb) return false;
+    const prompts = [...nb.querySelectorAll('.jp-CodeCell .jp-InputArea-prompt')];
+    const running = prompts.some(p => /\\[\\*\\]/.test(p.textContent));
+    const all = prompts.length > 0 && prompts.every(p => /\\[\\d+\\]/.test(p.textContent));
+    const failed = [...nb.querySelectorAll('.jp-OutputArea-output')].some(o =>
+        o.dataset.mimeType === 'application/vnd.jupyter.error'
+        || (o.dataset.mimeType === 'application/vnd.jupyter.stderr'
+            && o.textContent.includes('Traceback')));
+    const indicator = document.querySelector('.jp-Notebook-ExecutionIndicator');
+    const idle = !indicator || indicator.getAttribute('data-status') === 'idle';
+    return !running && (all || failed) && idle;
+}"""
+
+# The bytes of a widget image (a blob: or data: URL), to tell a redraw from a new URL alone.
+IMAGE_BYTES_JS = """async (img) => {
+    const buf = await (await fetch(img.src)).arrayBuffer();
+    return Array.from(new Uint8Array(buf));
+}"""
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def chromium() -> str:
+    path = shutil.which("chromium") or "/usr/bin/chromium"
+    if not os.access(path, os.X_OK):
+        pytest.skip("no chromium on this machine (Debian: apt-get install -y chromium)")
+    return path
+
+
+@pytest.fixture(scope="module")
+def sync_playwright():
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("the playwright package is not installed (pip install playwright)")
+    return sync_playwright
+
+
+@pytest.fixture
+def lab(tmp_path, request):
+    """A JupyterLab server on 127.0.0.1 serving a copy of notebook 01 from ``tmp_path``.
+
+    The copy sits at ``tmp_path/notebooks/01_mdp.ipynb``, so that its default
+    ``out_dir = "../build/smoke"`` lands in ``tmp_path/build/smoke``. Returns the notebook's URL.
+    """
+    (tmp_path / "notebooks").mkdir()
+    shutil.copyfile(NOTEBOOK, tmp_path / "notebooks" / NOTEBOOK.name)
+    config = tmp_path / "config"
+    env = {
+        **os.environ,
+        "JUPYTER_CONFIG_DIR": str(config / "jupyter"),
+        "JUPYTER_DATA_DIR": str(config / "jupyter-data"),
+        "JUPYTER_RUNTIME_DIR": str(config / "jupyter-runtime"),
+        "IPYTHONDIR": str(config / "ipython"),
+        "MPLCONFIGDIR": str(config / "matplotlib"),
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])),
+    }
+    env.pop("MPLBACKEND", None)  # the kernel's inline backend, as in a person's JupyterLab
+    # jupyter-lsp probes for language servers with npm, which logs into ~/.npm: not loaded here.
+    (config / "jupyter").mkdir(parents=True)
+    (config / "jupyter" / "jupyter_server_config.json").write_text(
+        json.dumps({"ServerApp": {"jpserver_extensions": {"jupyter_lsp": False}}})
+    )
+    settings_dir = config / "jupyter" / "lab" / "user-settings"
+    for name, settings in LAB_SETTINGS.items():
+        path = settings_dir / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(settings))
+
+    port, token = free_port(), secrets.token_hex(16)
+    log = (tmp_path / "jupyter-lab.log").open("w")
+    cmd = [
+        sys.executable,
+        "-m",
+        "jupyter",
+        "lab",
+        "--no-browser",
+        "--ip=127.0.0.1",
+        f"--port={port}",
+        "--port-retries=0",
+        f"--IdentityProvider.token={token}",
+        f"--notebook-dir={tmp_path}",
+        f"--LabApp.user_settings_dir={settings_dir}",
+        f"--LabApp.workspaces_dir={config / 'jupyter' / 'lab' / 'workspaces'}",
+        "--LabApp.expose_app_in_browser=True",
+        "--LabApp.news_url=None",
+        "--LabApp.check_for_updates_class=jupyterlab.NeverCheckForUpdate",
+    ]
+    if os.geteuid() == 0:
+        cmd.append("--allow-root")  # containers and CI runners
+    server = subprocess.Popen(
+        cmd, cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    base = f"http://127.0.0.1:{port}"
+
+    def stop():
+        # The API shuts the kernels down too; a signal to the process group is the fallback.
+        if server.poll() is None:
+            try:
+                req = urllib.request.Request(f"{base}/api/shutdown?token={token}", method="POST")
+                urllib.request.urlopen(req, timeout=5).close()
+                server.wait(timeout=15)
+            except (OSError, subprocess.TimeoutExpired):
+                pass
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                os.killpg(server.pid, sig)  # the server's own session: it and its kernel
+            except ProcessLookupError:
+                break
+            try:
+                server.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                continue
+        log.close()
+
+    request.addfinalizer(stop)
+
+    deadline = time.monotonic() + SERVER_START_S
+    while True:
+        if server.poll() is not None:
+            pytest.fail(f"jupyter lab exited with {server.returncode}:\n{server_log(tmp_path)}")
+        try:
+            urllib.request.urlopen(f"{base}/api/status?token={token}", timeout=2).close()
+            break
+        except (urllib.error.URLError, OSError):
+            if time.monotonic() > deadline:
+                pytest.fail(f"jupyter lab not up in {SERVER_START_S} s:\n{server_log(tmp_path)}")
+            time.sleep(0.5)
+    return f"{base}/lab/tree/notebooks/{NOTEBOOK.name}?token={token}"
+
+
+def server_log(tmp_path: Path) -> str:
+    return (tmp_path / "jupyter-lab.log").read_text()[-4000:]
+
+
+@pytest.fixture
+def page(chromium, sync_playwright, tmp_path, request):
+    """A fresh headless Chromium page; Chromium's profile and caches stay under ``tmp_path``."""
+    home = tmp_path / "chromium-home"
+    home.mkdir()
+    manager = sync_playwright().start()
+    request.addfinalizer(manager.stop)
+    browser = manager.chromium.launch(
+        executable_path=chromium,
+        args=CHROMIUM_ARGS,
+        timeout=UI_MS,
+        env={
+            **os.environ,
+            "HOME": str(home),
+            "XDG_CONFIG_HOME": str(home / ".config"),
+            "XDG_CACHE_HOME": str(home / ".cache"),
+        },
+    )
+    request.addfinalizer(browser.close)
+    page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    page.set_default_timeout(UI_MS)
+    return page
+
+
+def test_notebook_01_widgets_in_jupyterlab(lab, page, tmp_path):
+    failed_shot = SCREENSHOT.with_name("01_mdp-failed.png")
+    failed_shot.unlink(missing_ok=True)  # from an earlier run
+    page_errors = []
+    page.on("pageerror", lambda err: page_errors.append(str(err)))
+    try:
+        check_notebook_01(lab, page, tmp_path)
+    except BaseException:
+        # What the page showed when it failed, beside the screenshot of a passing run.
+        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+        with contextlib.suppress(Exception):  # a dead browser must not hide the real error
+            page.screenshot(path=failed_shot, timeout=10_000)
+        print(f"jupyter lab log (tail):\n{server_log(tmp_path)}")
+        raise
+    assert page_errors == [], f"uncaught errors in the page: {page_errors}"
+    # What the server or the kernel process raised outside any cell lands in the server's log.
+    assert "Traceback" not in server_log(tmp_path), server_log(tmp_path)
+
+
+def log_console_text(page) -> str:
+    """Open JupyterLab's log console for the notebook and return what it shows."""
+    page.evaluate("() => window.jupyterapp.commands.execute('logconsole:open')")
+    console = page.locator(".jp-LogConsolePanel")
+    console.wait_for()
+    page.wait_for_timeout(500)  # let it render the entries logged so far
+    return console.inner_text()
+
+
+def check_notebook_01(lab, page, tmp_path):
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    start = time.monotonic()
+    page.goto(lab)
+    page.locator(".jp-NotebookPanel .jp-Notebook .jp-Cell").first.wait_for()
+    page.wait_for_function(KERNEL_IDLE_JS, polling=200)
+
+    # Run > Run All Cells, as a person would; then wait for every cell to have run.
+    page.locator("#jp-menu-panel").get_by_role("menuitem", name="Run", exact=True).click()
+    page.get_by_role("menuitem", name="Run All Cells", exact=True).click()
+    page.wait_for_function(EXECUTION_STARTED_JS, polling=200)
+    page.wait_for_function(RUN_ALL_DONE_JS, timeout=RUN_ALL_S * 1000, polling=500)
+
+    notebook = page.locator(".jp-NotebookPanel:not(.lm-mod-hidden) .jp-Notebook")
+    errors = notebook.locator(
+        '.jp-OutputArea-output[data-mime-type="application/vnd.jupyter.error"],'
+        ' .jp-RenderedText[data-mime-type="application/vnd.jupyter.error"]'
+    )
+    stderr = notebook.locator(
+        '.jp-OutputArea-output[data-mime-type="application/vnd.jupyter.stderr"]',
+        has_text="Traceback",
+    )
+    assert errors.count() == 0, "error output:\n" + "\n".join(errors.all_inner_texts())
+    assert stderr.count() == 0, "traceback on stderr:\n" + "\n".join(stderr.all_inner_texts())
+    unrun = notebook.locator(".jp-CodeCell .jp-InputArea-prompt", has_text="[ ]")
+    assert unrun.count() == 0, f"{unrun.count()} code cells did not run"
+    assert notebook.get_by_text("Error displaying widget").count() == 0
+    results = tmp_path / "build" / "smoke" / "results" / "01_mdp.json"
+    assert results.is_file(), f"the last cell wrote no {results}"
+
+    # Both explorers (grid world, delivery) rendered as live widgets, each with a decoded PNG.
+    images = notebook.locator("img.widget-image")
+    assert images.count() == 2, f"expected 2 explorer images, found {images.count()}"
+    for i in range(2):
+        assert images.nth(i).evaluate("img => img.complete && img.naturalWidth > 0")
+    explorer = notebook.locator(".widget-vbox").filter(
+        has=page.get_by_role("button", name="new episode")
+    )
+    assert explorer.count() == 1, "no delivery explorer (the box with a 'new episode' button)"
+    for label in ("map", "drones", "p_act", "F_max", "seed", "step"):
+        assert explorer.get_by_text(label, exact=True).count() == 1, f"no {label!r} control"
+    image = explorer.locator("img.widget-image")
+    seed = explorer.locator(".widget-text").filter(has_text="seed").locator("input")
+    status = explorer.locator(".widget-html")
+    assert seed.input_value() == "0"
+    assert "exact optimal value" in status.inner_text()
+    before_src = image.get_attribute("src")
+    before_png = hashlib.sha256(bytes(image.evaluate(IMAGE_BYTES_JS))).hexdigest()
+
+    # "new episode": the next seed, a new episode, a redrawn picture.
+    explorer.get_by_role("button", name="new episode").click()
+    try:
+        page.wait_for_function(
+            "([img, old]) => img.src !== old && img.complete && img.naturalWidth > 0",
+            arg=[image.element_handle(), before_src],
+            polling=200,
+        )
+        redrawn = True
+    except PlaywrightTimeout:
+        redrawn = False
+    if not redrawn:
+        pytest.fail(
+            f"no redraw {UI_MS // 1000} s after 'new episode' (seed {seed.input_value()}, "
+            f"status {status.inner_text()!r}); the kernel's log:\n{log_console_text(page)}"
+        )
+    page.wait_for_function(RUN_ALL_DONE_JS, polling=500)  # the click's callback has finished
+    after_png = hashlib.sha256(bytes(image.evaluate(IMAGE_BYTES_JS))).hexdigest()
+    assert seed.input_value() == "1"
+    assert after_png != before_png, "the image URL changed but the picture did not"
+    assert "step 0/" in status.inner_text()
+    assert errors.count() == 0, "error output:\n" + "\n".join(errors.all_inner_texts())
+
+    explorer.scroll_into_view_if_needed()
+    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=SCREENSHOT)
+    # Widget callbacks run outside any cell: what they print or raise goes to the log console.
+    log = log_console_text(page)
+    assert "Traceback" not in log, f"a widget callback raised:\n{log}"
+    print(f"screenshot: {SCREENSHOT} ({time.monotonic() - start:.0f} s in the browser)")
