@@ -55,9 +55,7 @@ def random_valid(rng: np.random.Generator, mask: np.ndarray) -> np.ndarray:
     ],
 )
 def test_gymnasium_check_env_passes_without_warnings(env_id, kwargs):
-    # check_env samples actions without the mask, hence invalid_action="random" for delivery.
-    if "Delivery" in env_id:
-        kwargs = dict(kwargs, invalid_action="random")
+    # check_env samples actions without the mask: the defaults must take them.
     # Made through the registry so that the unwrapped env has a spec: check_env then also
     # checks the render modes, seeded determinism of observations and close().
     env = gym.make(env_id, render_mode="ansi", **kwargs).unwrapped
@@ -70,7 +68,7 @@ def test_gymnasium_check_env_passes_without_warnings(env_id, kwargs):
 @pytest.mark.parametrize("map_name", ["delivery_5x5", "delivery_10x10"])
 def test_pettingzoo_parallel_api_and_seed_tests(n_agents, map_name):
     def make():
-        return DeliveryParallelEnv(n_agents=n_agents, map=map_name, invalid_action="random")
+        return DeliveryParallelEnv(n_agents=n_agents, map=map_name)  # the defaults
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -207,7 +205,7 @@ def test_the_study_drone_policy_flies_in_the_gymnasium_env():
 
 
 def test_gym_env_rejects_invalid_actions():
-    env = DeliveryGymEnv()
+    env = DeliveryGymEnv(invalid_action="raise")
     env.reset(seed=0)
     for bad in (5, -1, 1.5, np.array([1, 2])):
         with pytest.raises(ValueError):
@@ -403,7 +401,7 @@ def test_vector_env_disabled_autoreset_and_reset_mask():
 
 
 def test_vector_env_rejects_invalid_actions_and_seeds():
-    vec = DeliveryVectorEnv(3)
+    vec = DeliveryVectorEnv(3, invalid_action="raise")
     vec.reset(seed=0)
     for bad in (np.array([1, 2]), np.array([1, 2, 5]), np.array([1.0, 2.0, 3.0])):
         with pytest.raises(ValueError):
@@ -412,7 +410,7 @@ def test_vector_env_rejects_invalid_actions_and_seeds():
         vec.step(np.array([RIGHT, NOOP, RIGHT]))
     with pytest.raises(ValueError, match="one int"):
         vec.reset(seed=[1, 2, 3])
-    lax = DeliveryVectorEnv(3, invalid_action="random")
+    lax = DeliveryVectorEnv(3)  # the default: a forbidden action becomes a random allowed one
     lax.reset(seed=0)
     *_, info = lax.step(np.array([RIGHT, NOOP, RIGHT]))
     assert info["invalid_action"].tolist() == [False, True, False]
@@ -483,7 +481,7 @@ def test_parallel_env_drone_done_on_the_horizon_step_is_terminated_not_truncated
 
 
 def test_parallel_env_invalid_actions_and_seeding():
-    env = DeliveryParallelEnv(n_agents=3, map="delivery_5x5")
+    env = DeliveryParallelEnv(n_agents=3, map="delivery_5x5", invalid_action="raise")
     env.reset(seed=0)
     with pytest.raises(ValueError, match="not allowed"):
         env.step({"drone_0": NOOP, "drone_1": UP, "drone_2": UP})

@@ -41,13 +41,18 @@ drawn from ``dronelib.env.tabular.GridWorld.table()``, so their returns are the 
     ``max_episode_steps`` (default 100; None for no limit).
 
 Invalid actions
-    An action outside ``Discrete(5)`` always raises ValueError. An action the mask forbids (in
-    a running episode, only do-nothing) raises ValueError with ``invalid_action="raise"``, the
-    default, as ``DeliveryEnv`` does. With ``invalid_action="random"`` it is replaced by a
-    uniformly random allowed action from the env's generator and ``info["invalid_action"]`` is
-    True: a forbidden action then acts as a mix of allowed ones, so every optimal value is
-    unchanged. That mode lets unmasked samplers, such as Gymnasium's ``check_env`` and
-    PettingZoo's API tests, drive the env.
+    Gymnasium's convention is that every action of the declared space can be stepped, so by
+    default (``invalid_action="random"``) an action the mask forbids (in a running episode,
+    only do-nothing) is replaced by a uniformly random allowed action from the env's generator,
+    and ``info["invalid_action"]`` is True. A forbidden action then acts as a mix of allowed
+    ones, so the study's MDP and every exact optimal value stay as they are. (A wait-in-place
+    no-op would add an action the MDP does not have: a free "wait" is worth more than any move
+    on a task that cannot be delivered, and the exact optimum would no longer bound the
+    client's returns.) Unmasked clients (Gymnasium's and SB3's ``check_env``, SB3's DQN,
+    PettingZoo's API tests) run on the defaults; masked ones read ``info["action_mask"]`` or
+    ``action_masks()`` (the method sb3-contrib's ``MaskablePPO`` calls).
+    ``invalid_action="raise"`` raises ValueError instead, as ``DeliveryEnv`` does (the study's
+    own code). An action outside ``Discrete(5)`` always raises ValueError.
 
 Seeding
     ``reset(seed=s)`` seeds the env's generator (Gymnasium's ``np_random``), which draws the
@@ -192,7 +197,8 @@ class DeliveryGymEnv(gymnasium.Env):
     Args:
         config: a ``DeliveryConfig`` with ``n_agents = 1``, or None for the defaults.
         obs: ``"raw"`` (eq. 16, int64), ``"onehot"`` or ``"relative"`` (float32).
-        invalid_action: ``"raise"`` or ``"random"`` (module docstring, "Invalid actions").
+        invalid_action: ``"random"`` (default) or ``"raise"`` (module docstring, "Invalid
+            actions").
         render_mode: None or ``"ansi"`` (``render()`` returns the text picture of
             ``dronelib.env.text.text_delivery``).
         **overrides: ``DeliveryConfig`` fields, e.g. ``map="delivery_5x5"``, ``f_max=5``.
@@ -205,7 +211,7 @@ class DeliveryGymEnv(gymnasium.Env):
         config: DeliveryConfig | None = None,
         *,
         obs: str = "raw",
-        invalid_action: str = "raise",
+        invalid_action: str = "random",
         render_mode: str | None = None,
         **overrides,
     ):
@@ -252,6 +258,10 @@ class DeliveryGymEnv(gymnasium.Env):
         out["invalid_action"] = bool(invalid[0, 0])
         return self._obs(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), out
 
+    def action_masks(self) -> np.ndarray:
+        """(5,) bool: the actions allowed now (sb3-contrib's ``MaskablePPO`` reads this)."""
+        return self.core.action_mask()[0, 0].copy()
+
     def render(self):
         """The episode as text (``render_mode="ansi"``); None without a render mode."""
         if self.render_mode != "ansi":
@@ -289,7 +299,7 @@ class DeliveryVectorEnv(VectorEnv):
         config: DeliveryConfig | None = None,
         *,
         obs: str = "raw",
-        invalid_action: str = "raise",
+        invalid_action: str = "random",
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
         **overrides,
@@ -379,6 +389,10 @@ class DeliveryVectorEnv(VectorEnv):
         out = {"action_mask": _mask_int8(self.core)[:, 0], **terms, "invalid_action": invalid}
         return self._obs(), reward, terminated, truncated, out
 
+    def action_masks(self) -> np.ndarray:
+        """(num_envs, 5) bool: the actions allowed now in each episode."""
+        return self.core.action_mask()[:, 0].copy()
+
     def render(self):
         """One text picture per episode (``render_mode="ansi"``); None without a render mode."""
         if self.render_mode != "ansi":
@@ -408,7 +422,7 @@ class DeliveryParallelEnv(ParallelEnv):
         config: DeliveryConfig | None = None,
         *,
         obs: str = "raw",
-        invalid_action: str = "raise",
+        invalid_action: str = "random",
         render_mode: str | None = None,
         **overrides,
     ):
@@ -588,6 +602,10 @@ class GridWorldGymEnv(gymnasium.Env):
         )
         info = {"action_mask": np.ones(N_ACTIONS, np.int8), "prob": float(self.mdp.prob[s, a, k])}
         return self.state, reward, terminated, bool(truncated), info
+
+    def action_masks(self) -> np.ndarray:
+        """(5,) bool: every action is allowed."""
+        return np.ones(N_ACTIONS, bool)
 
     def render(self):
         """The grid as text with the agent as ``A`` (``render_mode="ansi"``)."""
