@@ -169,6 +169,23 @@ class SingleDroneModel:
             policy = np.ascontiguousarray(policy.transpose(4, 0, 1, 2, 3))
         return SingleAgentSolution(cfg, packets, dests, values, policy)
 
+    def q_values(self, packets, destinations) -> np.ndarray:
+        """(K, 2, F, C, 4) optimal Q-values at t = 0 of the four moves from every active
+        (phase, fuel >= 1, cell) of each task: ``q[k, phase, f - 1, c, a - 1]``. The optimum
+        depends on t through the horizon; at t = 0 it is the value of a whole episode ahead."""
+        cfg = self.config
+        packets, dests = _task_cells(packets, destinations, cfg.grid)
+        unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
+        first: dict = {}
+
+        def best(t, q0, q1):
+            if t == 0:
+                first["q"] = np.stack([q0, q1[..., dest_of_task]])  # (2, F, C, 4, K)
+            return q0.max(axis=2), q1.max(axis=2)
+
+        self._induction(packets, dests, unique_dests, dest_of_task, best)
+        return np.ascontiguousarray(first["q"].transpose(4, 0, 1, 2, 3))
+
     def evaluate(self, packets, destinations, table) -> SingleAgentSolution:
         """The exact values of the policy ``table`` (module docstring: (K, 2, F+1, C) or
         (K, T, 2, F+1, C) actions) on tasks given as flat cells."""

@@ -1,0 +1,108 @@
+"""The upper-bound bench and the PPO learner: small runs that must learn, deterministically."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.learn.bench import BenchConfig, fit_exact, visited_states
+from dronelib.learn.policy import greedy_policy_values
+from dronelib.learn.ppo import MASKED_LOGIT, PPOConfig, masked_logits, train_ppo
+from dronelib.solve.exact import task_values
+from dronelib.solve.single_drone import SingleDroneModel
+from dronelib.solve.table_policy import exact_policy
+
+CFG5 = DeliveryConfig(map="delivery_5x5")
+
+
+def test_exact_q_values_are_the_optimal_values_at_t0():
+    model = SingleDroneModel.of(CFG5)
+    q = model.q_values([1, 7], [12, 20])
+    best = model.optimal([1, 7], [12, 20])
+    np.testing.assert_allclose(q.max(axis=-1), best.values[:, :, 1:], atol=1e-12)
+
+
+def test_visited_states_are_active_states_of_the_optimal_policy():
+    env = DeliveryEnv(CFG5, 6, seed=2)
+    pairs = visited_states(env, exact_policy(env), repeats=2)
+    size = (CFG5.f_max + 1) * CFG5.grid.n_cells
+    phase, rest = np.divmod(pairs[:, 1], size)
+    fuel, cell = np.divmod(rest, CFG5.grid.n_cells)
+    assert set(phase.tolist()) <= {0, 1} and (fuel >= 1).all()
+    assert not CFG5.grid.blocked.reshape(-1)[cell].any()
+    starts = env.cell[:, 0]
+    first = pairs[: len(starts)]  # the first recorded step is every task's start
+    assert (first[:, 1] % CFG5.grid.n_cells == starts[first[:, 0]]).all()
+
+
+@pytest.mark.parametrize("loss", ["classification", "regression", "advantage"])
+def test_bench_fits_the_exact_targets(loss):
+    config = BenchConfig(
+        loss=loss,
+        hidden=(64,),
+        train_tasks=100,
+        eval_tasks=100,
+        gradient_steps=600,
+        batch_size=256,
+        eval_every=600,
+        lr=3e-3,
+    )
+    result = fit_exact(config, CFG5)
+    first, last = result.log[0], result.log[-1]
+    assert last["regret_mean"] < 0.6 * first["regret_mean"]
+    assert last["gradient_steps"] == 600
+
+
+def test_masked_logits_never_choose_a_forbidden_action():
+    net = torch.nn.Linear(3, 5)
+    mask = torch.tensor([[False, True, True, True, True], [True, False, False, False, False]])
+    logits = masked_logits(net, torch.randn(2, 3), mask)
+    assert (logits[~mask] == MASKED_LOGIT).all()
+    assert torch.softmax(logits, 1)[~mask].max() == 0
+
+
+ENV = DeliveryEnv(CFG5, 200, seed=5)
+TASKS = ENV.cell[:, 0], ENV.task_packet[:, 0], ENV.task_dest[:, 0]
+
+
+def exact_value(actor):
+    return {"value": float(greedy_policy_values(actor, CFG5, *TASKS, "relative").mean())}
+
+
+def small_ppo(seed=0):
+    config = PPOConfig(
+        seed=seed,
+        total_env_steps=40_960,
+        num_envs=64,
+        num_steps=32,
+        hidden=(64, 64),
+        minibatch_size=512,
+        epochs=2,
+        lr=3e-3,
+        lr_end=1e-3,
+        eval_every=40_960,
+        threads=1,
+        bf16=False,
+    )
+    return train_ppo(config, CFG5, eval_fn=exact_value, progress=False)
+
+
+def test_ppo_learns_and_is_deterministic():
+    a, b = small_ppo(), small_ppo()
+    for x, y in zip(a.actor.state_dict().values(), b.actor.state_dict().values(), strict=True):
+        assert torch.equal(x, y)
+    first, last = a.log[0], a.log[-1]
+    assert first["env_steps"] == 0 and last["env_steps"] == 40_960 and last["updates"] > 0
+    assert last["value"] > first["value"] + 0.2
+    assert last["value"] <= task_values(CFG5, *TASKS).mean() + 1e-9
+
+
+def test_ppo_config_names_bad_fields():
+    with pytest.raises(ValueError, match="minibatch_size"):
+        PPOConfig(num_envs=4, num_steps=4, minibatch_size=32)
+    with pytest.raises(ValueError, match="minibatch_size"):
+        PPOConfig(minibatch_size=1)
+    with pytest.raises(ValueError, match="obs"):
+        PPOConfig(obs="pixels")
