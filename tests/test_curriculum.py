@@ -212,7 +212,9 @@ def test_hash_is_stable_and_follows_the_config():
     assert TINY.hash() != TINY.with_(thresholds=(0.9, 1.01)).hash()
 
 
-def test_load_or_train_loads_on_a_matching_hash_and_retrains_otherwise(tmp_path, monkeypatch):
+def test_load_or_train_loads_on_a_matching_hash_and_retrains_otherwise(
+    tmp_path, monkeypatch, caplog
+):
     path = tmp_path / "models" / "drone_policy.pt"
     trained = load_or_train(TINY, path)
     assert not trained.loaded and path.is_file()
@@ -239,9 +241,12 @@ def test_load_or_train_loads_on_a_matching_hash_and_retrains_otherwise(tmp_path,
     assert same(weights(plain), weights(net)) and delivery.fuel_limit
 
     changed = TINY.with_(dqn={"lr": 5e-4})
-    retrained = load_or_train(changed, path)  # a changed config: trained again, file replaced
+    with caplog.at_level("WARNING", logger="dronelib.learn.curriculum"):
+        retrained = load_or_train(changed, path)  # a changed config: trained again, replaced
     assert not retrained.loaded and calls == [changed]
     assert stored_hash(path) == changed.hash()
+    # ... and not silently: the log names the file it replaces.
+    assert str(path) in caplog.text and "replacing the file" in caplog.text
 
 
 def test_run_curriculum_for_sweeps(tmp_path):

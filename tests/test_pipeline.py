@@ -189,12 +189,15 @@ def test_update_readme_replaces_only_between_the_markers(tmp_path):
     before = "# title\n\nintro\n\n<!-- reproduction-table:start -->\n"
     after = "<!-- reproduction-table:end -->\n\nmore text\n"
     readme.write_text(before + "old table\n" + after)
-    update_readme(readme, results_dir)
+    notebooks = tmp_path / "notebooks"  # the report needs one results file per notebook
+    notebooks.mkdir()
+    (notebooks / "01_mdp.ipynb").write_text("{}")
+    update_readme(readme, results_dir, notebooks_dir=notebooks)
     text = readme.read_text()
     assert text.startswith(before) and text.endswith(after)
     assert "old table" not in text
     assert text.count("| C") == 12
-    update_readme(readme, results_dir)
+    update_readme(readme, results_dir, notebooks_dir=notebooks)
     assert readme.read_text() == text  # regenerating is a no-op
 
 
@@ -202,7 +205,7 @@ def test_update_readme_needs_the_markers(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text("# no markers\n")
     with pytest.raises(ValueError, match="reproduction-table:start"):
-        update_readme(readme, tmp_path)
+        update_readme(readme, tmp_path, partial=True)
 
 
 # --------------------------------------------------------------------------- the results API
@@ -307,10 +310,14 @@ def test_render_policy_tables(tmp_path):
         "bellman_updates": 1.6e7,
         "n_tasks": 1000,
     }
-    (tmp_path / "05_curriculum.json").write_text(json.dumps({"metrics": {"policy": policy}}))
+    write_results(tmp_path, "05_curriculum", {})
+    results = json.loads((tmp_path / "05_curriculum.json").read_text())
+    (tmp_path / "05_curriculum.json").write_text(
+        json.dumps(results | {"metrics": {"policy": policy}})
+    )
     row = {"fraction_of_optimum": 0.8, "return_mean": 1.0}
     table = {"3": {"ga": row, "optimum": {"return_mean": 1.25}}}
-    (tmp_path / "06_ga.json").write_text(json.dumps({"metrics": {"assignment": table}}))
+    (tmp_path / "06_ga.json").write_text(json.dumps(results | {"metrics": {"assignment": table}}))
     text = render_policy(tmp_path)
     assert "| 0.1 (0.05 to 0.15) | 0.2 | 0.5 | 0.6 | 0.7 | 400 s | 1.6e+07 |" in text
     assert "| GA | 0.8 |" in text and "| as given |  |" in text

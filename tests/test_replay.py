@@ -238,6 +238,37 @@ def test_state_dict_round_trip_gives_identical_later_samples(make):
     assert not np.array_equal(stored_numbers(c), stored_numbers(a))
 
 
+@pytest.mark.parametrize("make", [uniform, per])
+def test_state_dict_keeps_only_the_filled_slots(make):
+    a = make(1000, seed=3)
+    a.add_batch(**transitions(0, 7))
+    a.sample(4)
+    state = a.state_dict()
+    assert all(len(arr) == 7 for arr in state["data"].values())
+    if isinstance(a, PrioritizedReplayBuffer):
+        assert state["priorities"].shape == (7,)
+    b = make(1000, seed=0)
+    b.add_batch(**transitions(50, 20))  # a used buffer: its slots 7.. are cleared on load
+    b.load_state_dict(pickle.loads(pickle.dumps(state)))
+    for key, arr in a._data.items():
+        np.testing.assert_array_equal(b._data[key], arr)
+    for buf in (a, b):
+        buf.add_batch(**transitions(7, 5))
+    sa, sb = a.sample(16), b.sample(16)
+    for key in sa:
+        np.testing.assert_array_equal(sa[key], sb[key])
+    # States saved before (every slot, the tail unwritten) still load.
+    legacy = a.state_dict()
+    legacy["data"] = {key: arr.copy() for key, arr in a._data.items()}
+    if isinstance(a, PrioritizedReplayBuffer):
+        legacy["priorities"] = a.tree.state_dict()["priorities"]
+    c = make(1000, seed=0)
+    c.load_state_dict(legacy)
+    np.testing.assert_array_equal(c.sample(16)["indices"], a.sample(16)["indices"])
+    with pytest.raises(ValueError, match="shape"):
+        c.load_state_dict(legacy | {"data": legacy["data"] | {"obs": np.zeros((5, 3))}})
+
+
 def test_load_state_dict_rejects_other_configuration():
     state = per(16).state_dict()
     with pytest.raises(ValueError, match="capacity"):

@@ -36,6 +36,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import logging
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -44,7 +45,7 @@ from pathlib import Path
 import torch
 
 from dronelib.common.checks import check_bool, check_float, check_int, check_tuple, check_type
-from dronelib.common.io import to_jsonable
+from dronelib.common.io import CorruptFileError, load_torch, to_jsonable
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import check_obs, obs_size
 from dronelib.env.moves import N_ACTIONS
@@ -53,6 +54,7 @@ from dronelib.learn.policy import QPolicy, load_q_network, save_q_network
 from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
 
+LOG = logging.getLogger(__name__)
 LEVEL_NAMES = ("navigate", "deliver", "full")
 EVAL_SEED = 20_240_513
 """Seed of the fixed evaluation tasks (level 3; level i uses EVAL_SEED + i)."""
@@ -334,27 +336,56 @@ def save_policy(path, result: CurriculumResult) -> dict:
     )
 
 
+POLICY_FILE = "drone policy (save_policy file)"
+POLICY_HINT = (
+    "it was left as it is; to retrain the policy on purpose, delete the file or move it away "
+    "and run again"
+)
+_POLICY_META = ("curriculum_hash", "log", "train_wall_s", "switches")
+
+
 def read_policy(path) -> tuple[torch.nn.Module, dict]:
-    """The network saved by ``save_policy`` (eval mode) and its metadata."""
-    net, _, meta = load_q_network(path)
+    """The network saved by ``save_policy`` (eval mode) and its metadata.
+
+    A missing file raises FileNotFoundError; a truncated, empty or garbage file, or one
+    without the curriculum's metadata, raises ``CorruptFileError`` naming the path.
+    """
+    net, _, meta = load_q_network(path, POLICY_FILE, POLICY_HINT)
+    missing = [key for key in _POLICY_META if key not in meta]
+    if missing:
+        raise CorruptFileError(path, POLICY_FILE, f"its metadata lacks {missing}", POLICY_HINT)
     return net, meta
 
 
 def stored_hash(path) -> str | None:
-    """The curriculum hash stored in ``path``; None when there is no readable policy file."""
+    """The curriculum hash stored in ``path``; None when there is no file there.
+
+    A file that is there but unreadable raises ``CorruptFileError`` (it is never taken for a
+    missing one: that would retrain and overwrite it).
+    """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         return None
-    try:
-        return torch.load(path, weights_only=False)["meta"].get("curriculum_hash")
-    except Exception:
-        return None
+    saved = load_torch(path, POLICY_FILE, keys=("meta", "state_dict"), hint=POLICY_HINT)
+    meta = saved["meta"]
+    if not isinstance(meta, dict) or not isinstance(meta.get("curriculum_hash"), str):
+        reason = "its metadata has no curriculum_hash"
+        raise CorruptFileError(path, POLICY_FILE, reason, POLICY_HINT)
+    return meta["curriculum_hash"]
 
 
 def load_or_train(config: CurriculumConfig, path, progress: bool = False) -> CurriculumResult:
     """The policy saved in ``path`` when its stored hash is ``config.hash()``; otherwise train
-    it with ``train_curriculum`` and save it there (replacing a stale file)."""
-    if stored_hash(path) == config.hash():
+    it with ``train_curriculum`` and save it there.
+
+    No file: it trains. A readable file of another config (another hash) is retrained and
+    replaced, which is logged (a warning of ``dronelib.learn.curriculum``). A file that is
+    there but unreadable (truncated, empty, garbage) stops the run with ``CorruptFileError``
+    naming it, and is left as it is: delete it or move it away to retrain on purpose.
+    """
+    path = Path(path)
+    stored = stored_hash(path)
+    if stored == config.hash():
         net, meta = read_policy(path)
         return CurriculumResult(
             config=config,
@@ -363,6 +394,14 @@ def load_or_train(config: CurriculumConfig, path, progress: bool = False) -> Cur
             wall_s=meta["train_wall_s"],
             switches=meta["switches"],
             loaded=True,
+        )
+    if stored is not None:
+        LOG.warning(
+            "%s holds the policy of another curriculum config (hash %s..., this run's is "
+            "%s...): training it again and replacing the file",
+            path,
+            stored[:12],
+            config.hash()[:12],
         )
     result = train_curriculum(config, progress=progress)
     save_policy(path, result)

@@ -36,11 +36,30 @@ from dronelib.common.checks import (
     check_int,
     check_positive,
 )
-from dronelib.common.io import atomic_write
+from dronelib.common.io import CorruptFileError, atomic_write, load_torch
 from dronelib.env.rollout import rollout
 from dronelib.learn.replay import PrioritizedReplayBuffer, ReplayBuffer
 
 CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_FILE = "DQN checkpoint (train's checkpoint.pt)"
+CHECKPOINT_HINT = (
+    "it was left as it is; to train from scratch, delete it or move it away, or pass "
+    "resume=False (which overwrites it)"
+)
+_CHECKPOINT_KEYS = (
+    "config",
+    "q",
+    "target",
+    "optimizer",
+    "replay",
+    "task",
+    "nstep",
+    "rng",
+    "counters",
+    "episode_return",
+    "log",
+    "wall_s",
+)
 
 
 # ----------------------------------------------------------------------------------- config
@@ -573,6 +592,9 @@ def train(
     init. ``stop_when(row)``, called on every log row, ends the run early when it is true
     (a curriculum's promotion); the final checkpoint is still written.
     Raises FloatingPointError, naming the gradient and env step, on a NaN or infinite loss.
+    A checkpoint that does not load (truncated, empty, garbage, or missing part of the run)
+    raises ``CorruptFileError`` naming it, and one of another DQNConfig ValueError; both leave
+    the file as it is.
     """
     with _deterministic(torch.device(config.device)):
         run = _Run(config, make_task, eval_fn, init_state)
@@ -582,10 +604,31 @@ def train(
             log_dir.mkdir(parents=True, exist_ok=True)
             path = log_dir / CHECKPOINT
             if resume and path.exists():
-                run.load_state_dict(torch.load(path, weights_only=False))
+                _resume(run, path)
         _loop(run, log_dir, path, progress, stop_after_env_steps, stop_when)
     run.q.eval()
     return TrainResult(config, run.log, run.q, run.wall_s(), run.optimizer.state_dict())
+
+
+def _resume(run: _Run, path: Path) -> None:
+    """Load the checkpoint ``path`` into ``run``; the file is only read.
+
+    Raises ``CorruptFileError`` (naming the path) for a file that does not load or does not
+    fit the run, and ValueError for a checkpoint of another DQNConfig.
+    """
+    state = load_torch(path, CHECKPOINT_FILE, keys=_CHECKPOINT_KEYS, hint=CHECKPOINT_HINT)
+    if not isinstance(state["config"], dict):
+        raise CorruptFileError(path, CHECKPOINT_FILE, "its config is not a dict", CHECKPOINT_HINT)
+    if state["config"] != asdict(run.config):
+        raise ValueError(
+            f"{path} was written by a run with a different DQNConfig; use another log_dir, "
+            "or pass resume=False to overwrite it"
+        )
+    try:
+        run.load_state_dict(state)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError) as error:
+        reason = f"its state does not fit this run ({type(error).__name__}: {error})"
+        raise CorruptFileError(path, CHECKPOINT_FILE, reason, CHECKPOINT_HINT) from error
 
 
 def _loop(run: _Run, log_dir, path, progress: bool, stop_after, stop_when=None) -> None:

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dronelib.common.io import atomic_write, to_jsonable
+from dronelib.common.io import CorruptFileError, atomic_write, load_torch, to_jsonable
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import check_obs, encode, obs_size
 from dronelib.env.moves import N_ACTIONS, NOOP
@@ -224,13 +224,26 @@ def save_q_network(
     return meta
 
 
-def load_q_network(path) -> tuple[nn.Module, DeliveryConfig, dict]:
-    """The network saved by ``save_q_network`` (eval mode), its DeliveryConfig and metadata."""
-    saved = torch.load(path, weights_only=False)
-    meta = saved["meta"]
-    delivery = DeliveryConfig(**meta["delivery"])
-    g = delivery.grid
-    obs_dim = obs_size(meta["obs"], g.width, g.height, delivery.f_max)
-    net = QNetwork(obs_dim, N_ACTIONS, tuple(meta["dqn_config"]["hidden"]))
-    net.load_state_dict(saved["state_dict"])
+def load_q_network(
+    path, what: str = "saved Q-network (save_q_network file)", hint: str | None = None
+) -> tuple[nn.Module, DeliveryConfig, dict]:
+    """The network saved by ``save_q_network`` (eval mode), its DeliveryConfig and metadata.
+
+    A missing file raises FileNotFoundError; a truncated, empty or garbage file, or one whose
+    contents do not rebuild a network, raises ``CorruptFileError`` naming ``path`` (``what``
+    and ``hint`` word its message) and leaves the file as it is.
+    """
+    path = Path(path)
+    kw = {} if hint is None else {"hint": hint}
+    saved = load_torch(path, what, keys=("meta", "state_dict"), **kw)
+    try:
+        meta = saved["meta"]
+        delivery = DeliveryConfig(**meta["delivery"])
+        g = delivery.grid
+        obs_dim = obs_size(meta["obs"], g.width, g.height, delivery.f_max)
+        net = QNetwork(obs_dim, N_ACTIONS, tuple(meta["dqn_config"]["hidden"]))
+        net.load_state_dict(saved["state_dict"])
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as error:
+        reason = f"its contents do not rebuild the network ({type(error).__name__}: {error})"
+        raise CorruptFileError(path, what, reason, **kw) from error
     return net.eval(), delivery, meta

@@ -12,6 +12,8 @@ it is ``gamma**k``); otherwise the learner applies its own ``gamma``.
 
 Both buffers draw from their own ``numpy.random.Generator``, saved by ``state_dict`` with the
 arrays, so a run restored from a checkpoint samples exactly what the uninterrupted run would.
+``state_dict`` keeps only the filled slots (``[0, len)``): a checkpoint of a short run with a
+large ``capacity`` stays small.
 """
 
 from __future__ import annotations
@@ -251,10 +253,11 @@ class ReplayBuffer:
         }
 
     def state_dict(self) -> dict:
-        """Copies of the arrays, the write position and the generator state."""
+        """Copies of the filled part of the arrays (slots ``[0, len)``, in slot order), the
+        write position and the generator state."""
         return {
             "config": self._config(),
-            "data": {key: arr.copy() for key, arr in self._data.items()},
+            "data": {key: arr[: self._size].copy() for key, arr in self._data.items()},
             "next": self._next,
             "size": self._size,
             "rng": self._rng.bit_generator.state,
@@ -278,15 +281,19 @@ class ReplayBuffer:
                 raise ValueError(f"{key} must be {value!r} to load this state, got {saved!r}")
         if set(state["data"]) != set(self._data):
             raise ValueError(f"data must have the fields {sorted(self._data)}")
-        data = {}
-        for key, arr in self._data.items():
-            saved = np.asarray(state["data"][key])
-            if saved.shape != arr.shape:
-                raise ValueError(f"data[{key!r}] must have shape {arr.shape}, got {saved.shape}")
-            data[key] = saved
         size = check_int("size", state["size"], 0)
         if size > self._capacity:
             raise ValueError(f"size must be <= {self._capacity}, got {size}")
+        data = {}
+        for key, arr in self._data.items():
+            saved = np.asarray(state["data"][key])
+            # The filled slots; states from before kept every slot (the tail is unwritten).
+            if saved.shape == arr.shape:
+                saved = saved[:size]
+            if saved.shape != (size, *arr.shape[1:]):
+                want = (size, *arr.shape[1:])
+                raise ValueError(f"data[{key!r}] must have shape {want}, got {saved.shape}")
+            data[key] = saved
         nxt = check_int("next", state["next"], 0)
         if nxt >= self._capacity:
             raise ValueError(f"next must be < {self._capacity}, got {nxt}")
@@ -299,8 +306,10 @@ class ReplayBuffer:
         return {"data": data, "size": size, "next": nxt, "rng": rng_state}
 
     def _apply_state(self, checked: dict) -> None:
+        size = checked["size"]
         for key, arr in self._data.items():
-            arr[...] = checked["data"][key]
+            arr[:size] = checked["data"][key]
+            arr[size:] = 0  # unwritten, as in the buffer that was saved
         self._size = checked["size"]
         self._next = checked["next"]
         self._rng.bit_generator.state = checked["rng"]
@@ -419,21 +428,25 @@ class PrioritizedReplayBuffer(ReplayBuffer):
     def state_dict(self) -> dict:
         """The uniform buffer's state plus the priorities and the beta clock."""
         state = super().state_dict()
-        state["priorities"] = self._tree.state_dict()["priorities"]
+        state["priorities"] = self._tree.get(np.arange(self._size))  # 0 on the other slots
         state["n_samples"] = self._n_samples
         return state
 
     def _check_state(self, state: dict) -> dict:
         checked = super()._check_state(state)
         pri = np.asarray(state["priorities"], dtype=np.float64)
-        if pri.shape != (self._capacity,):
-            raise ValueError(f"priorities must have shape ({self._capacity},), got {pri.shape}")
+        size = checked["size"]
+        if pri.shape not in ((size,), (self._capacity,)):
+            raise ValueError(f"priorities must have shape ({size},), got {pri.shape}")
         if not np.all(np.isfinite(pri)) or np.any(pri < 0):
             raise ValueError("priorities must be finite and >= 0")
-        # Before the buffer first fills, slots [size, capacity) are unwritten.
-        if np.any(pri[checked["size"] :] != 0):
+        # Before the buffer first fills, slots [size, capacity) are unwritten (states from
+        # before kept every slot).
+        if np.any(pri[size:] != 0):
             raise ValueError("priorities must be 0 on slots that hold no transition")
-        checked["priorities"] = pri
+        full = np.zeros(self._capacity, dtype=np.float64)
+        full[:size] = pri[:size]
+        checked["priorities"] = full
         checked["n_samples"] = check_int("n_samples", state["n_samples"], 0)
         return checked
 

@@ -1,26 +1,32 @@
 """The study's pipeline: run the notebooks, then rebuild the README's reproduction table.
 
     python -m dronelib.study run --profile full|smoke [--only 01 02 ...]
-    python -m dronelib.study report [--results-dir results] [--readme README.md]
+    python -m dronelib.study report [--results-dir results] [--readme README.md] [--partial]
 
 Each notebook gets three papermill parameters: ``profile``, ``INTERACTIVE = False`` (no widgets
 headless) and ``out_dir`` (an absolute path:
 the repo root for full, ``<repo>/build/smoke`` for smoke), and writes its figures and its
 results file under ``out_dir`` through ``dronelib.study.results.StudyRun``.
+
+``report`` rewrites the README's tables only from complete inputs: the results folder, one
+results file per ``notebooks/NN_*.ipynb``, each one readable and in the contract's shape, and a
+README with the markers. Otherwise it names the missing or broken file, exits with status 1
+and leaves the README as it is; ``--partial`` reports from the results files that are there
+("not run yet" for the others), never from a missing folder or a broken file.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import re
 import sys
 import time
 from pathlib import Path
 
-from dronelib.study.results import CLAIM_IDS, PROFILES
+from dronelib.common.io import CorruptFileError, atomic_write, read_json
+from dronelib.study.results import CLAIM_IDS, PROFILES, VERDICTS
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOK_FILE = re.compile(r"^(\d{2})_\w+\.ipynb$")
@@ -212,10 +218,78 @@ def table_cell(text: str) -> str:
     return " ".join(str(text).split()).replace("|", "\\|")
 
 
+def results_hint(path: Path) -> str:
+    """What a person can do about a broken results file ``path``."""
+    return (
+        "it was left as it is; re-run its notebook (python -m dronelib.study run --profile "
+        f"full|smoke --only {Path(path).name[:2]}) or restore the file"
+    )
+
+
+RESULTS_KEYS = ("notebook", "profile", "seeds", "wall_s", "metrics", "claims")
+
+
+class ReportError(ValueError):
+    """The report's inputs are incomplete (a results folder or file, or the README, is
+    missing): nothing is written."""
+
+
+def check_results_dir(results_dir) -> Path:
+    """``results_dir`` as a Path; ReportError when there is no such folder (a mistyped
+    ``--results-dir`` must not turn into a table of "not run yet")."""
+    results_dir = Path(results_dir)
+    if not results_dir.is_dir():
+        raise ReportError(
+            f"results folder {results_dir} does not exist (run the study first, `make all`, "
+            "or point --results-dir at the results)"
+        )
+    return results_dir
+
+
+def read_results_file(path: Path) -> dict:
+    """One notebook's results file, checked against the contract of ``StudyRun.write``: a JSON
+    object with its keys, claims that are objects with a known verdict. Raises
+    ``CorruptFileError`` naming the file otherwise."""
+    hint = results_hint(path)
+    data = read_json(path, "results file (JSON object)", hint=hint)
+
+    def bad(reason):
+        return CorruptFileError(path, "results file", reason, hint)
+
+    missing = [key for key in RESULTS_KEYS if key not in data]
+    if missing:
+        raise bad(f"it lacks the key(s) {missing}")
+    if not isinstance(data["metrics"], dict):
+        raise bad("its metrics are not a JSON object")
+    if not isinstance(data["claims"], dict):
+        raise bad("its claims are not a JSON object")
+    for cid, claim in data["claims"].items():
+        if not isinstance(claim, dict):
+            raise bad(f"claim {cid} is not a JSON object")
+        if claim.get("verdict") not in VERDICTS:
+            found = "no verdict" if "verdict" not in claim else f"verdict {claim['verdict']!r}"
+            raise bad(f"claim {cid} has {found}; it needs one of {list(VERDICTS)}")
+    return data
+
+
 def load_results(results_dir: Path) -> list[tuple[Path, dict]]:
-    """The notebooks' results files (``NN_*.json``); other JSON, e.g. benchmarks, is not one."""
+    """The notebooks' results files (``NN_*.json``); other JSON, e.g. benchmarks, is not one.
+
+    ReportError when the folder does not exist; ``CorruptFileError`` naming the file for one
+    that is unreadable or malformed."""
+    results_dir = check_results_dir(results_dir)
     files = sorted(path for path in results_dir.glob("*.json") if RESULTS_FILE.match(path.name))
-    return [(path, json.loads(path.read_text())) for path in files]
+    return [(path, read_results_file(path)) for path in files]
+
+
+def missing_results(results_dir, notebooks_dir) -> list[Path]:
+    """The results files of the notebooks in ``notebooks_dir`` (one ``NN_*.json`` per
+    ``NN_*.ipynb``) that ``results_dir`` lacks."""
+    results_dir, notebooks_dir = Path(results_dir), Path(notebooks_dir)
+    if not notebooks_dir.is_dir():
+        raise ReportError(f"notebooks folder {notebooks_dir} does not exist")
+    expected = [results_dir / f"{nb.stem}.json" for nb in find_notebooks(notebooks_dir)]
+    return [path for path in expected if not path.is_file()]
 
 
 def claim_row(cid: str, claim: dict | None, source: str) -> str:
@@ -239,11 +313,11 @@ def claim_row(cid: str, claim: dict | None, source: str) -> str:
 
 def render_table(results_dir) -> str:
     """The reproduction table (C1..C12) and the list of results files, as Markdown."""
-    results_dir = Path(results_dir)
+    results_dir = check_results_dir(results_dir)
     results = load_results(results_dir)
     claims, sources = {}, {}
     for path, data in results:
-        for cid, claim in data.get("claims", {}).items():
+        for cid, claim in data["claims"].items():
             if cid in claims:
                 raise ValueError(f"claim {cid} is in both {sources[cid]} and {path.name}")
             claims[cid] = claim
@@ -298,12 +372,15 @@ BENCHMARK_ROWS = {
 }
 
 
+BENCH_HINT = "it was left as it is; re-run `make bench` or restore it"
+
+
 def render_benchmarks(results_dir) -> str:
     """The headline figures of ``benchmarks.json`` as a Markdown table."""
-    path = Path(results_dir) / "benchmarks.json"
+    path = check_results_dir(results_dir) / "benchmarks.json"
     if not path.exists():
         return "No benchmark has been run yet (`make bench`)."
-    data = json.loads(path.read_text())
+    data = read_json(path, "benchmarks file (JSON object)", hint=BENCH_HINT)
     lines = ["| benchmark | figure | unit |", "|---|---|---|"]
     for key, (label, unit, fmt) in BENCHMARK_ROWS.items():
         if isinstance(data.get(key), int | float):
@@ -317,6 +394,48 @@ def render_benchmarks(results_dir) -> str:
 POLICY_START, POLICY_END = "<!-- drone-policy:start -->", "<!-- drone-policy:end -->"
 
 
+def _metric(path: Path, name: str):
+    """Metric ``name`` of the results file ``path``; None when the file is not there."""
+    return read_results_file(path)["metrics"].get(name) if path.exists() else None
+
+
+def _policy_lines(policy: dict, results_dir: Path) -> list[str]:
+    lo, hi = policy.get("return_ci95", [None, None])
+    return [
+        f"Drone policy (`{results_dir.name}/05_curriculum.json`, metric `policy`), over "
+        f"{policy.get('n_tasks')} fixed random 10x10 tasks:",
+        "",
+        "| return (95% CI) | exact optimum | ratio to optimum | success rate | optimal "
+        "success rate | training wall time | Bellman updates |",
+        "|---|---|---|---|---|---|---|",
+        f"| {format_value(policy.get('return_mean'))} ({format_value(lo)} to "
+        f"{format_value(hi)}) | {format_value(policy.get('optimum_mean'))} | "
+        f"{format_value(policy.get('ratio_to_optimum'))} | "
+        f"{format_value(policy.get('success_rate'))} | "
+        f"{format_value(policy.get('optimal_success_rate'))} | "
+        f"{format_value(policy.get('train_wall_s'))} s | "
+        f"{policy.get('bellman_updates', float('nan')):.3g} |",
+    ]
+
+
+def _assignment_lines(table: dict, results_dir: Path, labels: dict) -> list[str]:
+    counts = list(table)
+    lines = [
+        "",
+        f"Expected return of each assignment method flown by the drone policy, as a fraction "
+        f"of the exact optimum (`{results_dir.name}/06_ga.json`, metric `assignment`):",
+        "",
+        "| method | " + " | ".join(f"{n} drones" for n in counts) + " |",
+        "|---|" + "---|" * len(counts),
+    ]
+    for key, label in labels.items():
+        cells = [format_value(table[n].get(key, {}).get("fraction_of_optimum")) for n in counts]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    optimum = [format_value(table[n]["optimum"]["return_mean"]) for n in counts]
+    lines.append("| exact optimum (return) | " + " | ".join(optimum) + " |")
+    return lines
+
+
 def render_policy(results_dir) -> str:
     """The drone policy's quality (``05_curriculum.json``, metric ``policy``) and every
     assignment method as a fraction of the exact optimum (``06_ga.json``, ``assignment``)."""
@@ -324,71 +443,85 @@ def render_policy(results_dir) -> str:
         LABELS,  # imported here: the rest of the report needs no torch
     )
 
-    results_dir = Path(results_dir)
+    results_dir = check_results_dir(results_dir)
     lines = []
     path = results_dir / "05_curriculum.json"
-    policy = (
-        json.loads(path.read_text()).get("metrics", {}).get("policy") if path.exists() else None
-    )
-    if policy:
-        lo, hi = policy.get("return_ci95", [None, None])
-        lines += [
-            f"Drone policy (`{results_dir.name}/05_curriculum.json`, metric `policy`), over "
-            f"{policy.get('n_tasks')} fixed random 10x10 tasks:",
-            "",
-            "| return (95% CI) | exact optimum | ratio to optimum | success rate | optimal "
-            "success rate | training wall time | Bellman updates |",
-            "|---|---|---|---|---|---|---|",
-            f"| {format_value(policy.get('return_mean'))} ({format_value(lo)} to "
-            f"{format_value(hi)}) | {format_value(policy.get('optimum_mean'))} | "
-            f"{format_value(policy.get('ratio_to_optimum'))} | "
-            f"{format_value(policy.get('success_rate'))} | "
-            f"{format_value(policy.get('optimal_success_rate'))} | "
-            f"{format_value(policy.get('train_wall_s'))} s | "
-            f"{policy.get('bellman_updates', float('nan')):.3g} |",
-        ]
-    path = results_dir / "06_ga.json"
-    table = (
-        json.loads(path.read_text()).get("metrics", {}).get("assignment") if path.exists() else None
-    )
-    if table:
-        counts = list(table)
-        lines += [
-            "",
-            f"Expected return of each assignment method flown by the drone policy, as a fraction "
-            f"of the exact optimum (`{results_dir.name}/06_ga.json`, metric `assignment`):",
-            "",
-            "| method | " + " | ".join(f"{n} drones" for n in counts) + " |",
-            "|---|" + "---|" * len(counts),
-        ]
-        for key, label in LABELS.items():
-            cells = [format_value(table[n].get(key, {}).get("fraction_of_optimum")) for n in counts]
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        optimum = [format_value(table[n]["optimum"]["return_mean"]) for n in counts]
-        lines.append("| exact optimum (return) | " + " | ".join(optimum) + " |")
+    try:
+        policy = _metric(path, "policy")
+        if policy:
+            lines += _policy_lines(policy, results_dir)
+        path = results_dir / "06_ga.json"
+        table = _metric(path, "assignment")
+        if table:
+            lines += _assignment_lines(table, results_dir, LABELS)
+    except CorruptFileError:
+        raise
+    except (KeyError, TypeError, AttributeError, ValueError) as error:
+        reason = f"its metrics are malformed ({type(error).__name__}: {error})"
+        raise CorruptFileError(path, "results file", reason, results_hint(path)) from error
     return "\n".join(lines) if lines else "Notebooks 05 and 06 have not been run yet."
+
+
+README_HINT = "it was left as it is; restore it (e.g. from git) and run the report again"
 
 
 def _replace_between(text: str, start_marker: str, end_marker: str, body: str, where) -> str:
     start, end = text.find(start_marker), text.find(end_marker)
     if start < 0 or end < start:
-        raise ValueError(f"{where} needs the lines {start_marker} and then {end_marker}")
+        raise CorruptFileError(
+            where, "README", f"it needs the lines {start_marker} and then {end_marker}", README_HINT
+        )
     return f"{text[: start + len(start_marker)]}\n{body}\n{text[end:]}"
 
 
-def update_readme(readme_path, results_dir) -> None:
-    """Replace the text between the README's reproduction-table markers with a fresh table,
-    and between the benchmark and drone-policy markers (when present) with their figures."""
+def read_readme(readme_path) -> str:
+    """The README's text; ReportError when it is missing, CorruptFileError when it is not
+    UTF-8 text."""
     readme_path = Path(readme_path)
-    text = readme_path.read_text()
-    text = _replace_between(text, TABLE_START, TABLE_END, render_table(results_dir), readme_path)
+    if not readme_path.is_file():
+        raise ReportError(
+            f"README {readme_path} does not exist; the report rewrites the tables between the "
+            "markers of an existing README and writes no new one"
+        )
+    try:
+        return readme_path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as error:
+        reason = f"it is not UTF-8 text ({error})"
+        raise CorruptFileError(readme_path, "README", reason, README_HINT) from error
+
+
+def update_readme(readme_path, results_dir, partial: bool = False, notebooks_dir=None) -> list:
+    """Replace the text between the README's reproduction-table markers with a fresh table,
+    and between the benchmark and drone-policy markers (when present) with their figures.
+
+    Only complete inputs make a report: the results folder must exist, hold one results file
+    for each notebook in ``notebooks_dir`` (the repo's ``notebooks/`` by default) and every
+    file must read; otherwise ReportError (missing) or ``CorruptFileError`` (unreadable or
+    malformed), naming the file, and the README is not touched. ``partial=True`` allows
+    missing results files (their rows say "not run yet"), never a missing folder or a broken
+    file. Everything is rendered before the README is written (atomically, and only when its
+    text changes). Returns the results files that were missing (``partial`` only).
+    """
+    readme_path, results_dir = Path(readme_path), check_results_dir(results_dir)
+    notebooks_dir = Path(notebooks_dir) if notebooks_dir is not None else REPO_ROOT / "notebooks"
+    missing = missing_results(results_dir, notebooks_dir)
+    if missing and not partial:
+        names = ", ".join(str(path) for path in missing)
+        raise ReportError(
+            f"missing results file(s) {names}: their notebooks have not been run (run them, "
+            'or pass --partial to report what is there, with "not run yet" for the rest)'
+        )
+    before = read_readme(readme_path)
+    text = _replace_between(before, TABLE_START, TABLE_END, render_table(results_dir), readme_path)
     if BENCH_START in text:
         body = render_benchmarks(results_dir)
         text = _replace_between(text, BENCH_START, BENCH_END, body, readme_path)
     if POLICY_START in text:
         body = render_policy(results_dir)
         text = _replace_between(text, POLICY_START, POLICY_END, body, readme_path)
-    readme_path.write_text(text)
+    if text != before:
+        atomic_write(readme_path, lambda handle: handle.write(text))
+    return missing
 
 
 # ---------------------------------------------------------------------------------------- CLI
@@ -407,15 +540,39 @@ def main(argv=None) -> int:
     report = commands.add_parser("report", help="rebuild README.md's reproduction table")
     report.add_argument("--results-dir", type=Path, default=REPO_ROOT / "results")
     report.add_argument("--readme", type=Path, default=REPO_ROOT / "README.md")
+    report.add_argument(
+        "--notebooks-dir",
+        type=Path,
+        default=REPO_ROOT / "notebooks",
+        help="the notebooks whose results files the report needs (one NN_*.json per NN_*.ipynb)",
+    )
+    report.add_argument(
+        "--partial",
+        action="store_true",
+        help='report from the results files that are there ("not run yet" for the others)',
+    )
     args = parser.parse_args(argv)
     try:
         if args.command == "run":
             run_notebooks(args.profile, only=args.only)
         else:
-            update_readme(args.readme, args.results_dir)
-            print(f"updated the reproduction table in {args.readme}")
-    except (StudyRunError, ValueError) as error:
+            before = args.readme.read_bytes() if args.readme.is_file() else None
+            missing = update_readme(
+                args.readme,
+                args.results_dir,
+                partial=args.partial,
+                notebooks_dir=args.notebooks_dir,
+            )
+            same = args.readme.read_bytes() == before
+            print(f"{'checked' if same else 'updated'} the README's tables in {args.readme}")
+            if same:
+                print("  (no change: they already show these results)")
+            for path in missing:
+                print(f"partial report: {path} is missing, its rows say 'not run yet'")
+    except (StudyRunError, ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
+        if args.command == "report" and args.readme.is_file():
+            print(f"error: {args.readme} was not changed", file=sys.stderr)
         return 1
     return 0
 
