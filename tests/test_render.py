@@ -11,6 +11,7 @@ from matplotlib.patches import Circle
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.rollout import rollout
 from dronelib.env.tabular import GridWorld, Rendezvous
+from dronelib.env.text import text_delivery
 from dronelib.solve.table_policy import exact_policy
 from dronelib.solve.value_iteration import value_iteration
 from dronelib.viz import render
@@ -48,7 +49,7 @@ def scripted_env() -> DeliveryEnv:
 )
 def test_text_shows_map_and_every_drone(map_name, n):
     env = DeliveryEnv(DeliveryConfig(map_name, n_agents=n), seed=7)
-    text = render.text_delivery(env)
+    text = text_delivery(env)
     g = env.grid
     rows = map_rows(text, g.height)
     assert len(rows) == g.height and all(len(r) == g.width for r in rows)
@@ -72,7 +73,7 @@ def test_text_shows_map_and_every_drone(map_name, n):
 
 def test_text_status_after_steps():
     env = scripted_env()
-    text = render.text_delivery(env)
+    text = text_delivery(env)
     rows = map_rows(text, 5)
     lines = text.splitlines()
     assert lines[0].startswith("t = 2/50") and "picked 2/3" in lines[0]
@@ -91,14 +92,14 @@ def test_text_marks_shared_cells_and_stuck_drones():
     saved["cell"][0, 2] = saved["cell"][0, 1]  # drone 2 joins drone 1 at (2, 4)
     saved["fuel"][0, 2] = 0
     env.set_state(saved)
-    text = render.text_delivery(env)
+    text = text_delivery(env)
     assert map_rows(text, 5)[4][2] == "*"
     assert "out of fuel (stuck)" in text.splitlines()[-1]
 
 
 def test_text_wide_mode_for_more_than_ten_drones():
     env = DeliveryEnv(DeliveryConfig("delivery_10x10", n_agents=12), seed=1)
-    text = render.text_delivery(env)
+    text = text_delivery(env)
     rows = map_rows(text, 10)
     assert all(len(r) == 4 * 10 - 1 for r in rows)
     for i, (x, y) in enumerate(env.xy(env.cell[0])):
@@ -113,7 +114,7 @@ def test_text_wide_mode_for_more_than_ten_drones():
 def test_text_rejects_a_missing_episode():
     env = DeliveryEnv(DeliveryConfig("delivery_5x5"), batch_size=2, seed=0)
     with pytest.raises(ValueError, match="episode must be in 0..1"):
-        render.text_delivery(env, episode=2)
+        text_delivery(env, episode=2)
 
 
 # ------------------------------------------------------------------------------ matplotlib

@@ -33,7 +33,7 @@ from matplotlib.transforms import Affine2D
 
 from dronelib.env.delivery import DeliveryEnv
 from dronelib.env.moves import DELTAS
-from dronelib.env.text import episode_view, text_delivery  # noqa: F401 (text_delivery: re-exported for notebooks)
+from dronelib.env.text import episode_view
 
 BLOCKED_COLOR = "#3b3b3b"
 FUEL_COLOR = "#fff0a0"
