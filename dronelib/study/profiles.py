@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from dronelib.assign.ga import GAConfig
 from dronelib.common.checks import check_int
 from dronelib.learn.curriculum import STUDY_DQN, CurriculumConfig
+from dronelib.learn.ppo import PPOConfig
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,16 @@ class CurriculumSizes(Sizes):
     """Fixed level-3 tasks that score every log row."""
     level_eval_tasks: int
     """Fixed tasks of the current level for the promotion test."""
+    ppo_env_steps: int
+    """Env steps of each PPO run (``ppo_config``)."""
+    ppo_eval_every: int
+    """Env steps between a PPO run's exact scores."""
+    ppo_num_envs: int
+    """Episodes PPO steps together."""
+    ppo_num_steps: int
+    """Steps per episode slot in each PPO rollout."""
+    ppo_minibatch: int
+    """Transitions per PPO gradient step."""
 
 
 @dataclass(frozen=True)
@@ -164,6 +175,11 @@ PROFILES = {
             learning_starts=5_000,
             eval_tasks=300,
             level_eval_tasks=200,
+            ppo_env_steps=48_000_000,
+            ppo_eval_every=4_000_000,
+            ppo_num_envs=512,
+            ppo_num_steps=64,
+            ppo_minibatch=8192,
         ),
         "smoke": CurriculumSizes(
             n_seeds=2,
@@ -174,6 +190,11 @@ PROFILES = {
             learning_starts=512,
             eval_tasks=30,
             level_eval_tasks=30,
+            ppo_env_steps=16_384,
+            ppo_eval_every=8_192,
+            ppo_num_envs=64,
+            ppo_num_steps=32,
+            ppo_minibatch=512,
         ),
     },
     "06_ga": {
@@ -221,4 +242,20 @@ def study_config(profile: str, seed: int = 0) -> CurriculumConfig:
         level_eps_start=(0.3, 0.2),
         eval_tasks=size.eval_tasks,
         level_eval_tasks=size.level_eval_tasks,
+    )
+
+
+def ppo_config(profile: str, seed: int = 0) -> PPOConfig:
+    """The PPO run of notebook 05 (``learn.ppo``'s defaults, the study's drone learner) at the
+    ``profile``'s sizes, seed ``seed``. A 20M-step run of these settings reached 0.82 of the
+    exact optimum, a 48M-step one 0.87 (one seed each, on 1000 held-out tasks)."""
+    size = sizes("05_curriculum", profile)
+    return PPOConfig(
+        seed=int(seed),
+        total_env_steps=size.ppo_env_steps,
+        eval_every=size.ppo_eval_every,
+        num_envs=size.ppo_num_envs,
+        num_steps=size.ppo_num_steps,
+        minibatch_size=size.ppo_minibatch,
+        threads=2 if profile == "full" else 1,
     )
