@@ -106,3 +106,27 @@ def test_ppo_config_names_bad_fields():
         PPOConfig(minibatch_size=1)
     with pytest.raises(ValueError, match="obs"):
         PPOConfig(obs="pixels")
+
+
+class Constant(torch.nn.Module):
+    """Q = c for every move (and do-nothing): its error against Q* is c - Q*."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.c = c
+        self.anchor = torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, obs):
+        return torch.full((obs.shape[0], 5), self.c) + 0 * self.anchor
+
+
+def test_q_error_probe_measures_against_the_exact_q():
+    from dronelib.learn.diagnostics import QErrorProbe
+
+    probe = QErrorProbe(CFG5, 20, seed=3, obs="onehot")
+    zero, one = probe(Constant(0.0)), probe(Constant(1.0))
+    assert zero == probe(Constant(0.0))  # the same tasks and slips every time
+    assert one["q_bias"] == pytest.approx(zero["q_bias"] + 1.0)
+    assert one["q_error_sd"] == pytest.approx(zero["q_error_sd"])
+    assert zero["q_rmse"] >= abs(zero["q_bias"]) - 1e-12
+    assert 0.0 <= zero["greedy_optimal"] <= 1.0 and zero["visited_states"] >= 20
