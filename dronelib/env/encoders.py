@@ -10,6 +10,18 @@ from __future__ import annotations
 import numpy as np
 
 
+def drone_states(width: int, cell, fuel, packet, dest, carrying) -> np.ndarray:
+    """(N, 7) int64 eq. 16 states of single drones from flat cells (``y * width + x``): at
+    ``cell`` with ``fuel``, to carry ``packet`` to ``dest``; ``carrying`` (bool) writes the
+    picked sentinel ``-1`` for the packet. Arguments broadcast to one length."""
+    cell, fuel, packet, dest, carrying = np.broadcast_arrays(cell, fuel, packet, dest, carrying)
+    y, x = np.divmod(cell, width)
+    py, px = np.divmod(packet, width)
+    dy, dx = np.divmod(dest, width)
+    px, py = np.where(carrying, -1, px), np.where(carrying, -1, py)
+    return np.stack([x, y, fuel, px, py, dx, dy], axis=-1).astype(np.int64)
+
+
 def raw_observation(state: np.ndarray) -> np.ndarray:
     """The eq. 16 vector as float32, unchanged (sentinels stay -1)."""
     return np.asarray(state, dtype=np.float32)

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from dronelib.common.checks import check_choice, check_int, check_positive
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import check_obs, encode, obs_size
+from dronelib.env.encoders import check_obs, drone_states, encode, obs_size
 from dronelib.env.moves import N_ACTIONS
 from dronelib.env.rollout import rollout
 from dronelib.learn.dqn import QNetwork
@@ -157,13 +157,7 @@ def fit_exact(
         return task, phase, fuel, cell
 
     def encode_states(task, phase, fuel, cell):
-        y, x = np.divmod(cell, g.width)
-        py, px = np.divmod(packets[task], g.width)
-        dy, dx = np.divmod(dests[task], g.width)
-        carrying = phase == 1
-        state = np.stack(
-            [x, y, fuel, np.where(carrying, -1, px), np.where(carrying, -1, py), dx, dy], axis=1
-        )
+        state = drone_states(g.width, cell, fuel, packets[task], dests[task], phase == 1)
         return torch.from_numpy(encode(state, cfg.obs, g.width, g.height, f_max))
 
     obs_dim = obs_size(cfg.obs, g.width, g.height, f_max)

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import encode
+from dronelib.env.encoders import drone_states, encode
 from dronelib.env.rollout import rollout
 from dronelib.learn.policy import QPolicy
 from dronelib.solve.single_drone import SingleDroneModel
@@ -55,12 +55,8 @@ class QErrorProbe:
             cell.append(state["cell"][live, 0])
         task, phase, fuel, cell = (np.concatenate(a) for a in (task, phase, fuel, cell))
         exact = self.q_star[task, phase, fuel - 1, cell]  # (N, 4)
-        y, x = np.divmod(cell, g.width)
-        py, px = np.divmod(env.task_packet[task, 0], g.width)
-        dy, dx = np.divmod(env.task_dest[task, 0], g.width)
-        carrying = phase == 1
-        eq16 = np.stack(
-            [x, y, fuel, np.where(carrying, -1, px), np.where(carrying, -1, py), dx, dy], axis=1
+        eq16 = drone_states(
+            g.width, cell, fuel, env.task_packet[task, 0], env.task_dest[task, 0], phase == 1
         )
         with torch.inference_mode():
             obs = torch.from_numpy(encode(eq16, self.obs, g.width, g.height, self.delivery.f_max))

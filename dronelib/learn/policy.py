@@ -28,7 +28,7 @@ from torch import nn
 
 from dronelib.common.io import CorruptFileError, atomic_write, load_torch, to_jsonable
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import check_obs, encode, obs_size
+from dronelib.env.encoders import check_obs, drone_states, encode, obs_size
 from dronelib.env.moves import N_ACTIONS, NOOP
 from dronelib.learn.dqn import QNetwork
 from dronelib.solve.single_drone import SingleDroneModel
@@ -103,11 +103,6 @@ def _greedy_moves(policy: QPolicy, cfg: DeliveryConfig, packets, dests, chunk: i
     """
     g = cfg.grid
     n_cells, f_max, k = g.n_cells, cfg.f_max, len(packets)
-    y, x = np.divmod(np.arange(n_cells), g.width)
-    carrying = packets < 0
-    py, px = np.divmod(packets, g.width)
-    py, px = np.where(carrying, -1, py), np.where(carrying, -1, px)
-    dy, dx = np.divmod(dests, g.width)
     table = np.zeros((f_max, n_cells, k), np.int64)
     free = np.flatnonzero(~g.blocked.reshape(-1))
     fu, ce = (a.reshape(-1) for a in np.meshgrid(np.arange(1, f_max + 1), free, indexing="ij"))
@@ -115,7 +110,7 @@ def _greedy_moves(policy: QPolicy, cfg: DeliveryConfig, packets, dests, chunk: i
         tasks = np.arange(start, min(start + chunk, k))
         t = np.repeat(tasks, fu.size)
         f, c = np.tile(fu, len(tasks)), np.tile(ce, len(tasks))
-        states = np.stack([x[c], y[c], f, px[t], py[t], dx[t], dy[t]], axis=1)
+        states = drone_states(g.width, c, f, packets[t], dests[t], packets[t] < 0)
         table[f - 1, c, t] = policy.q_of_states(states)[:, 1:].argmax(axis=1)
     return table
 
