@@ -12,6 +12,10 @@ evaluates it *exactly* with ``dronelib.solve.single_drone.SingleDroneModel.evalu
 backward induction that finds the optimum, with the greedy move in place of the max), which
 removes the rollouts' sampling noise from a ratio to the optimum.
 
+``rendezvous_greedy_policy`` tabulates a rendezvous Q-network's greedy joint action in every
+joint state and ``rendezvous_greedy_values`` gives that policy's exact values on the joint table
+(``dronelib.solve.value_iteration.evaluate_policy``).
+
 ``save_q_network`` / ``load_q_network``: a network with what rebuilds it.
 """
 
@@ -30,9 +34,12 @@ from dronelib.common.io import CorruptFileError, atomic_write, load_torch, to_js
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import check_obs, drone_states, encode, obs_size
 from dronelib.env.moves import N_ACTIONS, NOOP
+from dronelib.env.tabular import Rendezvous, TabularMDP
 from dronelib.learn.dqn import QNetwork
+from dronelib.learn.tasks import RendezvousTask
 from dronelib.solve.single_drone import SingleDroneModel
 from dronelib.solve.table_policy import TablePolicy, distinct_tasks, task_keys
+from dronelib.solve.value_iteration import evaluate_policy
 
 
 def _device(module: nn.Module) -> torch.device:
@@ -187,6 +194,28 @@ def greedy_start_values(
     packets = np.asarray(packets, np.int64).reshape(-1)
     dests = np.asarray(destinations, np.int64).reshape(-1)
     return _greedy_start_values(q_network, config, packets, dests, obs, chunk)
+
+
+# ------------------------------------------------------------------------------ rendezvous
+def rendezvous_greedy_policy(q_network: nn.Module, problem: Rendezvous) -> np.ndarray:
+    """(S,) the network's greedy joint action in every joint state of ``problem`` (the rows of
+    ``problem.table()``), terminal states included (their action is never used). Observations
+    are ``RendezvousTask``'s; every joint action is allowed, so greedy is the plain argmax
+    (first index on ties), as ``dqn.GreedyQ`` takes it."""
+    task = RendezvousTask(problem, batch_size=1, seed=0)
+    obs = task.encode_cells(problem.decode(np.arange(problem.n_states)))
+    with torch.no_grad():
+        q = q_network(torch.from_numpy(obs).to(_device(q_network))).cpu().numpy()
+    return q.argmax(axis=1)
+
+
+def rendezvous_greedy_values(
+    q_network: nn.Module, problem: Rendezvous, table: TabularMDP | None = None
+) -> np.ndarray:
+    """(S,) exact expected discounted return of the network's greedy policy from every joint
+    state (0 at the terminal one), on ``problem.table()`` or the given ``table`` of it."""
+    table = problem.table() if table is None else table
+    return evaluate_policy(table, rendezvous_greedy_policy(q_network, problem))
 
 
 # ------------------------------------------------------------------------- saved networks

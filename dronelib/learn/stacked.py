@@ -1,0 +1,533 @@
+"""Many small DQNs in lockstep: R independent runs of ``dronelib.learn.dqn`` as one batched
+computation, in CleanRL style.
+
+The rendezvous sweeps of notebooks 02 and 03 train dozens of tiny MLPs (hidden 16 to 64). One
+such run spends its time in Python and in launching tiny kernels, not in arithmetic; stacking R
+runs' parameters along a leading run axis lets one kernel do the work of R.
+
+Read top to bottom: what the runs must share, the stacked MLP, one run's own state (task,
+replay, n-step, exploration: exactly ``dqn._Run``'s), the stack (parameters, target, Adam), the
+loop. One loop iteration is one batched env step of every run (one forward for all R), then
+*rounds* of gradient steps: in round k every run with more than k gradient steps due takes one,
+all of them in one backward and one fused Adam call (a forward per group of runs that share
+batch size, double_dqn and huber_delta; an Adam call per learning rate).
+
+Per run, as its own ``DQNConfig`` says: seed (network init, task, replay, exploration,
+evaluation), batch_size, buffer_size, learning_starts, train_every, gradient_steps ("epochs"),
+target_update_every, tau, double_dqn, huber_delta, max_grad_norm, lr, gamma, n_step, the
+epsilon schedule, prioritized with its own per_alpha / per_beta0 / per_eps, eval_every,
+eval_episodes. Shared (``SHARED``; a ValueError names the field otherwise): ``hidden`` (one
+architecture), ``num_envs`` (the acting forward is one (R, num_envs, obs) batch),
+``total_env_steps`` (lockstep: every run takes the same number of loop iterations) and
+``device`` (tested on CPU only). The task comes from one ``make_task`` (same obs and action
+sizes; relabeling tasks work). What ``train_stacked`` does not offer, as ``dqn.train`` does:
+log_dir (log files and checkpoints, so ``checkpoint_every`` is unused, as in ``dqn.train``
+without a log_dir), resume, ``init_state``, ``stop_when`` and ``stop_after_env_steps``.
+
+Exactness: on CPU a stack reproduces ``dqn.train`` of each of its configs bit for bit (same
+final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``), because
+
+- the products are ``torch.baddbmm`` over the run axis: MKL runs each run's gemm with the very
+  shapes ``F.linear`` gives it alone; runs are grouped by batch size, not padded (padding would
+  change the summation order of the weight gradient, and so its last bits);
+- per-run losses are row means of (G, B) and gradient norms row norms of each run's slice:
+  the same reductions, in the same order, as on one run's own tensors;
+- Adam is torch's fused kernel (the call ``torch.optim.Adam(fused=True)`` makes) on each active
+  run's own slices, with a step counter per run. One ``Adam`` over the stacked tensors would
+  not do: its step counter (the bias correction) is per tensor, so shared by the runs, and a run
+  with no gradient step due in a round would still move with its momentum. Nor would one
+  kernel call on the whole stacked tensors of runs in step: its last bits depend on where an
+  element sits in the tensor it is given (rows after the first drift from their single runs).
+
+Measured choices (single thread, busy 2-core machine, one gradient step of a (64, 64) MLP on
+batch 32, 36 runs): ``baddbmm`` 1.5 ms, ``torch.func.vmap(functional_call)`` 2.8 ms (about
+0.7 ms of fixed overhead: at R = 1 it takes 1.0 ms against baddbmm's 0.35 ms), 36 separate
+``QNetwork`` steps 13 ms. Adam for 36 runs: the fused kernel on the runs' slices 0.34 ms, on the
+whole stacked tensors 0.21 ms (not bit-exact, above), a hand-written stacked Adam with per-run
+bias corrections 1.6 ms (not bit-exact either). Whole training runs (``benchmarks/
+stacked_dqn.py``, notebook 02's grid, 36 runs): about 7x the run-gradient-steps per second of
+the runs one at a time for hidden (16, 16), about 3.7x for (64, 64).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from dronelib.common.checks import check_type
+from dronelib.learn.dqn import (
+    DQNConfig,
+    NStep,
+    QNetwork,
+    TrainResult,
+    greedy_returns,
+    select_actions,
+    td_target,
+)
+from dronelib.learn.replay import PrioritizedReplayBuffer, ReplayBuffer
+
+SHARED = ("hidden", "num_envs", "total_env_steps", "device")
+"""The ``DQNConfig`` fields every run of a stack must share (the module docstring says why)."""
+
+ADAM_BETAS, ADAM_EPS = (0.9, 0.999), 1e-8  # torch.optim.Adam's defaults, which dqn.train uses
+_BATCH_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "next_mask", "discount")
+
+
+# ------------------------------------------------------------------------------- configs
+def check_stack(configs) -> list[DQNConfig]:
+    """``configs`` as a list of DQNConfigs that can train as one stack; a ValueError names the
+    first ``SHARED`` field that differs."""
+    configs = list(configs)
+    if not configs:
+        raise ValueError("configs must hold at least one DQNConfig")
+    for i, cfg in enumerate(configs):
+        check_type(f"configs[{i}]", cfg, DQNConfig)
+    first = configs[0]
+    for i, cfg in enumerate(configs[1:], 1):
+        for name in SHARED:
+            if getattr(cfg, name) != getattr(first, name):
+                raise ValueError(
+                    f"configs[{i}].{name} is {getattr(cfg, name)!r} but configs[0].{name} is "
+                    f"{getattr(first, name)!r}: the runs of a stack share {', '.join(SHARED)}"
+                )
+    return configs
+
+
+# --------------------------------------------------------------------------- stacked MLP
+def stack_networks(nets: Sequence[QNetwork]) -> list[torch.Tensor]:
+    """``[W0, b0, W1, b1, ...]``: each layer's weight (R, out, in) and bias (R, out), slice r a
+    copy of ``nets[r]``'s. The layout is nn.Linear's, so slice r is laid out like run r's own
+    tensor (which the reductions and the fused Adam kernel rely on for bit-equality)."""
+    params = []
+    for layers in zip(*(net.net[::2] for net in nets), strict=True):  # the Linear layers
+        params.append(torch.stack([layer.weight.detach() for layer in layers]))
+        params.append(torch.stack([layer.bias.detach() for layer in layers]))
+    return params
+
+
+def stacked_forward(params: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """(G, B, obs_dim) -> (G, B, n_actions): network g of ``params`` on batch g."""
+    n_layers = len(params) // 2
+    for i in range(n_layers):
+        weight, bias = params[2 * i], params[2 * i + 1]
+        # bias + x @ W^T per run, which is what F.linear computes for one run.
+        x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+        if i < n_layers - 1:
+            x = torch.relu(x)
+    return x
+
+
+def copy_into(params: Sequence[torch.Tensor], run: int, net: QNetwork) -> QNetwork:
+    """Write run ``run``'s slice of stacked ``params`` into the ordinary ``net``."""
+    with torch.no_grad():
+        for p, q in zip(net.parameters(), params, strict=True):  # W0, b0, W1, ... in order
+            p.copy_(q[run])
+    return net
+
+
+# ------------------------------------------------------------------------- one run's state
+def _seeds(seed: int) -> list[int]:
+    """Independent seeds for the task, replay, exploration and evaluation: ``dqn.train``'s."""
+    return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(4)]
+
+
+class _Member:
+    """One run of the stack: everything of ``dqn._Run`` but the networks and the optimizer,
+    built from the same seeds in the same order, so that its streams are the single run's."""
+
+    def __init__(self, config: DQNConfig, make_task, eval_fn):
+        cfg = self.config = config
+        self.make_task, self.eval_fn = make_task, eval_fn
+        task_seed, replay_seed, explore_seed, self.eval_seed = _seeds(cfg.seed)
+        self.task = make_task(seed=task_seed, batch_size=cfg.num_envs)
+        if self.task.batch_size != cfg.num_envs:
+            raise ValueError(f"make_task gave batch_size {self.task.batch_size}, not num_envs")
+        self.obs_dim, self.n_actions = int(self.task.obs_dim), int(self.task.n_actions)
+        self.device = torch.device(cfg.device)
+        with torch.random.fork_rng(devices=[]):  # the seeded init, without global side effects
+            torch.manual_seed(cfg.seed)
+            self.net = QNetwork(self.obs_dim, self.n_actions, cfg.hidden).to(self.device)
+        self.relabels = float(getattr(self.task, "relabel", 0.0)) > 0
+        if self.relabels and cfg.n_step != 1:
+            raise ValueError(f"a relabeling task needs n_step=1, got n_step={cfg.n_step}")
+        store_dim = int(self.task.state_dim) if self.relabels else self.obs_dim
+        self.relabel_rng = np.random.default_rng([cfg.seed, 7])
+        kw = dict(n_actions=self.n_actions, store_discount=True, seed=replay_seed)
+        if cfg.prioritized:
+            expected = cfg.gradient_steps * max(cfg.total_env_steps - cfg.learning_starts, 1)
+            self.replay = PrioritizedReplayBuffer(
+                cfg.buffer_size,
+                (store_dim,),
+                alpha=cfg.per_alpha,
+                beta0=cfg.per_beta0,
+                eps=cfg.per_eps,
+                beta_steps=max(expected // cfg.train_every, 1),
+                **kw,
+            )
+        else:
+            self.replay = ReplayBuffer(cfg.buffer_size, (store_dim,), **kw)
+        self.nstep = NStep(cfg.n_step, cfg.gamma, cfg.num_envs, store_dim)
+        self.rng = np.random.default_rng(explore_seed)
+        self.obs, self.mask = self.task.observe(), self.task.action_mask()
+        self.counters = dict(
+            env_steps=0, gradient_steps=0, ticks=0, loss_sum=0.0, loss_count=0,
+            return_sum=0.0, return_count=0, episodes=0, next_eval=0,
+        )  # fmt: skip
+        self.episode_return = np.zeros(cfg.num_envs)
+        self.log: list[dict] = []
+
+    def epsilon(self) -> float:
+        cfg = self.config
+        decay = cfg.eps_decay_fraction * cfg.total_env_steps
+        frac = 1.0 if decay == 0 else min(1.0, self.counters["env_steps"] / decay)
+        return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+    def collect(self, q: np.ndarray) -> None:
+        """One batched env step, acting on ``q`` (num_envs, n_actions) from the stack's forward."""
+        c = self.counters
+        actions = select_actions(q, self.mask, self.epsilon(), self.rng)
+        stored = self.task.replay_state() if self.relabels else self.obs
+        reward, terminated, truncated = self.task.step(actions)
+        next_obs, next_mask = self.task.observe(), self.task.action_mask()
+        next_stored = self.task.replay_state() if self.relabels else next_obs
+        done = terminated | truncated
+        batch = self.nstep.push(stored, actions, reward, next_stored, next_mask, terminated, done)
+        self.replay.add_batch(**batch)
+        self.episode_return += reward
+        if done.any():
+            c["return_sum"] += float(self.episode_return[done].sum())
+            c["return_count"] += int(done.sum())
+            c["episodes"] += int(done.sum())
+            self.episode_return[done] = 0.0
+            self.task.reset(mask=done)
+            next_obs, next_mask = self.task.observe(), self.task.action_mask()
+        self.obs, self.mask = next_obs, next_mask
+        c["env_steps"] += self.config.num_envs
+
+    def due(self) -> int:
+        """The gradient steps the env steps collected so far are due (``dqn``'s ``learn``)."""
+        cfg, c = self.config, self.counters
+        ticks = c["env_steps"] // cfg.train_every
+        due = (ticks - c["ticks"]) * cfg.gradient_steps
+        c["ticks"] = ticks
+        if c["env_steps"] < cfg.learning_starts or len(self.replay) == 0:
+            return 0
+        return due
+
+    def sample(self) -> dict:
+        sample = self.replay.sample(self.config.batch_size)
+        if self.relabels:
+            sample = self.task.prepare_batch(sample, self.relabel_rng)
+        return sample
+
+    def evaluate(self, net: QNetwork, wall_s: float) -> dict:
+        """A log row, as ``dqn._Run.evaluate`` writes it, of the network ``net``."""
+        cfg, c = self.config, self.counters
+        net.eval()
+        eval_return = math.nan
+        if cfg.eval_episodes:
+            # A fresh task with the same seed: every row is scored on the same starts.
+            task = self.make_task(seed=self.eval_seed, batch_size=cfg.eval_episodes)
+            eval_return = float(greedy_returns(net, task, cfg.gamma).mean())
+        extra = {}
+        if self.eval_fn is not None:
+            with torch.no_grad():
+                extra = {k: float(v) for k, v in self.eval_fn(net).items()}
+        net.train()
+
+        def mean(total, count):
+            return total / count if count else math.nan
+
+        row = {
+            "env_steps": c["env_steps"],
+            "gradient_steps": c["gradient_steps"],
+            "bellman_updates": c["gradient_steps"] * cfg.batch_size,
+            "loss": mean(c["loss_sum"], c["loss_count"]),
+            "epsilon": self.epsilon(),
+            "eval_return": eval_return,
+            "train_return": mean(c["return_sum"], c["return_count"]),
+            "episodes": c["episodes"],
+            "wall_s": wall_s,
+            **extra,
+        }
+        c["loss_sum"], c["loss_count"], c["return_sum"], c["return_count"] = 0.0, 0, 0.0, 0
+        c["next_eval"] = (c["env_steps"] // cfg.eval_every + 1) * cfg.eval_every
+        self.log.append(row)
+        return row
+
+
+# --------------------------------------------------------------------------------- stack
+def _ranges(rows: list[int]) -> list[tuple[int, int]]:
+    """Sorted ``rows`` as maximal ``[start, stop)`` ranges of consecutive rows."""
+    ranges: list[list[int]] = []
+    for r in rows:
+        if ranges and ranges[-1][1] == r:
+            ranges[-1][1] = r + 1
+        else:
+            ranges.append([r, r + 1])
+    return [(a, b) for a, b in ranges]
+
+
+class _Stack:
+    """The R runs' networks, targets and Adam state as stacked tensors, and the two batched
+    computations of the loop: acting for every run, and one gradient round.
+
+    Row order: the runs sorted by (batch_size, double_dqn, huber_delta), which make a forward
+    group, then by (learning_starts, train_every, gradient_steps), which make runs learn in the
+    same rounds: the active runs of a group are then mostly neighbouring rows, a slice of the
+    stacked tensors rather than a gather."""
+
+    def __init__(self, members: list[_Member]):
+        def key(i):
+            cfg = members[i].config
+            group = (cfg.batch_size, cfg.double_dqn, cfg.huber_delta)
+            return (*group, cfg.learning_starts, cfg.train_every, cfg.gradient_steps)
+
+        self.order = sorted(range(len(members)), key=key)  # row r holds members[order[r]]
+        self.members = [members[i] for i in self.order]
+        self.device = device = members[0].device
+        self.online = [p.requires_grad_() for p in stack_networks([m.net for m in self.members])]
+        self.target = [p.detach().clone() for p in self.online]
+        # Adam's state as torch keeps it (exp_avg and exp_avg_sq like the parameter, a step
+        # count per run), and persistent buffers for the clipped gradients.
+        self.exp_avg = [torch.zeros_like(p) for p in self.online]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.online]
+        self.grad = [torch.zeros_like(p) for p in self.online]
+        self.step = [torch.zeros((), device=device) for _ in members]  # float32, as torch's
+        # Each run's own slices (views: made once), in _fused_adam_'s argument order. The
+        # kernel's result depends on where an element sits in the tensor it is given, so one
+        # call on the stacked tensors themselves would not be bit-identical to the single runs.
+        state = (self.online, self.grad, self.exp_avg, self.exp_avg_sq)
+        self.views = [
+            (*([t.detach()[r] for t in tensors] for tensors in state), [step] * len(state[0]))
+            for r, step in enumerate(self.step)
+        ]
+        self.lr = [m.config.lr for m in self.members]
+        self.max_grad_norm = torch.tensor(
+            [m.config.max_grad_norm for m in self.members], dtype=torch.float32, device=device
+        )
+        # Runs with one batch size, double_dqn and huber_delta share a forward: no padding
+        # (which would change the last bits of the weight gradient), no per-run branches.
+        self.groups: dict[tuple, list[int]] = {}
+        for r, m in enumerate(self.members):
+            cfg = m.config
+            self.groups.setdefault((cfg.batch_size, cfg.double_dqn, cfg.huber_delta), []).append(r)
+
+    # --------------------------------------------------------------------- acting
+    def act(self) -> None:
+        """One env step of every run: one forward over (R, num_envs, obs_dim)."""
+        obs = torch.from_numpy(np.stack([m.obs for m in self.members])).to(self.device)
+        with torch.inference_mode():
+            q = stacked_forward(self.online, obs).cpu().numpy()
+        for m, q_run in zip(self.members, q, strict=True):
+            m.collect(q_run)
+
+    # --------------------------------------------------------------------- learning
+    def _rows(self, tensors, rows: list[int]) -> list[torch.Tensor]:
+        """The ``rows`` of each stacked tensor: the tensor itself, a slice, or a gather."""
+        ranges = _ranges(rows)
+        if ranges == [(0, len(self.members))]:
+            return list(tensors)
+        if len(ranges) == 1:
+            a, b = ranges[0]
+            return [t[a:b] for t in tensors]
+        index = torch.tensor(rows, device=self.device)
+        return [t.index_select(0, index) for t in tensors]
+
+    def gradient_round(self, active: list[int]) -> None:
+        """One gradient step of every run in rows ``active`` (sorted; ``dqn._Run.gradient_step``
+        for each)."""
+        active_set = set(active)
+        total, done = 0.0, []  # the sum of the runs' losses; (row, loss, td, indices) per run
+        for (batch_size, double_dqn, delta), rows in self.groups.items():
+            rows = [r for r in rows if r in active_set]
+            if not rows:
+                continue
+            samples = [self.members[r].sample() for r in rows]
+            b = {
+                k: torch.from_numpy(np.stack([s[k] for s in samples])).to(self.device)
+                for k in (*_BATCH_KEYS, "weights")
+            }
+            online, target = self._rows(self.online, rows), self._rows(self.target, rows)
+            q = stacked_forward(online, b["obs"]).gather(2, b["action"].unsqueeze(2))[..., 0]
+            with torch.no_grad():
+                # td_target works on (batch, actions): put the groups' batches end to end.
+                online_next = stacked_forward(online, b["next_obs"]) if double_dqn else None
+                y = td_target(
+                    b["reward"].flatten(0, 1),
+                    b["discount"].flatten(0, 1),
+                    b["terminated"].flatten(0, 1),
+                    b["next_mask"].flatten(0, 1),
+                    stacked_forward(target, b["next_obs"]).flatten(0, 1),
+                    None if online_next is None else online_next.flatten(0, 1),
+                ).reshape(len(rows), batch_size)
+            # Row g is run g's loss, the mean over its own batch as in the single run.
+            huber = F.huber_loss(q, y, reduction="none", delta=delta)
+            loss = (b["weights"] * huber).mean(dim=1)
+            total = total + loss.sum()  # d total / d loss_r = 1: each run gets its own gradient
+            td = (y - q).detach().abs().cpu().numpy()
+            for g, (r, value) in enumerate(zip(rows, loss.tolist(), strict=True)):
+                done.append((r, value, td[g], samples[g]["indices"]))
+        for r, value, _, _ in done:
+            if not math.isfinite(value):
+                c = self.members[r].counters
+                raise FloatingPointError(
+                    f"run {self.order[r]}: loss is {value} at gradient step "
+                    f"{c['gradient_steps'] + 1} (env step {c['env_steps']}); lower lr or check "
+                    "the rewards"
+                )
+        grads = torch.autograd.grad(total, self.online)  # rows of inactive runs are zero
+        self._clip(grads)
+        self._adam(active)
+        for r, value, td, indices in done:
+            m = self.members[r]
+            cfg, c = m.config, m.counters
+            if cfg.prioritized:
+                m.replay.update_priorities(indices, td)
+            c["gradient_steps"] += 1
+            c["loss_sum"] += value
+            c["loss_count"] += 1
+            if c["gradient_steps"] % cfg.target_update_every == 0:
+                with torch.no_grad():
+                    for t, p in zip(self.target, self.online, strict=True):
+                        t[r].lerp_(p.detach()[r], cfg.tau)
+
+    def _clip(self, grads) -> None:
+        """Per-run ``clip_grad_norm_``: each run's global L2 norm over its own rows, and the
+        clipped gradients into the persistent buffers."""
+        R = len(self.members)
+        with torch.no_grad():
+            # As torch: the norm of each tensor, then the norm of those norms; row r is run r.
+            norms = [torch.linalg.vector_norm(g.reshape(R, -1), 2.0, dim=1) for g in grads]
+            total = torch.linalg.vector_norm(torch.stack(norms, dim=1), 2.0, dim=1)
+            # torch writes max_norm / (total + 1e-6), which Python evaluates as this.
+            coef = torch.clamp((total + 1e-6).reciprocal() * self.max_grad_norm, max=1.0)
+            for buf, g in zip(self.grad, grads, strict=True):
+                torch.mul(g, coef.view(R, *[1] * (g.dim() - 1)), out=buf)
+
+    def _adam(self, active: list[int]) -> None:
+        """Adam on the active rows only: torch's fused kernel on each run's own slices, with
+        the run's own step count; one call per learning rate."""
+        by_lr: dict[float, list[int]] = {}
+        for r in active:
+            by_lr.setdefault(self.lr[r], []).append(r)
+        with torch.no_grad():
+            for lr, rows in by_lr.items():
+                torch._foreach_add_([self.step[r] for r in rows], 1)
+                lists: tuple[list, ...] = ([], [], [], [], [])
+                for r in rows:
+                    for out, views in zip(lists, self.views[r], strict=True):
+                        out += views
+                # What torch.optim.Adam(fused=True).step() calls, with the same arguments.
+                torch._fused_adam_(
+                    *lists[:4],
+                    [],
+                    lists[4],
+                    amsgrad=False,
+                    lr=lr,
+                    beta1=ADAM_BETAS[0],
+                    beta2=ADAM_BETAS[1],
+                    weight_decay=0.0,
+                    eps=ADAM_EPS,
+                    maximize=False,
+                    grad_scale=None,
+                    found_inf=None,
+                )
+
+    # --------------------------------------------------------------------- results
+    def network(self, r: int) -> QNetwork:
+        """Row r's ordinary QNetwork (its member's ``net``), holding the run's current weights."""
+        return copy_into(self.online, r, self.members[r].net)
+
+    def optimizer_state(self, r: int) -> dict:
+        """Row r's Adam state as ``torch.optim.Adam(fused=True).state_dict()`` has it (what
+        ``dqn.train``'s ``init_state["optimizer"]`` takes)."""
+        net, cfg = self.members[r].net, self.members[r].config
+        optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
+        if self.step[r].item():  # torch keeps no state for a parameter never stepped
+            for i, p in enumerate(net.parameters()):
+                optimizer.state[p] = {
+                    "step": self.step[r].clone(),
+                    "exp_avg": self.exp_avg[i][r].clone(),
+                    "exp_avg_sq": self.exp_avg_sq[i][r].clone(),
+                }
+        return optimizer.state_dict()
+
+
+# ------------------------------------------------------------------------------ training
+@contextlib.contextmanager
+def _deterministic(device: torch.device):
+    # As dqn.train: deterministic algorithms on CPU, GPU runs left to the defaults.
+    previous = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(previous or device.type == "cpu")
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous)
+
+
+def train_stacked(
+    configs: Sequence[DQNConfig],
+    make_task,
+    eval_fn: Callable | Sequence[Callable | None] | None = None,
+    progress: bool = True,
+) -> list[TrainResult]:
+    """Train one DQN per config, all in lockstep; returns one ``TrainResult`` per config.
+
+    Each result is what ``dqn.train(config, make_task, eval_fn)`` returns (on CPU bit for bit,
+    but ``wall_s``): its log rows (the same columns, at the same env steps), its network as an
+    ordinary ``QNetwork`` in eval mode and its Adam state. ``wall_s`` (in the rows and the
+    result) is the stack's clock: the time since the stack started, shared by its runs.
+
+    ``eval_fn`` is None, one callable for every run, or one callable (or None) per config;
+    it is called as ``eval_fn(q_network)`` at each of that run's log rows. The configs must
+    share ``SHARED`` (``check_stack``); the module docstring lists what is per run.
+    Raises FloatingPointError, naming the run, gradient and env step, on a non-finite loss.
+    """
+    configs = check_stack(configs)
+    if eval_fn is None or callable(eval_fn):
+        eval_fns = [eval_fn] * len(configs)
+    else:
+        eval_fns = list(eval_fn)
+        if len(eval_fns) != len(configs):
+            raise ValueError(f"eval_fn must be one callable or {len(configs)}, got {len(eval_fns)}")
+    first = configs[0]
+    with _deterministic(torch.device(first.device)):
+        members = [_Member(c, make_task, f) for c, f in zip(configs, eval_fns, strict=True)]
+        sizes = {(m.obs_dim, m.n_actions) for m in members}
+        if len(sizes) > 1:
+            raise ValueError(f"the runs' tasks differ in (obs_dim, n_actions): {sorted(sizes)}")
+        stack = _Stack(members)
+        started = time.perf_counter()
+
+        def log_rows(final: bool) -> None:
+            for r, m in enumerate(stack.members):
+                if final or m.counters["env_steps"] >= m.counters["next_eval"]:
+                    m.evaluate(stack.network(r), time.perf_counter() - started)
+
+        bar = tqdm(total=first.total_env_steps, disable=not progress, unit="step")
+        with bar:
+            log_rows(final=True)  # the rows at env step 0
+            env_steps = 0
+            while env_steps < first.total_env_steps:
+                stack.act()
+                due = [m.due() for m in stack.members]
+                for k in range(max(due)):  # round k: every run with more than k steps due
+                    stack.gradient_round([r for r, d in enumerate(due) if d > k])
+                env_steps += first.num_envs
+                bar.update(first.num_envs)
+                log_rows(final=env_steps >= first.total_env_steps)
+        wall_s = time.perf_counter() - started
+        results: list[TrainResult] = [None] * len(members)  # type: ignore[list-item]
+        for r, m in enumerate(stack.members):
+            state = stack.optimizer_state(r)
+            net = stack.network(r).eval()
+            results[stack.order[r]] = TrainResult(m.config, m.log, net, wall_s, state)
+    return results

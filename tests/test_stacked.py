@@ -1,0 +1,163 @@
+"""The stacked trainer: a stack of runs is those runs trained one at a time, bit for bit on CPU.
+
+Bit-equality (not a tolerance) is what the tests ask: the stack does the very same float
+operations per run as ``dqn.train`` (MKL's gemm per run in ``baddbmm``, row-wise reductions in
+the single run's order, torch's fused Adam kernel on each run's slices), so any difference
+would be a bug, not rounding.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+import pytest
+import torch
+
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.env.tabular import Rendezvous
+from dronelib.learn.dqn import DQNConfig, QNetwork, train
+from dronelib.learn.stacked import SHARED, check_stack, train_stacked
+from dronelib.learn.tasks import DeliveryTask, RendezvousTask
+
+RENDEZVOUS = Rendezvous(2)
+make_rendezvous = functools.partial(RendezvousTask, RENDEZVOUS)
+
+# Tiny, but every moving part: PER, double DQN, n-step, Polyak targets, several epochs.
+BASE = DQNConfig(
+    total_env_steps=320,
+    num_envs=4,
+    hidden=(16, 16),
+    batch_size=16,
+    buffer_size=128,
+    learning_starts=64,
+    gradient_steps=2,
+    target_update_every=1,
+    tau=0.1,
+    double_dqn=True,
+    n_step=3,
+    prioritized=True,
+    per_alpha=0.6,
+    eval_every=80,
+    eval_episodes=4,
+)
+STATES = torch.from_numpy(make_rendezvous(seed=0, batch_size=1).all_nonterminal_observations()[0])
+
+
+def value_probe(q_network) -> dict:
+    """An eval_fn: the mean of max_a Q over every non-terminal state (as notebook 02's mse)."""
+    return {"mean_max_q": q_network(STATES).max(dim=1).values.mean()}
+
+
+def without_wall(log: list[dict]) -> list[dict]:
+    return [{k: v for k, v in row.items() if k != "wall_s"} for row in log]
+
+
+def assert_same_run(stacked, single) -> None:
+    """Same log rows (but wall_s), final weights and Adam state, bit for bit."""
+    assert stacked.config == single.config
+    np.testing.assert_equal(without_wall(stacked.log), without_wall(single.log))  # NaN == NaN
+    a, b = stacked.q_network.state_dict(), single.q_network.state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    sa, sb = stacked.optimizer_state, single.optimizer_state
+    assert sa["param_groups"] == sb["param_groups"]
+    assert sa["state"].keys() == sb["state"].keys()
+    for i, state in sb["state"].items():
+        assert state.keys() == sa["state"][i].keys()
+        for k, v in state.items():
+            assert torch.equal(sa["state"][i][k], v), (i, k)
+
+
+def test_a_stack_of_one_is_dqn_train_bit_for_bit():
+    (stacked,) = train_stacked([BASE], make_rendezvous, value_probe, progress=False)
+    single = train(BASE, make_rendezvous, value_probe, progress=False)
+    assert_same_run(stacked, single)
+    assert single.log[-1]["gradient_steps"] > 0 and "mean_max_q" in single.log[-1]
+    assert isinstance(stacked.q_network, QNetwork) and not stacked.q_network.training
+
+
+def test_a_stack_of_five_is_five_single_runs():
+    # Different seeds, batch sizes, buffers, epochs, replay (PER alphas and betas, uniform),
+    # targets, learning rates (two Adam calls), clipping, schedules. Runs 3, 4 and 0 (in that
+    # row order) share a forward group; run 4 learns every other iteration, so the group's
+    # rows are all, some (a gather: runs 3 and 0) or one (run 0's 2nd and 3rd epochs).
+    replace = functools.partial(dataclasses.replace, BASE)
+    configs = [
+        replace(
+            seed=1,
+            batch_size=32,
+            buffer_size=512,
+            gradient_steps=3,
+            per_alpha=0.2,
+            learning_starts=96,
+        ),
+        replace(
+            seed=2,
+            gradient_steps=1,
+            per_alpha=1.0,
+            per_beta0=0.1,
+            double_dqn=False,
+            n_step=1,
+            tau=1.0,
+            target_update_every=7,
+            lr=3e-4,
+            max_grad_norm=0.5,
+            train_every=2,
+            learning_starts=100,
+            eps_decay_fraction=0.2,
+            eval_every=120,
+        ),
+        replace(seed=3, prioritized=False, gamma=0.9, huber_delta=0.5, eval_episodes=0),
+        replace(seed=4, batch_size=32, gradient_steps=1, per_alpha=0.0),
+        replace(seed=5, batch_size=32, gradient_steps=1, train_every=8, learning_starts=80),
+    ]
+    eval_fns = [value_probe, None, value_probe, value_probe, None]
+    stack = train_stacked(configs, make_rendezvous, eval_fns, progress=False)
+    for config, eval_fn, stacked in zip(configs, eval_fns, stack, strict=True):
+        assert_same_run(stacked, train(config, make_rendezvous, eval_fn, progress=False))
+    assert [len(r.log) for r in stack] == [5, 4, 5, 5, 5]  # each run's own eval_every
+    assert len({r.log[-1]["gradient_steps"] for r in stack}) == 5
+
+
+def test_runs_that_differ_in_seed_only_are_the_single_runs():
+    # The common stack (seeds of one config): every round, every run, the stacked tensors
+    # themselves; and two runs of one seed with different buffers.
+    base = dataclasses.replace(BASE, total_env_steps=200, eval_every=100)
+    configs = [dataclasses.replace(base, seed=s) for s in (7, 8)]
+    configs.append(dataclasses.replace(base, seed=7, buffer_size=512))
+    stack = train_stacked(configs, make_rendezvous, progress=False)
+    for config, stacked in zip(configs, stack, strict=True):
+        assert_same_run(stacked, train(config, make_rendezvous, progress=False))
+
+
+def test_a_stack_of_relabeling_delivery_runs_is_the_single_runs():
+    # A task that keeps raw states in the replay and relabels each sampled batch. One forward
+    # group of both runs (the stacked tensors themselves), then run 1's 3rd epoch alone.
+    make_task = functools.partial(DeliveryTask, DeliveryConfig("delivery_5x5"), relabel=0.5)
+    base = dataclasses.replace(BASE, hidden=(16,), n_step=1, total_env_steps=160, eval_every=80)
+    configs = [base, dataclasses.replace(base, seed=5, gradient_steps=3, prioritized=False)]
+    stack = train_stacked(configs, make_task, progress=False)
+    for config, stacked in zip(configs, stack, strict=True):
+        assert_same_run(stacked, train(config, make_task, progress=False))
+
+
+@pytest.mark.parametrize("field", SHARED)
+def test_runs_that_must_share_a_field_are_refused_naming_it(field):
+    other = {"hidden": (32, 32), "num_envs": 8, "total_env_steps": 640, "device": "meta"}
+    configs = [BASE, dataclasses.replace(BASE, **{field: other[field]})]
+    with pytest.raises(ValueError, match=rf"configs\[1\]\.{field}"):
+        check_stack(configs)
+    with pytest.raises(ValueError, match=field):
+        train_stacked(configs, make_rendezvous, progress=False)
+
+
+def test_bad_stacks_are_refused():
+    with pytest.raises(ValueError, match="at least one"):
+        check_stack([])
+    with pytest.raises(ValueError, match="configs"):
+        check_stack([BASE, {"seed": 1}])
+    with pytest.raises(ValueError, match="eval_fn"):
+        train_stacked([BASE, BASE], make_rendezvous, [value_probe], progress=False)
