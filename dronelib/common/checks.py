@@ -91,8 +91,11 @@ def check_finite(name: str, value) -> float:
     return float(value)
 
 
-def check_choice(name: str, value, choices) -> str:
+def check_choice(name: str, value, choices):
     """``value`` if it is one of ``choices``, else a ValueError listing them."""
-    if isinstance(value, str | int) and value in choices:
-        return value
+    try:
+        if value in choices:
+            return value
+    except TypeError:  # unhashable or uncomparable values are simply not among the choices
+        pass
     raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")

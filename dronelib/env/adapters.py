@@ -71,6 +71,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from pettingzoo import ParallelEnv
 
+from dronelib.common.checks import check_choice
 from dronelib.env.delivery import REWARD_TERMS, DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import OBS_KINDS, encode, obs_size
 from dronelib.env.moves import N_ACTIONS, NOOP
@@ -107,12 +108,6 @@ def _single_agent_config(config, overrides: dict, owner: str) -> DeliveryConfig:
             "use DeliveryParallelEnv for several drones"
         )
     return cfg
-
-
-def _check_choice(name: str, value, choices) -> str:
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
-    return value
 
 
 def _observation_space(cfg: DeliveryConfig, obs: str) -> spaces.Box:
@@ -216,9 +211,9 @@ class DeliveryGymEnv(gymnasium.Env):
         **overrides,
     ):
         self.config = _single_agent_config(config, overrides, type(self).__name__)
-        self.obs_kind = _check_choice("obs", obs, OBS_KINDS)
-        self.invalid_action = _check_choice("invalid_action", invalid_action, INVALID_ACTION_MODES)
-        self.render_mode = _check_choice("render_mode", render_mode, (None, "ansi"))
+        self.obs_kind = check_choice("obs", obs, OBS_KINDS)
+        self.invalid_action = check_choice("invalid_action", invalid_action, INVALID_ACTION_MODES)
+        self.render_mode = check_choice("render_mode", render_mode, (None, "ansi"))
         self.core = DeliveryEnv(self.config, batch_size=1)
         self.action_space = spaces.Discrete(N_ACTIONS)
         self.observation_space = _observation_space(self.config, self.obs_kind)
@@ -305,9 +300,9 @@ class DeliveryVectorEnv(VectorEnv):
         **overrides,
     ):
         self.config = _single_agent_config(config, overrides, type(self).__name__)
-        self.obs_kind = _check_choice("obs", obs, OBS_KINDS)
-        self.invalid_action = _check_choice("invalid_action", invalid_action, INVALID_ACTION_MODES)
-        self.render_mode = _check_choice("render_mode", render_mode, (None, "ansi"))
+        self.obs_kind = check_choice("obs", obs, OBS_KINDS)
+        self.invalid_action = check_choice("invalid_action", invalid_action, INVALID_ACTION_MODES)
+        self.render_mode = check_choice("render_mode", render_mode, (None, "ansi"))
         mode = AutoresetMode(autoreset_mode)
         if mode == AutoresetMode.SAME_STEP:
             raise ValueError(
@@ -427,9 +422,9 @@ class DeliveryParallelEnv(ParallelEnv):
         **overrides,
     ):
         self.config = _config(config, overrides)
-        self.obs_kind = _check_choice("obs", obs, OBS_KINDS)
-        self.invalid_action = _check_choice("invalid_action", invalid_action, INVALID_ACTION_MODES)
-        self.render_mode = _check_choice("render_mode", render_mode, (None, "ansi"))
+        self.obs_kind = check_choice("obs", obs, OBS_KINDS)
+        self.invalid_action = check_choice("invalid_action", invalid_action, INVALID_ACTION_MODES)
+        self.render_mode = check_choice("render_mode", render_mode, (None, "ansi"))
         self.core = DeliveryEnv(self.config, batch_size=1)
         n = self.config.n_agents
         self.possible_agents = [f"drone_{i}" for i in range(n)]
@@ -556,7 +551,7 @@ class GridWorldGymEnv(gymnasium.Env):
                 f"max_episode_steps must be an int >= 1 or None, got {max_episode_steps!r}"
             )
         self.max_episode_steps = max_episode_steps
-        self.render_mode = _check_choice("render_mode", render_mode, (None, "ansi"))
+        self.render_mode = check_choice("render_mode", render_mode, (None, "ansi"))
         self.mdp = self.world.table()
         self._cum = np.cumsum(self.mdp.prob, axis=2)
         self.observation_space = spaces.Discrete(self.world.n_states)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dronelib.common.checks import check_choice
+
 
 def drone_states(width: int, cell, fuel, packet, dest, carrying) -> np.ndarray:
     """(N, 7) int64 eq. 16 states of single drones from flat cells (``y * width + x``): at
@@ -81,9 +83,7 @@ OBS_KINDS = ("onehot", "raw", "relative")
 
 def check_obs(kind: str) -> str:
     """``kind`` if it is one of ``OBS_KINDS``, else a ValueError naming them."""
-    if kind not in OBS_KINDS:
-        raise ValueError(f"obs must be one of {', '.join(map(repr, OBS_KINDS))}, got {kind!r}")
-    return kind
+    return check_choice("obs", kind, OBS_KINDS)
 
 
 def obs_size(kind: str, width: int, height: int, f_max: int) -> int:

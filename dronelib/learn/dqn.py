@@ -310,40 +310,29 @@ def _seeds(seed: int) -> list[int]:
     return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(4)]
 
 
-class _Run:
-    """The state of one training run and the loop's steps; ``train`` drives it."""
+class RunData:
+    """Everything of one DQN run but its networks and optimizer: the training task, replay,
+    n-step window, exploration, counters and log. ``train`` (one run, ``_Run``) and
+    ``learn.stacked`` (many runs in lockstep) build on it, so both draw the same streams from
+    the same seed and write the same log rows."""
 
-    def __init__(self, config: DQNConfig, make_task, eval_fn, init_state=None):
+    def __init__(self, config: DQNConfig, make_task, eval_fn):
         cfg = self.config = config
         self.make_task, self.eval_fn = make_task, eval_fn
         task_seed, replay_seed, explore_seed, self.eval_seed = _seeds(cfg.seed)
         self.task = make_task(seed=task_seed, batch_size=cfg.num_envs)
         if self.task.batch_size != cfg.num_envs:
             raise ValueError(f"make_task gave batch_size {self.task.batch_size}, not num_envs")
-        obs_dim, n_actions = int(self.task.obs_dim), int(self.task.n_actions)
+        self.obs_dim, self.n_actions = int(self.task.obs_dim), int(self.task.n_actions)
         self.device = torch.device(cfg.device)
-        with torch.random.fork_rng(devices=[]):  # seed the init without touching global state
-            torch.manual_seed(cfg.seed)
-            self.q = QNetwork(obs_dim, n_actions, cfg.hidden).to(self.device)
-        if init_state is not None:  # start from given weights (a curriculum's next level)
-            self.q.load_state_dict(init_state["q"])
-        self.target = QNetwork(obs_dim, n_actions, cfg.hidden).to(self.device)
-        self.target.load_state_dict(self.q.state_dict())
-        self.target.requires_grad_(False)
-        # The fused kernel: about twice as fast as the per-tensor loop for small MLPs.
-        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr, fused=True)
-        if init_state is not None and init_state.get("optimizer") is not None:
-            self.optimizer.load_state_dict(init_state["optimizer"])
-            for group in self.optimizer.param_groups:
-                group["lr"] = cfg.lr  # this run's learning rate, not the saved one
         # A task that relabels (DeliveryTask(relabel > 0)) has the replay keep its raw states
         # and turns each sampled batch into network inputs itself.
         self.relabels = float(getattr(self.task, "relabel", 0.0)) > 0
         if self.relabels and cfg.n_step != 1:
             raise ValueError(f"a relabeling task needs n_step=1, got n_step={cfg.n_step}")
-        store_dim = int(self.task.state_dim) if self.relabels else obs_dim
+        store_dim = int(self.task.state_dim) if self.relabels else self.obs_dim
         self.relabel_rng = np.random.default_rng([cfg.seed, 7])
-        kw = dict(n_actions=n_actions, store_discount=True, seed=replay_seed)
+        kw = dict(n_actions=self.n_actions, store_discount=True, seed=replay_seed)
         if cfg.prioritized:
             expected = cfg.gradient_steps * max(cfg.total_env_steps - cfg.learning_starts, 1)
             self.replay = PrioritizedReplayBuffer(
@@ -363,25 +352,26 @@ class _Run:
         self.counters = dict(
             env_steps=0, gradient_steps=0, ticks=0, loss_sum=0.0, loss_count=0,
             return_sum=0.0, return_count=0, episodes=0, next_eval=0,
-            next_checkpoint=cfg.checkpoint_every,
         )  # fmt: skip
         self.episode_return = np.zeros(cfg.num_envs)
         self.log: list[dict] = []
-        self.wall_before = 0.0  # seconds spent before a resume
-        self.started = time.perf_counter()
 
-    # --------------------------------------------------------------------- one iteration
+    def new_network(self) -> QNetwork:
+        """The run's seeded initial network (the global torch generator is left alone)."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.config.seed)
+            return QNetwork(self.obs_dim, self.n_actions, self.config.hidden).to(self.device)
+
     def epsilon(self) -> float:
         cfg = self.config
         decay = cfg.eps_decay_fraction * cfg.total_env_steps
         frac = 1.0 if decay == 0 else min(1.0, self.counters["env_steps"] / decay)
         return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 
-    def collect(self) -> None:
-        """One batched env step: act, store the completed transitions, restart ended episodes."""
+    def step(self, q: np.ndarray) -> None:
+        """One batched env step acting on ``q`` (num_envs, n_actions): act, store the completed
+        transitions, restart ended episodes."""
         c = self.counters
-        with torch.inference_mode():
-            q = self.q(torch.from_numpy(self.obs).to(self.device)).cpu().numpy()
         actions = select_actions(q, self.mask, self.epsilon(), self.rng)
         stored = self.task.replay_state() if self.relabels else self.obs
         reward, terminated, truncated = self.task.step(actions)
@@ -401,22 +391,95 @@ class _Run:
         self.obs, self.mask = next_obs, next_mask
         c["env_steps"] += self.config.num_envs
 
-    def learn(self) -> None:
-        """The gradient steps that the env steps collected so far are due."""
+    def due(self) -> int:
+        """The gradient steps that the env steps collected since the last call are due."""
         cfg, c = self.config, self.counters
         ticks = c["env_steps"] // cfg.train_every
         due = (ticks - c["ticks"]) * cfg.gradient_steps
         c["ticks"] = ticks
         if c["env_steps"] < cfg.learning_starts or len(self.replay) == 0:
-            return
-        for _ in range(due):
+            return 0
+        return due
+
+    def sample(self) -> dict:
+        """A training batch from the replay (relabeled first, for a relabeling task)."""
+        sample = self.replay.sample(self.config.batch_size)
+        if self.relabels:
+            sample = self.task.prepare_batch(sample, self.relabel_rng)
+        return sample
+
+    def log_row(self, q_network: nn.Module, wall_s: float) -> dict:
+        """Score ``q_network`` and append the log row (counters since the last row reset)."""
+        cfg, c = self.config, self.counters
+        q_network.eval()
+        eval_return = math.nan
+        if cfg.eval_episodes:
+            # A fresh task with the same seed: every row is scored on the same starts.
+            task = self.make_task(seed=self.eval_seed, batch_size=cfg.eval_episodes)
+            eval_return = float(greedy_returns(q_network, task, cfg.gamma).mean())
+        extra = {}
+        if self.eval_fn is not None:
+            with torch.no_grad():
+                extra = {k: float(v) for k, v in self.eval_fn(q_network).items()}
+        q_network.train()
+
+        def mean(total, count):
+            return total / count if count else math.nan
+
+        row = {
+            "env_steps": c["env_steps"],
+            "gradient_steps": c["gradient_steps"],
+            "bellman_updates": c["gradient_steps"] * cfg.batch_size,
+            "loss": mean(c["loss_sum"], c["loss_count"]),
+            "epsilon": self.epsilon(),
+            "eval_return": eval_return,
+            "train_return": mean(c["return_sum"], c["return_count"]),
+            "episodes": c["episodes"],
+            "wall_s": wall_s,
+            **extra,
+        }
+        c["loss_sum"], c["loss_count"], c["return_sum"], c["return_count"] = 0.0, 0, 0.0, 0
+        self.log.append(row)
+        return row
+
+
+class _Run(RunData):
+    """One training run: ``RunData`` plus its online and target networks and Adam; ``train``
+    drives it."""
+
+    def __init__(self, config: DQNConfig, make_task, eval_fn, init_state=None):
+        super().__init__(config, make_task, eval_fn)
+        cfg = config
+        self.q = self.new_network()
+        if init_state is not None:  # start from given weights (a curriculum's next level)
+            self.q.load_state_dict(init_state["q"])
+        self.target = QNetwork(self.obs_dim, self.n_actions, cfg.hidden).to(self.device)
+        self.target.load_state_dict(self.q.state_dict())
+        self.target.requires_grad_(False)
+        # The fused kernel: about twice as fast as the per-tensor loop for small MLPs.
+        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr, fused=True)
+        if init_state is not None and init_state.get("optimizer") is not None:
+            self.optimizer.load_state_dict(init_state["optimizer"])
+            for group in self.optimizer.param_groups:
+                group["lr"] = cfg.lr  # this run's learning rate, not the saved one
+        self.counters["next_checkpoint"] = cfg.checkpoint_every
+        self.wall_before = 0.0  # seconds spent before a resume
+        self.started = time.perf_counter()
+
+    def collect(self) -> None:
+        """One batched env step with the online network's Q-values."""
+        with torch.inference_mode():
+            q = self.q(torch.from_numpy(self.obs).to(self.device)).cpu().numpy()
+        self.step(q)
+
+    def learn(self) -> None:
+        """The gradient steps that the env steps collected so far are due."""
+        for _ in range(self.due()):
             self.gradient_step()
 
     def gradient_step(self) -> None:
         cfg, c = self.config, self.counters
-        sample = self.replay.sample(cfg.batch_size)
-        if self.relabels:
-            sample = self.task.prepare_batch(sample, self.relabel_rng)
+        sample = self.sample()
         b = {
             k: torch.from_numpy(np.ascontiguousarray(v)).to(self.device) for k, v in sample.items()
         }
@@ -459,37 +522,7 @@ class _Run:
         return self.wall_before + time.perf_counter() - self.started
 
     def evaluate(self) -> dict:
-        cfg, c = self.config, self.counters
-        self.q.eval()
-        eval_return = math.nan
-        if cfg.eval_episodes:
-            # A fresh task with the same seed: every row is scored on the same starts.
-            task = self.make_task(seed=self.eval_seed, batch_size=cfg.eval_episodes)
-            eval_return = float(greedy_returns(self.q, task, cfg.gamma).mean())
-        extra = {}
-        if self.eval_fn is not None:
-            with torch.no_grad():
-                extra = {k: float(v) for k, v in self.eval_fn(self.q).items()}
-        self.q.train()
-
-        def mean(total, count):
-            return total / count if count else math.nan
-
-        row = {
-            "env_steps": c["env_steps"],
-            "gradient_steps": c["gradient_steps"],
-            "bellman_updates": c["gradient_steps"] * cfg.batch_size,
-            "loss": mean(c["loss_sum"], c["loss_count"]),
-            "epsilon": self.epsilon(),
-            "eval_return": eval_return,
-            "train_return": mean(c["return_sum"], c["return_count"]),
-            "episodes": c["episodes"],
-            "wall_s": self.wall_s(),
-            **extra,
-        }
-        c["loss_sum"], c["loss_count"], c["return_sum"], c["return_count"] = 0.0, 0, 0.0, 0
-        self.log.append(row)
-        return row
+        return self.log_row(self.q, self.wall_s())
 
     # --------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:

@@ -225,6 +225,13 @@ def _delivery_fields(config: DeliveryConfig) -> dict:
     return {**out, "map": config.grid.text()}
 
 
+def network_hash(learner_config, delivery: DeliveryConfig) -> str:
+    """The ``config_hash`` ``save_q_network`` stores: of the learner's config (a dataclass or
+    its dict) and the problem, so a saved network can be matched to the run that made it."""
+    learner = asdict(learner_config) if not isinstance(learner_config, dict) else learner_config
+    return config_hash({"dqn_config": dict(learner), "delivery": _delivery_fields(delivery)})
+
+
 def config_hash(payload: dict) -> str:
     """First 16 hex digits of the SHA-256 of ``payload`` as sorted, compact JSON."""
     text = json.dumps(to_jsonable(payload), sort_keys=True, separators=(",", ":"))
@@ -241,7 +248,7 @@ def save_q_network(
     path.parent.mkdir(parents=True, exist_ok=True)
     dqn = asdict(dqn_config) if not isinstance(dqn_config, dict) else dict(dqn_config)
     meta = {"dqn_config": dqn, "delivery": _delivery_fields(delivery), "obs": obs, **extra}
-    meta["config_hash"] = config_hash({"dqn_config": dqn, "delivery": meta["delivery"]})
+    meta["config_hash"] = network_hash(dqn, delivery)
     state = {k: v.detach().cpu() for k, v in q_network.state_dict().items()}
     # Atomic: a reader (another notebook, a parallel test) sees the old file or the new one.
     atomic_write(path, lambda f: torch.save({"meta": meta, "state_dict": state}, f), binary=True)

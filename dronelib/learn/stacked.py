@@ -64,14 +64,11 @@ from tqdm.auto import tqdm
 from dronelib.common.checks import check_type
 from dronelib.learn.dqn import (
     DQNConfig,
-    NStep,
     QNetwork,
+    RunData,
     TrainResult,
-    greedy_returns,
-    select_actions,
     td_target,
 )
-from dronelib.learn.replay import PrioritizedReplayBuffer, ReplayBuffer
 
 SHARED = ("hidden", "num_envs", "total_env_steps", "device")
 """The ``DQNConfig`` fields every run of a stack must share (the module docstring says why)."""
@@ -133,137 +130,26 @@ def copy_into(params: Sequence[torch.Tensor], run: int, net: QNetwork) -> QNetwo
 
 
 # ------------------------------------------------------------------------- one run's state
-def _seeds(seed: int) -> list[int]:
-    """Independent seeds for the task, replay, exploration and evaluation: ``dqn.train``'s."""
-    return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(4)]
-
-
-class _Member:
-    """One run of the stack: everything of ``dqn._Run`` but the networks and the optimizer,
-    built from the same seeds in the same order, so that its streams are the single run's."""
+class _Member(RunData):
+    """One run of the stack: ``dqn.RunData`` (the single run's task, replay, exploration and
+    log, from the same seeds) and its seeded initial network, which the stack takes over."""
 
     def __init__(self, config: DQNConfig, make_task, eval_fn):
-        cfg = self.config = config
-        self.make_task, self.eval_fn = make_task, eval_fn
-        task_seed, replay_seed, explore_seed, self.eval_seed = _seeds(cfg.seed)
-        self.task = make_task(seed=task_seed, batch_size=cfg.num_envs)
-        if self.task.batch_size != cfg.num_envs:
-            raise ValueError(f"make_task gave batch_size {self.task.batch_size}, not num_envs")
-        self.obs_dim, self.n_actions = int(self.task.obs_dim), int(self.task.n_actions)
-        self.device = torch.device(cfg.device)
-        with torch.random.fork_rng(devices=[]):  # the seeded init, without global side effects
-            torch.manual_seed(cfg.seed)
-            self.net = QNetwork(self.obs_dim, self.n_actions, cfg.hidden).to(self.device)
-        self.relabels = float(getattr(self.task, "relabel", 0.0)) > 0
-        if self.relabels and cfg.n_step != 1:
-            raise ValueError(f"a relabeling task needs n_step=1, got n_step={cfg.n_step}")
-        store_dim = int(self.task.state_dim) if self.relabels else self.obs_dim
-        self.relabel_rng = np.random.default_rng([cfg.seed, 7])
-        kw = dict(n_actions=self.n_actions, store_discount=True, seed=replay_seed)
-        if cfg.prioritized:
-            expected = cfg.gradient_steps * max(cfg.total_env_steps - cfg.learning_starts, 1)
-            self.replay = PrioritizedReplayBuffer(
-                cfg.buffer_size,
-                (store_dim,),
-                alpha=cfg.per_alpha,
-                beta0=cfg.per_beta0,
-                eps=cfg.per_eps,
-                beta_steps=max(expected // cfg.train_every, 1),
-                **kw,
-            )
-        else:
-            self.replay = ReplayBuffer(cfg.buffer_size, (store_dim,), **kw)
-        self.nstep = NStep(cfg.n_step, cfg.gamma, cfg.num_envs, store_dim)
-        self.rng = np.random.default_rng(explore_seed)
-        self.obs, self.mask = self.task.observe(), self.task.action_mask()
-        self.counters = dict(
-            env_steps=0, gradient_steps=0, ticks=0, loss_sum=0.0, loss_count=0,
-            return_sum=0.0, return_count=0, episodes=0, next_eval=0,
-        )  # fmt: skip
-        self.episode_return = np.zeros(cfg.num_envs)
-        self.log: list[dict] = []
-
-    def epsilon(self) -> float:
-        cfg = self.config
-        decay = cfg.eps_decay_fraction * cfg.total_env_steps
-        frac = 1.0 if decay == 0 else min(1.0, self.counters["env_steps"] / decay)
-        return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+        super().__init__(config, make_task, eval_fn)
+        self.net = self.new_network()
 
     def collect(self, q: np.ndarray) -> None:
         """One batched env step, acting on ``q`` (num_envs, n_actions) from the stack's forward."""
-        c = self.counters
-        actions = select_actions(q, self.mask, self.epsilon(), self.rng)
-        stored = self.task.replay_state() if self.relabels else self.obs
-        reward, terminated, truncated = self.task.step(actions)
-        next_obs, next_mask = self.task.observe(), self.task.action_mask()
-        next_stored = self.task.replay_state() if self.relabels else next_obs
-        done = terminated | truncated
-        batch = self.nstep.push(stored, actions, reward, next_stored, next_mask, terminated, done)
-        self.replay.add_batch(**batch)
-        self.episode_return += reward
-        if done.any():
-            c["return_sum"] += float(self.episode_return[done].sum())
-            c["return_count"] += int(done.sum())
-            c["episodes"] += int(done.sum())
-            self.episode_return[done] = 0.0
-            self.task.reset(mask=done)
-            next_obs, next_mask = self.task.observe(), self.task.action_mask()
-        self.obs, self.mask = next_obs, next_mask
-        c["env_steps"] += self.config.num_envs
-
-    def due(self) -> int:
-        """The gradient steps the env steps collected so far are due (``dqn``'s ``learn``)."""
-        cfg, c = self.config, self.counters
-        ticks = c["env_steps"] // cfg.train_every
-        due = (ticks - c["ticks"]) * cfg.gradient_steps
-        c["ticks"] = ticks
-        if c["env_steps"] < cfg.learning_starts or len(self.replay) == 0:
-            return 0
-        return due
-
-    def sample(self) -> dict:
-        sample = self.replay.sample(self.config.batch_size)
-        if self.relabels:
-            sample = self.task.prepare_batch(sample, self.relabel_rng)
-        return sample
+        self.step(q)
 
     def evaluate(self, net: QNetwork, wall_s: float) -> dict:
-        """A log row, as ``dqn._Run.evaluate`` writes it, of the network ``net``."""
+        """A log row, as ``dqn.train`` writes it, of the network ``net``."""
+        row = self.log_row(net, wall_s)
         cfg, c = self.config, self.counters
-        net.eval()
-        eval_return = math.nan
-        if cfg.eval_episodes:
-            # A fresh task with the same seed: every row is scored on the same starts.
-            task = self.make_task(seed=self.eval_seed, batch_size=cfg.eval_episodes)
-            eval_return = float(greedy_returns(net, task, cfg.gamma).mean())
-        extra = {}
-        if self.eval_fn is not None:
-            with torch.no_grad():
-                extra = {k: float(v) for k, v in self.eval_fn(net).items()}
-        net.train()
-
-        def mean(total, count):
-            return total / count if count else math.nan
-
-        row = {
-            "env_steps": c["env_steps"],
-            "gradient_steps": c["gradient_steps"],
-            "bellman_updates": c["gradient_steps"] * cfg.batch_size,
-            "loss": mean(c["loss_sum"], c["loss_count"]),
-            "epsilon": self.epsilon(),
-            "eval_return": eval_return,
-            "train_return": mean(c["return_sum"], c["return_count"]),
-            "episodes": c["episodes"],
-            "wall_s": wall_s,
-            **extra,
-        }
-        c["loss_sum"], c["loss_count"], c["return_sum"], c["return_count"] = 0.0, 0, 0.0, 0
         c["next_eval"] = (c["env_steps"] // cfg.eval_every + 1) * cfg.eval_every
-        self.log.append(row)
         return row
 
 
-# --------------------------------------------------------------------------------- stack
 def _ranges(rows: list[int]) -> list[tuple[int, int]]:
     """Sorted ``rows`` as maximal ``[start, stop)`` ranges of consecutive rows."""
     ranges: list[list[int]] = []

@@ -18,7 +18,12 @@ from pathlib import Path
 import torch
 
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.learn.policy import config_hash, greedy_policy_values, load_q_network, save_q_network
+from dronelib.learn.policy import (
+    greedy_policy_values,
+    load_q_network,
+    network_hash,
+    save_q_network,
+)
 from dronelib.learn.ppo import PPOConfig, train_ppo
 from dronelib.solve.exact import task_values
 
@@ -54,22 +59,16 @@ class PPORun:
     loaded: bool
 
 
-def ppo_hash(config: PPOConfig, delivery: DeliveryConfig) -> str:
-    """The hash ``save_q_network`` stores for this run (config and problem)."""
-    fields = {f: getattr(delivery, f) for f in ("n_agents", "f_max", "horizon", "p_act", "gamma")}
-    return config_hash({"ppo": asdict(config), "delivery": {**fields, "map": delivery.grid.text()}})
-
-
 def load_or_train_ppo(
     config: PPOConfig, path, delivery: DeliveryConfig | None = None, scorer=None, progress=False
 ) -> PPORun:
     """The actor saved in ``path`` when its stored hash is this run's; else train and save."""
     delivery = DeliveryConfig() if delivery is None else delivery.with_(n_agents=1)
     path = Path(path)
-    wanted = ppo_hash(config, delivery)
+    wanted = network_hash(config, delivery)
     if path.exists():
         actor, _, meta = load_q_network(path)
-        if meta.get("ppo_hash") == wanted:
+        if meta.get("learner") == "ppo" and meta["config_hash"] == wanted:
             return PPORun(config, actor, meta["log"], float(meta["train_wall_s"]), True)
         log.warning("%s holds another run's network: training it again and replacing it", path)
     result = train_ppo(config, delivery, eval_fn=scorer, progress=progress)
@@ -81,7 +80,6 @@ def load_or_train_ppo(
         config.obs,
         format=FORMAT,
         learner="ppo",
-        ppo_hash=wanted,
         train_wall_s=result.wall_s,
         log=result.log,
     )
