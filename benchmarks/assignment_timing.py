@@ -2,7 +2,7 @@
 
 Three parts (paper Figs. 16-17, claim C11; the paper reports 5.74 min for its 10-agent GA):
 
-1. **GA with the learned drone policy** (``models/drone_policy.pt``, notebook 05): per random
+1. **GA with the learned drone policy** (``models/ppo_seed0.pt``, notebook 05): per random
    10-drone scenario, the time to tabulate the network's greedy policy for the scenario's 10
    tasks plus the GA's search; the quality is the exact expected return of the GA's assignment
    when the network flies it, as a fraction of the best assignment for this network (Hungarian
@@ -43,13 +43,13 @@ from dronelib.assign.ga import GAConfig, evolve
 from dronelib.assign.scenario import exact_policy_for, random_scenarios
 from dronelib.common.io import update_json
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.learn.curriculum import policy_path
 from dronelib.learn.policy import greedy_table_policy, load_q_network
 from dronelib.study.assignment import (
     decision_latency_ms,
     policy_value_matrices,
     q_estimate_matrices,
 )
+from dronelib.study.drone_policy import ppo_model_path
 
 N_AGENTS = 10
 MAP = "delivery_10x10"
@@ -208,7 +208,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--model", type=Path, default=policy_path(ROOT))
+    parser.add_argument("--model", type=Path, default=ppo_model_path(ROOT, 0))
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "benchmarks.json")
     args = parser.parse_args()
     torch.set_num_threads(1)

@@ -182,9 +182,9 @@ def test_every_adapter_encodes_like_the_study(obs):
 
 
 def test_the_study_drone_policy_flies_in_the_gymnasium_env():
-    """The committed drone policy (relative encoding), flown greedily through the Gymnasium
+    """The committed drone policy (PPO, relative encoding), flown greedily through the Gymnasium
     env, takes the actions and earns the return it does on the study's own env."""
-    net, delivery, meta = load_q_network(REPO_ROOT / "models" / "drone_policy.pt")
+    net, delivery, meta = load_q_network(REPO_ROOT / "models" / "ppo_seed0.pt")
     assert meta["obs"] == "relative"
     env = DeliveryGymEnv(delivery, obs="relative")
     core = DeliveryEnv(delivery, batch_size=1, seed=11)

@@ -162,6 +162,14 @@ def test_one_log_table_with_levels_and_cumulative_counters():
     for row in log:
         for key in ("return_mean", "ratio_to_optimum", "success_rate", "level_success_rate"):
             assert np.isfinite(row[key])
+    # The exact yardsticks: the Q-error probe on every row, the exact scores every
+    # exact_every rows and on the last.
+    for row in log:
+        assert {"q_rmse", "q_bias", "q_error_sd", "greedy_optimal"} <= row.keys()
+        assert 0 <= row["greedy_optimal"] <= 1 and row["q_rmse"] >= abs(row["q_bias"]) - 1e-9
+    exact = [i for i, row in enumerate(log) if "exact_ratio_to_optimum" in row]
+    assert exact[: len(exact) - 1] == list(range(0, len(log), TINY.exact_every))[: len(exact) - 1]
+    assert exact[-1] == len(log) - 1 and "exact_regret_mean" in log[-1]
     # A switch is where the next level's first row sits.
     for switch in result.switches:
         first = next(row for row in log if row["level"] == switch["level"])
@@ -266,4 +274,32 @@ def test_run_curriculum_for_sweeps(tmp_path):
 
 
 def test_policy_path_is_under_models(tmp_path):
-    assert cur.policy_path(tmp_path) == tmp_path.resolve() / "models" / "drone_policy.pt"
+    assert cur.policy_path(tmp_path) == tmp_path.resolve() / "models" / "dqn_curriculum.pt"
+
+
+def test_the_exact_scores_in_the_log_are_those_of_the_network_at_the_end():
+    from dronelib.learn.diagnostics import exact_scorer
+
+    result = train_curriculum(TINY.with_(curriculum=False))
+    target = TINY.levels()[-1]
+    scores = exact_scorer(target, TINY.eval_tasks, TINY.eval_seed, TINY.obs)(result.q_network)
+    assert result.log[-1]["exact_ratio_to_optimum"] == pytest.approx(scores["ratio_to_optimum"])
+    assert result.log[-1]["exact_regret_mean"] == pytest.approx(scores["regret_mean"])
+
+
+def test_a_run_s_wall_time_leaves_out_its_evaluations():
+    """An evaluation that sleeps does not count as training time."""
+    import time
+
+    make = functools.partial(DeliveryTask, DeliveryConfig("delivery_5x5"))
+
+    def slow(q):
+        time.sleep(0.25)
+        return {}
+
+    started = time.perf_counter()
+    result = train(TINY_DQN, make, eval_fn=slow, progress=False)
+    elapsed = time.perf_counter() - started
+    sleeps = 0.25 * len(result.log)
+    assert result.wall_s <= elapsed - 0.9 * sleeps
+    assert result.log[-1]["wall_s"] <= result.wall_s + 1e-9

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from dronelib.common.stats import mean_ci95
-from dronelib.study.curves import curve_band, steps_to_threshold, summarize_steps
+from dronelib.study.curves import common_grid, curve_band, steps_to_threshold, summarize_steps
 
 
 def log_of(xs, ys, y="greedy_return"):
@@ -66,3 +67,24 @@ def test_steps_to_threshold_and_summary():
     out = summarize_steps(logs, {0.0: 0.05, 1.0: 0.9}, "greedy_return", keys=("env_steps",))
     assert out[0.0]["env_steps"]["values"] == [10, 10] and set(out[0.0]) == {"env_steps"}
     assert out[1.0]["env_steps"]["values"] == [30, 30]
+
+
+def test_curve_band_leaves_out_rows_without_the_column():
+    """A sparse column (the exact scores every few rows) is interpolated over the rows that
+    have it; a run with none of it is an error that names the column."""
+    logs = [
+        [{"x": 0, "y": 0.0}, {"x": 1}, {"x": 2, "y": 2.0}],
+        [{"x": 0, "y": 0.0}, {"x": 2, "y": 2.0}],
+    ]
+    band = curve_band(logs, "x", "y", grid=[0, 1, 2])
+    np.testing.assert_allclose(band["mean"], [0.0, 1.0, 2.0])
+    with pytest.raises(ValueError, match="'z'"):
+        curve_band(logs, "x", "z")
+
+
+def test_common_grid_covers_the_range_every_run_has():
+    logs = [[{"t": 0}, {"t": 2}, {"t": 10}], [{"t": 0}, {"t": 1}, {"t": 8}]]
+    np.testing.assert_allclose(common_grid(logs, "t", n=3), [0, 4, 8])
+    np.testing.assert_allclose(common_grid(logs, "t", n=3, log=True), [2, 4, 8])
+    with pytest.raises(ValueError, match="positive"):
+        common_grid([[{"t": 0}, {"t": 0}]], "t", log=True)

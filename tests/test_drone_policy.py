@@ -10,9 +10,26 @@ import pytest
 import torch
 
 from dronelib.common.io import CorruptFileError
-from dronelib.env.delivery import DeliveryConfig
-from dronelib.study.drone_policy import exact_scorer, final_scores, load_or_train_ppo
-from dronelib.study.profiles import ppo_config
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.encoders import obs_size
+from dronelib.env.rollout import RandomPolicy, rollout
+from dronelib.learn.bench import BenchConfig
+from dronelib.learn.diagnostics import exact_scorer
+from dronelib.learn.dqn import QNetwork
+from dronelib.solve.exact import task_values
+from dronelib.solve.single_drone import SingleDroneModel
+from dronelib.study.drone_policy import (
+    bench_table,
+    final_scores,
+    load_or_train_ppo,
+    policy_report,
+    ppo_model_path,
+    run_bench,
+    seed_summary,
+    study_policy,
+)
+from dronelib.study.profiles import bench_configs, ppo_config
+from dronelib.study.sweeps import run_sweep
 
 CFG5 = DeliveryConfig(map="delivery_5x5")
 
@@ -43,3 +60,68 @@ def test_a_corrupt_saved_run_stops_with_its_path(tmp_path):
     with pytest.raises(CorruptFileError, match="ppo.pt"):
         load_or_train_ppo(ppo_config("smoke", 0), path, CFG5)
     assert path.read_bytes() == b"not a torch file"
+
+
+def _network(delivery: DeliveryConfig, seed: int = 0) -> torch.nn.Module:
+    g = delivery.grid
+    torch.manual_seed(seed)
+    return QNetwork(obs_size("relative", g.width, g.height, delivery.f_max), 5, (16,)).eval()
+
+
+def test_the_uniformly_random_policy_s_exact_value_matches_its_rollouts():
+    """Backward induction with the mean over the four moves against 20,000 random episodes of
+    one task: within four standard errors."""
+    cfg = CFG5.with_(n_agents=1)
+    env = DeliveryEnv(cfg, 20_000, seed=3)
+    env.cell[:] = env.cell[0]
+    env.task_packet[:] = env.task_packet[0]
+    env.task_dest[:] = env.task_dest[0]
+    start = env.cell[0, 0]
+    exact = SingleDroneModel.of(cfg).uniform_random(env.task_packet[:1, 0], env.task_dest[:1, 0])
+    value = exact.start_value(np.array([start]))[0]
+    returns = rollout(env, RandomPolicy(4), cfg.gamma).returns
+    assert abs(returns.mean() - value) < 4 * returns.std() / np.sqrt(len(returns))
+
+
+def test_policy_report_agrees_with_the_exact_scorer_and_its_own_definitions():
+    net = _network(CFG5)
+    report = policy_report(net, CFG5, 25, seed=2)
+    scores = exact_scorer(CFG5, 25, seed=2)(net)
+    assert report["ratio_to_optimum"] == pytest.approx(scores["ratio_to_optimum"])
+    assert report["regret_mean"] == pytest.approx(scores["regret_mean"])
+    env = DeliveryEnv(CFG5, 25, 2)
+    optimum = task_values(CFG5, env.cell[:, 0], env.task_packet[:, 0], env.task_dest[:, 0])
+    assert report["optimum_mean"] == pytest.approx(optimum.mean())
+    v, v_star, v_rand = report["return_mean"], report["optimum_mean"], report["random_mean"]
+    assert report["normalized_score"] == pytest.approx((v - v_rand) / (v_star - v_rand))
+    assert report["regret"].shape == (25,) and (report["regret"] >= -1e-9).all()
+    assert 0 <= report["success_rate"] <= 1 and 0 <= report["optimal_success_rate"] <= 1
+    assert report["diagnostics"]["regret_mean"] == pytest.approx(report["regret_mean"])
+
+
+def test_seed_summary_and_the_bench_table():
+    assert seed_summary([1.0, 1.0])["ci95"] == [1.0, 1.0]
+    config = BenchConfig(train_tasks=5, eval_tasks=5, gradient_steps=4, batch_size=8, eval_every=2)
+    rows = run_sweep([config], [0, 1], run_bench, progress=False)
+    assert all(r["status"] == "ok" for r in rows), rows[0]["error"]
+    (line,) = bench_table(rows)
+    assert line["gradient_steps"] == 4 and line["seeds"] == [0, 1]
+    finals = [r["final"]["ratio_to_optimum"] for r in rows]
+    assert line["ratio_to_optimum"]["mean"] == pytest.approx(np.mean(finals))
+
+
+def test_bench_configs_of_each_profile_include_the_long_classification_fit():
+    for profile in ("smoke", "full"):
+        configs = bench_configs(profile)
+        longest = max(configs, key=lambda c: c.gradient_steps)
+        assert longest.loss == "classification"
+        assert {c.loss for c in configs} == {"regression", "advantage", "classification"}
+
+
+def test_the_study_policy_is_trained_once_then_read_from_its_file(tmp_path):
+    first = study_policy("smoke", tmp_path, 0)
+    assert not first.loaded and ppo_model_path(tmp_path, 0).exists()
+    assert "ratio_to_optimum" in first.log[-1]
+    again = study_policy("smoke", tmp_path, 0)
+    assert again.loaded
+    np.testing.assert_equal(again.log, first.log)

@@ -307,18 +307,24 @@ def test_render_policy_tables(tmp_path):
         "success_rate": 0.6,
         "optimal_success_rate": 0.7,
         "train_wall_s": 400.0,
-        "bellman_updates": 1.6e7,
+        "env_steps": 4.8e7,
+        "regret_mean": 0.02,
+        "normalized_score": 0.9,
+        "learner": "ppo",
         "n_tasks": 1000,
     }
+    bound = {"loss": "classification", "states": "uniform", "gradient_steps": 60000}
+    metrics = {"policy": policy, "dqn_policy": policy | {"learner": "dqn"}, "upper_bound": bound}
     write_results(tmp_path, "05_curriculum", {})
     results = json.loads((tmp_path / "05_curriculum.json").read_text())
-    (tmp_path / "05_curriculum.json").write_text(
-        json.dumps(results | {"metrics": {"policy": policy}})
-    )
+    (tmp_path / "05_curriculum.json").write_text(json.dumps(results | {"metrics": metrics}))
     row = {"fraction_of_optimum": 0.8, "return_mean": 1.0}
     table = {"3": {"ga": row, "optimum": {"return_mean": 1.25}}}
     (tmp_path / "06_ga.json").write_text(json.dumps(results | {"metrics": {"assignment": table}}))
     text = render_policy(tmp_path)
-    assert "| 0.1 (0.05 to 0.15) | 0.2 | 0.5 | 0.6 | 0.7 | 400 s | 1.6e+07 |" in text
+    cells = "| 0.1 (0.05 to 0.15) | 0.2 | 0.5 | 0.02 | 0.9 | 0.6 | 0.7 | 400 s | 4.8e+07 |"
+    assert f"| PPO (the drone policy) {cells}" in text
+    assert f"| DQN + curriculum (the paper's) {cells}" in text
+    assert "`classification` on `uniform` states, 60000 gradient steps" in text
     assert "| GA | 0.8 |" in text and "| as given |  |" in text
     assert "| exact optimum (return) | 1.25 |" in text

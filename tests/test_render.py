@@ -249,3 +249,14 @@ def test_gridworld_explorer_redraws():
     assert "V*(start) = 0.7053" not in c["status"].value
     c["map"].value = "gridworld_5x5"
     assert bytes(c["image"].value).startswith(b"\x89PNG")
+
+
+def test_regret_histogram_draws_one_histogram_and_mean_per_policy():
+    fig, ax = plt.subplots()
+    render.plot_regret_histogram(ax, {"a": [0.0, 0.1, 0.2], "b": np.zeros(4)})
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["a (mean 0.1000)", "b (mean 0.0000)"]
+    assert len(ax.lines) == 2
+    with pytest.raises(ValueError, match="non-empty"):
+        render.plot_regret_histogram(ax, {"a": []})
+    plt.close(fig)

@@ -18,9 +18,13 @@ see exactly the same number of env steps.
 Every log row scores the greedy policy on one fixed set of *level-3* tasks (the problem the
 curriculum is for) against their exact optimum, whatever level is training: ``return_mean``,
 ``ratio_to_optimum``, ``success_rate``; plus ``level_success_rate`` / ``level_return`` on the
-current level's own tasks (the promotion test). The rows of all levels form one table with a
-``level`` column and counters (``env_steps``, ``gradient_steps``, ``bellman_updates``,
-``wall_s``) summed over the levels, so the switches can be marked on the learning curve.
+current level's own tasks (the promotion test); the Q-error probe of
+``dronelib.learn.diagnostics.QErrorProbe`` on those level-3 tasks (``q_rmse``, ``q_bias``,
+``q_error_sd``, ``greedy_optimal``); and every ``exact_every`` rows (and on the last) the
+greedy policy's exact scores ``exact_ratio_to_optimum`` and ``exact_regret_mean``. The rows
+of all levels form one table with a ``level`` column and counters (``env_steps``,
+``gradient_steps``, ``bellman_updates``, ``wall_s``) summed over the levels, so the switches can
+be marked on the learning curve.
 
 ``run_curriculum(config: CurriculumRunConfig, seed)`` is the top-level function that
 ``dronelib.study.sweeps.run_sweep`` sends to worker processes; ``load_or_train(config, path)``
@@ -35,10 +39,10 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import itertools
 import json
 import logging
 import math
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -49,6 +53,7 @@ from dronelib.common.io import CorruptFileError, load_torch, to_jsonable
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import check_obs, obs_size
 from dronelib.env.moves import N_ACTIONS
+from dronelib.learn.diagnostics import QErrorProbe, exact_scorer
 from dronelib.learn.dqn import DQNConfig, QNetwork, train
 from dronelib.learn.policy import QPolicy, load_q_network, save_q_network
 from dronelib.learn.tasks import DeliveryTask
@@ -120,6 +125,10 @@ class CurriculumConfig:
     """Fixed tasks of the current level for the promotion test."""
     eval_seed: int = EVAL_SEED
     """Seed of the fixed level-3 evaluation tasks (level i's promotion tasks: eval_seed + i)."""
+    exact_every: int = 4
+    """Log rows between exact scores of the greedy policy on the level-3 evaluation tasks
+    (``exact_ratio_to_optimum``, ``exact_regret_mean``: a few seconds each, so not every row;
+    the run's last row always has them). Every row has the Q-error probe."""
 
     def __post_init__(self):
         check_type("dqn", self.dqn, DQNConfig)
@@ -144,6 +153,7 @@ class CurriculumConfig:
         check_int("eval_tasks", self.eval_tasks, 1)
         check_int("level_eval_tasks", self.level_eval_tasks, 1)
         check_int("eval_seed", self.eval_seed, 0)
+        check_int("exact_every", self.exact_every, 1)
 
     def with_(self, **changes) -> CurriculumConfig:
         """A copy with some fields changed; ``dqn`` may be a dict of DQNConfig changes."""
@@ -236,10 +246,14 @@ def train_curriculum(
 
     ``train_fn`` is ``dronelib.dqn.train`` (the tests pass a spy).
     """
-    started = time.perf_counter()
     levels, numbers = config.levels(), config.level_numbers()
     target = levels[-1]
     target_tasks = TaskSet(target, config.eval_tasks, seed=config.eval_seed)
+    # Exact yardsticks on the same level-3 tasks: the greedy policy's exact return, and the
+    # network's error against Q* on the states it visits.
+    exact = exact_scorer(target, config.eval_tasks, config.eval_seed, config.obs)
+    probe = QErrorProbe(target, config.eval_tasks, config.eval_seed, config.obs)
+    calls = itertools.count()
     log: list[dict] = []
     switches: list[dict] = []
     results = []
@@ -257,13 +271,17 @@ def train_curriculum(
         def eval_fn(q, delivery=delivery, level_tasks=level_tasks, last=last):
             scores = _score(target_tasks, target, config.obs, q)
             own = scores if last else _score(level_tasks, delivery, config.obs, q)
-            return {
+            row = {
                 "return_mean": scores["return_mean"],
                 "ratio_to_optimum": scores["ratio_to_optimum"],
                 "success_rate": scores["success_rate"],
                 "level_return": own["return_mean"],
                 "level_success_rate": own["success_rate"],
+                **probe(q),
             }
+            if next(calls) % config.exact_every == 0:
+                row.update({f"exact_{k}": v for k, v in exact(q).items()})
+            return row
 
         stop_when = None if last else functools.partial(promoted, threshold=config.thresholds[i])
         if i > 0:
@@ -291,11 +309,13 @@ def train_curriculum(
             "q": {k: v.detach().clone() for k, v in result.q_network.state_dict().items()},
             "optimizer": result.optimizer_state if config.carry_optimizer else None,
         }
+    if "exact_ratio_to_optimum" not in log[-1]:
+        log[-1].update({f"exact_{k}": v for k, v in exact(results[-1].q_network).items()})
     return CurriculumResult(
         config=config,
         log=log,
         q_network=results[-1].q_network,
-        wall_s=time.perf_counter() - started,
+        wall_s=offset["wall_s"],  # training time, all levels, evaluations excluded
         switches=switches,
         level_results=results,
     )
@@ -303,8 +323,10 @@ def train_curriculum(
 
 # -------------------------------------------------------------------------- saved policy
 def policy_path(out_dir) -> Path:
-    """Where the study keeps its drone policy: ``<out_dir>/models/drone_policy.pt``."""
-    return Path(out_dir).resolve() / "models" / "drone_policy.pt"
+    """Where notebook 05 keeps its seed-0 DQN curriculum run:
+    ``<out_dir>/models/dqn_curriculum.pt`` (the study's drone policy is PPO's,
+    ``dronelib.study.drone_policy.study_policy``)."""
+    return Path(out_dir).resolve() / "models" / "dqn_curriculum.pt"
 
 
 def build_network(config: CurriculumConfig) -> torch.nn.Module:

@@ -5,7 +5,9 @@ of ``Q(s, a)`` against ``Q*(s, a)`` (``SingleDroneModel.q_values``, the optimum 
 episode ahead) tells apart *divergence* (the error grows), *bias* (its mean is far from 0:
 optimistic or pessimistic values) and *noise* (a small bias but a large spread), and the share
 of visited states where the network's greedy move is an optimal one says how much of the error
-reaches the policy.
+reaches the policy. ``exact_scorer`` scores a network's greedy policy exactly (backward
+induction over its policy table) against the optimum of fixed tasks: the learning curves of
+every drone learner use it, so they carry no rollout noise.
 """
 
 from __future__ import annotations
@@ -16,8 +18,28 @@ import torch
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import drone_states, encode
 from dronelib.env.rollout import rollout
-from dronelib.learn.policy import QPolicy
+from dronelib.learn.policy import QPolicy, greedy_policy_values
+from dronelib.solve.exact import task_values
 from dronelib.solve.single_drone import SingleDroneModel
+
+
+def exact_scorer(delivery: DeliveryConfig, n_tasks: int, seed: int, obs: str = "relative"):
+    """A function ``network -> {"ratio_to_optimum", "regret_mean"}`` on ``n_tasks`` fixed
+    one-drone tasks of ``delivery`` (``DeliveryEnv(delivery, n_tasks, seed)``): the greedy
+    policy's exact expected return over the tasks' exact optimum, and the mean per-task regret
+    (optimum minus that return). About 4 s for 300 tasks of the 10x10 map on one core."""
+    env = DeliveryEnv(delivery.with_(n_agents=1), n_tasks, seed)
+    starts, packets, dests = env.cell[:, 0], env.task_packet[:, 0], env.task_dest[:, 0]
+    optimum = task_values(delivery, starts, packets, dests)
+
+    def score(network) -> dict:
+        value = greedy_policy_values(network, delivery, starts, packets, dests, obs)
+        return {
+            "ratio_to_optimum": float(value.mean() / optimum.mean()),
+            "regret_mean": float((optimum - value).mean()),
+        }
+
+    return score
 
 
 class QErrorProbe:

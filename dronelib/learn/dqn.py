@@ -522,7 +522,10 @@ class _Run(RunData):
         return self.wall_before + time.perf_counter() - self.started
 
     def evaluate(self) -> dict:
-        return self.log_row(self.q, self.wall_s())
+        before = time.perf_counter()
+        row = self.log_row(self.q, self.wall_s())
+        self.started += time.perf_counter() - before  # the clock is training time only
+        return row
 
     # --------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
@@ -614,7 +617,8 @@ def train(
     Every ``eval_every`` env steps (and at steps 0 and the end) a log row is appended:
     env_steps, gradient_steps, bellman_updates, loss (mean since the last row), epsilon,
     eval_return, train_return (mean undiscounted return of episodes ended since the last row),
-    episodes, wall_s, plus the numbers ``eval_fn(q_network)`` returns.
+    episodes, wall_s (training time: the evaluations are not counted), plus the numbers
+    ``eval_fn(q_network)`` returns.
 
     With ``log_dir``, rows go to ``log.json`` / ``log.csv`` and a checkpoint of the whole run
     to ``checkpoint.pt`` every ``checkpoint_every`` env steps and at the end; ``resume`` picks

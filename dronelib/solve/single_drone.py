@@ -186,6 +186,20 @@ class SingleDroneModel:
         self._induction(packets, dests, unique_dests, dest_of_task, best)
         return np.ascontiguousarray(first["q"].transpose(4, 0, 1, 2, 3))
 
+    def uniform_random(self, packets, destinations) -> SingleAgentSolution:
+        """The exact values of the uniformly random policy (each of the four moves with
+        probability 1/4 while flying: ``dronelib.env.rollout.RandomPolicy``), the floor of a
+        normalized score."""
+        cfg = self.config
+        packets, dests = _task_cells(packets, destinations, cfg.grid)
+        unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
+
+        def mean(t, q0, q1):
+            return q0.mean(axis=2), q1.mean(axis=2)
+
+        values = self._induction(packets, dests, unique_dests, dest_of_task, mean)
+        return SingleAgentSolution(cfg, packets, dests, values, None)
+
     def evaluate(self, packets, destinations, table) -> SingleAgentSolution:
         """The exact values of the policy ``table`` (module docstring: (K, 2, F+1, C) or
         (K, T, 2, F+1, C) actions) on tasks given as flat cells."""

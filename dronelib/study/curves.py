@@ -24,10 +24,14 @@ def curve_band(logs: list[list[dict]], x: str, y: str, grid=None) -> dict:
 
     Each run's curve is interpolated linearly onto ``grid`` (default: the x values of the
     first run, clipped to the range every run covers). Returns ``x``, ``mean``, ``lo``, ``hi``
-    (arrays) and ``n`` (runs).
+    (arrays) and ``n`` (runs). Rows without ``y`` are left out (a sparse column, such as the
+    exact scores that only every few log rows carry).
     """
     if not logs:
         raise ValueError("curve_band needs at least one run")
+    logs = [[row for row in log if y in row] for log in logs]
+    if not all(logs):
+        raise ValueError(f"curve_band: some run has no row with {y!r}")
     xs = [np.array([row[x] for row in log], np.float64) for log in logs]
     ys = [np.array([row[y] for row in log], np.float64) for log in logs]
     if grid is None:
@@ -42,6 +46,22 @@ def curve_band(logs: list[list[dict]], x: str, y: str, grid=None) -> dict:
     else:
         half = np.zeros_like(mean)
     return {"x": grid, "mean": mean, "lo": mean - half, "hi": mean + half, "n": n}
+
+
+def common_grid(logs: list[list[dict]], x: str, n: int = 60, log: bool = False) -> np.ndarray:
+    """``n`` points of ``x`` over the range every run covers, evenly spaced, or with ``log``
+    geometrically from the smallest positive x that every run has reached (for a log axis)."""
+    if not logs or not all(logs):
+        raise ValueError("common_grid needs at least one run, each with rows")
+    xs = [np.array([row[x] for row in run], np.float64) for run in logs]
+    hi = min(v[-1] for v in xs)
+    if not log:
+        return np.linspace(max(v[0] for v in xs), hi, n)
+    positive = [v[v > 0] for v in xs]
+    lo = max(p[0] for p in positive) if all(p.size for p in positive) else hi
+    if lo >= hi:
+        raise ValueError(f"common_grid(log=True): the runs share no positive range of {x!r}")
+    return np.geomspace(lo, hi, n)
 
 
 def steps_to_threshold(

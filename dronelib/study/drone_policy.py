@@ -1,51 +1,42 @@
-"""The study's PPO drone policy runs: exact scores along the way, saved networks reused.
+"""The study's drone policy: PPO runs scored exactly, the exact report of any greedy network,
+and the upper-bound bench as a sweep.
 
-``exact_scorer(delivery, n_tasks, seed)`` scores a network's greedy policy *exactly* on fixed
-random tasks against their optimum (``ratio_to_optimum``, ``regret_mean``); it is the
-``eval_fn`` of every PPO run, so each learning curve is measured without rollout noise.
-``load_or_train_ppo(config, path, scorer)`` reads a network saved by an earlier run of the
-same config (its hash is in the file) or trains it and saves it, with its log and training
-wall time: ``make all`` reuses committed networks, and a corrupt file stops the run
-(``dronelib.common.io.CorruptFileError``) instead of being replaced.
+``study_policy(profile, out_dir)`` is the study's drone policy (PPO seed 0 of
+``profiles.ppo_config``), read from ``models/ppo_seed0.pt`` when the file holds that very run,
+trained and saved there otherwise; notebooks 05 and 06 both use it. ``load_or_train_ppo(config,
+path, scorer)`` is the same for any PPO run: ``make all`` reuses committed networks, and a
+corrupt file stops the run (``dronelib.common.io.CorruptFileError``) instead of being replaced.
+Every PPO log row carries the exact scores of ``dronelib.learn.diagnostics.exact_scorer``.
+
+``policy_report(network, delivery, n_tasks, seed)`` scores a network's greedy policy exactly on
+fixed random tasks: its ratio to the optimum, mean per-task regret, normalized score against the
+uniformly random policy, exact success probability, and the regret diagnostics of
+``dronelib.solve.analysis.regret_report`` (by phase, task kind and failure mode).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
+from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.learn.policy import (
-    greedy_policy_values,
-    load_q_network,
-    network_hash,
-    save_q_network,
-)
+from dronelib.learn.bench import BenchConfig, fit_exact
+from dronelib.learn.curriculum import EVAL_SEED
+from dronelib.learn.diagnostics import exact_scorer
+from dronelib.learn.policy import greedy_table, load_q_network, network_hash, save_q_network
 from dronelib.learn.ppo import PPOConfig, train_ppo
-from dronelib.solve.exact import task_values
+from dronelib.solve.analysis import regret_report
+from dronelib.solve.single_drone import SingleDroneModel
+from dronelib.study.profiles import ppo_config, sizes
 
 FORMAT = "dronelib.ppo/1"
 log = logging.getLogger(__name__)
-
-
-def exact_scorer(delivery: DeliveryConfig, n_tasks: int, seed: int, obs: str = "relative"):
-    """A function ``network -> {"ratio_to_optimum", "regret_mean"}`` on ``n_tasks`` fixed
-    one-drone tasks of ``delivery`` (``DeliveryEnv(delivery, n_tasks, seed)``)."""
-    env = DeliveryEnv(delivery.with_(n_agents=1), n_tasks, seed)
-    starts, packets, dests = env.cell[:, 0], env.task_packet[:, 0], env.task_dest[:, 0]
-    optimum = task_values(delivery, starts, packets, dests)
-
-    def score(network) -> dict:
-        value = greedy_policy_values(network, delivery, starts, packets, dests, obs)
-        return {
-            "ratio_to_optimum": float(value.mean() / optimum.mean()),
-            "regret_mean": float((optimum - value).mean()),
-        }
-
-    return score
 
 
 @dataclass
@@ -96,3 +87,89 @@ def final_scores(run: PPORun) -> dict:
     last = run.log[-1]
     keys = ("env_steps", "updates", "samples", "ratio_to_optimum", "regret_mean")
     return {k: last[k] for k in keys if k in last} | {"train_wall_s": run.wall_s}
+
+
+def study_policy(profile: str, out_dir, seed: int = 0, progress: bool = False) -> PPORun:
+    """The study's drone policy: PPO seed ``seed`` of ``ppo_config(profile)`` on the 10x10 map,
+    from ``ppo_model_path(out_dir, seed)`` when it holds that run, else trained (scored exactly
+    on notebook 05's level-3 evaluation tasks along the way) and saved there."""
+    scorer = exact_scorer(DeliveryConfig(), sizes("05_curriculum", profile).eval_tasks, EVAL_SEED)
+    return load_or_train_ppo(
+        ppo_config(profile, seed), ppo_model_path(out_dir, seed), scorer=scorer, progress=progress
+    )
+
+
+def policy_report(
+    network, delivery: DeliveryConfig, n_tasks: int, seed: int, obs: str = "relative"
+) -> dict:
+    """The exact scores of ``network``'s greedy policy on ``n_tasks`` random one-drone tasks of
+    ``delivery`` (``DeliveryEnv(delivery, n_tasks, seed)``).
+
+    Scalars: ``return_mean`` / ``return_ci95`` (exact expected return, interval over tasks),
+    ``optimum_mean``, ``random_mean`` (the uniformly random policy), ``ratio_to_optimum``,
+    ``regret_mean`` / ``regret_ci95`` (optimum minus return, per task), ``normalized_score`` =
+    (V - V_random) / (V* - V_random), ``success_rate`` and ``optimal_success_rate`` (exact
+    probabilities of a delivery), ``n_tasks``; ``diagnostics``: ``regret_report``'s summary;
+    ``regret``: the (K,) per-task regrets (for a histogram).
+    """
+    delivery = delivery.with_(n_agents=1)
+    env = DeliveryEnv(delivery, n_tasks, seed)
+    starts, packets, dests = env.cell[:, 0], env.task_packet[:, 0], env.task_dest[:, 0]
+    table = greedy_table(network, delivery, packets, dests, obs)
+    report = regret_report(delivery, starts, packets, dests, table)
+    random_value = SingleDroneModel.of(delivery).uniform_random(packets, dests).start_value(starts)
+    value, optimum, regret = report["value"], report["optimum"], report["regret"]
+    mean, lo, hi = mean_ci95(value)
+    r_mean, r_lo, r_hi = mean_ci95(regret)
+    v, v_star, v_random = value.mean(), optimum.mean(), random_value.mean()
+    return {
+        "return_mean": mean,
+        "return_ci95": [lo, hi],
+        "optimum_mean": float(v_star),
+        "random_mean": float(v_random),
+        "ratio_to_optimum": float(v / v_star),
+        "regret_mean": r_mean,
+        "regret_ci95": [r_lo, r_hi],
+        "normalized_score": float((v - v_random) / (v_star - v_random)),
+        "success_rate": float(report["delivered"].mean()),
+        "optimal_success_rate": float(report["optimal_delivered"].mean()),
+        "n_tasks": int(n_tasks),
+        "diagnostics": report["summary"],
+        "regret": regret,
+    }
+
+
+def seed_summary(values) -> dict:
+    """``{"mean", "ci95", "values"}`` of one number per seed."""
+    mean, lo, hi = mean_ci95(values)
+    return {"mean": mean, "ci95": [lo, hi], "values": [float(v) for v in values]}
+
+
+def run_bench(config: BenchConfig, seed: int) -> dict:
+    """One upper-bound bench fit for ``dronelib.study.sweeps.run_sweep``: ``config`` with seed
+    ``seed``. Returns its ``log`` (exact scores along the fit) and ``wall_s`` (fitting only)."""
+    result = fit_exact(dataclasses.replace(config, seed=int(seed)))
+    return {"log": result.log, "wall_s": result.wall_s, "final": result.log[-1]}
+
+
+def bench_table(rows: list[dict]) -> list[dict]:
+    """One line per bench config of ``run_sweep(configs, seeds, run_bench)`` rows: the loss,
+    the states, gradient steps, and over seeds the final exact ratio and regret (mean and 95%
+    interval) and the mean fitting wall time."""
+    table = []
+    for index in sorted({r["config_index"] for r in rows}):
+        group = [r for r in rows if r["config_index"] == index]
+        first = group[0]
+        table.append(
+            {
+                "loss": first["loss"],
+                "states": first["states"],
+                "hidden": list(first["hidden"]),
+                "gradient_steps": int(first["final"]["gradient_steps"]),
+                "ratio_to_optimum": seed_summary([r["final"]["ratio_to_optimum"] for r in group]),
+                "regret_mean": seed_summary([r["final"]["regret_mean"] for r in group]),
+                "wall_s": float(np.mean([r["wall_s"] for r in group])),
+                "seeds": [int(r["seed"]) for r in group],
+            }
+        )
+    return table

@@ -399,23 +399,51 @@ def _metric(path: Path, name: str):
     return read_results_file(path)["metrics"].get(name) if path.exists() else None
 
 
-def _policy_lines(policy: dict, results_dir: Path) -> list[str]:
+def _policy_row(name: str, policy: dict) -> str:
     lo, hi = policy.get("return_ci95", [None, None])
-    return [
-        f"Drone policy (`{results_dir.name}/05_curriculum.json`, metric `policy`), over "
-        f"{policy.get('n_tasks')} fixed random 10x10 tasks:",
-        "",
-        "| return (95% CI) | exact optimum | ratio to optimum | success rate | optimal "
-        "success rate | training wall time | Bellman updates |",
-        "|---|---|---|---|---|---|---|",
-        f"| {format_value(policy.get('return_mean'))} ({format_value(lo)} to "
-        f"{format_value(hi)}) | {format_value(policy.get('optimum_mean'))} | "
-        f"{format_value(policy.get('ratio_to_optimum'))} | "
-        f"{format_value(policy.get('success_rate'))} | "
-        f"{format_value(policy.get('optimal_success_rate'))} | "
-        f"{format_value(policy.get('train_wall_s'))} s | "
-        f"{policy.get('bellman_updates', float('nan')):.3g} |",
+    cells = [
+        name,
+        f"{format_value(policy.get('return_mean'))} ({format_value(lo)} to {format_value(hi)})",
+        format_value(policy.get("optimum_mean")),
+        format_value(policy.get("ratio_to_optimum")),
+        format_value(policy.get("regret_mean")),
+        format_value(policy.get("normalized_score")),
+        format_value(policy.get("success_rate")),
+        format_value(policy.get("optimal_success_rate")),
+        f"{format_value(policy.get('train_wall_s'))} s",
+        f"{policy.get('env_steps', float('nan')):.3g}",
     ]
+    return "| " + " | ".join(cells) + " |"
+
+
+def _policy_lines(metrics: dict, results_dir: Path) -> list[str]:
+    """The drone policy (metric ``policy``) and, when present, the DQN curriculum network
+    (``dqn_policy``) and the bench's upper bound (``upper_bound``)."""
+    policy = metrics["policy"]
+    learner = str(policy.get("learner", "dqn")).upper()
+    lines = [
+        f"Drone policy (`{results_dir.name}/05_curriculum.json`, metrics `policy` and "
+        f"`dqn_policy`), scored exactly over {policy.get('n_tasks')} fixed random 10x10 tasks:",
+        "",
+        "| learner | return (95% CI) | exact optimum | ratio to optimum | regret per task | "
+        "normalized score | success (exact) | optimal success | training wall time | "
+        "env steps |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        _policy_row(f"{learner} (the drone policy)", policy),
+    ]
+    if metrics.get("dqn_policy"):
+        lines.append(_policy_row("DQN + curriculum (the paper's)", metrics["dqn_policy"]))
+    bound = metrics.get("upper_bound")
+    if bound:
+        lines += [
+            "",
+            f"Upper bound (the same network fitted onto the exact optimal moves, "
+            f"`{bound.get('loss')}` on `{bound.get('states')}` states, "
+            f"{bound.get('gradient_steps')} gradient steps): ratio "
+            f"{format_value(bound.get('ratio_to_optimum'))}, regret per task "
+            f"{format_value(bound.get('regret_mean'))}.",
+        ]
+    return lines
 
 
 def _assignment_lines(table: dict, results_dir: Path, labels: dict) -> list[str]:
@@ -447,9 +475,9 @@ def render_policy(results_dir) -> str:
     lines = []
     path = results_dir / "05_curriculum.json"
     try:
-        policy = _metric(path, "policy")
-        if policy:
-            lines += _policy_lines(policy, results_dir)
+        metrics = read_results_file(path)["metrics"] if path.exists() else {}
+        if metrics.get("policy"):
+            lines += _policy_lines(metrics, results_dir)
         path = results_dir / "06_ga.json"
         table = _metric(path, "assignment")
         if table:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from dronelib.assign.ga import GAConfig
 from dronelib.common.checks import check_int
+from dronelib.learn.bench import BenchConfig
 from dronelib.learn.curriculum import STUDY_DQN, CurriculumConfig
 from dronelib.learn.ppo import PPOConfig
 
@@ -110,6 +111,14 @@ class CurriculumSizes(Sizes):
     """Steps per episode slot in each PPO rollout."""
     ppo_minibatch: int
     """Transitions per PPO gradient step."""
+    bench_steps: int
+    """Gradient steps of each upper-bound bench fit (``bench_configs``)."""
+    bench_long_steps: int
+    """Gradient steps of the bench's longest fit (the upper bound)."""
+    bench_train_tasks: int
+    """Tasks whose exact Q* the bench fits."""
+    bench_eval_tasks: int
+    """Held-out tasks that score each bench fit exactly."""
 
 
 @dataclass(frozen=True)
@@ -180,6 +189,10 @@ PROFILES = {
             ppo_num_envs=512,
             ppo_num_steps=64,
             ppo_minibatch=8192,
+            bench_steps=20_000,
+            bench_long_steps=60_000,
+            bench_train_tasks=2_000,
+            bench_eval_tasks=300,
         ),
         "smoke": CurriculumSizes(
             n_seeds=2,
@@ -195,6 +208,10 @@ PROFILES = {
             ppo_num_envs=64,
             ppo_num_steps=32,
             ppo_minibatch=512,
+            bench_steps=100,
+            bench_long_steps=200,
+            bench_train_tasks=50,
+            bench_eval_tasks=30,
         ),
     },
     "06_ga": {
@@ -259,3 +276,26 @@ def ppo_config(profile: str, seed: int = 0) -> PPOConfig:
         minibatch_size=size.ppo_minibatch,
         threads=2 if profile == "full" else 1,
     )
+
+
+def bench_configs(profile: str) -> list[BenchConfig]:
+    """Notebook 05's upper-bound bench (``dronelib.learn.bench``): the study's network
+    (``QNetwork`` (256, 256) on the relative observation) fitted onto exact targets by each loss
+    on uniform states, by regression on the optimal policy's states, and by classification for
+    longer (the bound it reports)."""
+    size = sizes("05_curriculum", profile)
+    common = dict(train_tasks=size.bench_train_tasks, eval_tasks=size.bench_eval_tasks)
+    short = dict(common, gradient_steps=size.bench_steps, eval_every=max(1, size.bench_steps // 4))
+    return [
+        BenchConfig(loss="regression", states="uniform", **short),
+        BenchConfig(loss="regression", states="optimal", **short),
+        BenchConfig(loss="advantage", states="uniform", **short),
+        BenchConfig(loss="classification", states="uniform", **short),
+        BenchConfig(
+            loss="classification",
+            states="uniform",
+            gradient_steps=size.bench_long_steps,
+            eval_every=max(1, size.bench_long_steps // 6),
+            **common,
+        ),
+    ]

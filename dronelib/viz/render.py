@@ -599,3 +599,22 @@ def plot_learning_curve(
     if ylabel:
         ax.set_ylabel(ylabel)
     return ax
+
+
+def plot_regret_histogram(ax, regrets: dict, bins: int = 40, xlabel: str | None = None):
+    """Histograms of per-task regret (optimum minus the policy's exact value), one per named
+    array of ``regrets``, on shared bins, with each mean as a dashed line. Returns ``ax``."""
+    arrays = {name: np.asarray(r, np.float64).ravel() for name, r in regrets.items()}
+    if not arrays or any(a.size == 0 for a in arrays.values()):
+        raise ValueError("plot_regret_histogram needs a non-empty array per name")
+    top = max(float(a.max()) for a in arrays.values())
+    low = min(0.0, min(float(a.min()) for a in arrays.values()))
+    edges = np.linspace(low, top if top > low else low + 1.0, bins + 1)
+    for k, (name, a) in enumerate(arrays.items()):
+        color = f"C{k}"
+        ax.hist(a, bins=edges, alpha=0.55, color=color, label=f"{name} (mean {a.mean():.4f})")
+        ax.axvline(a.mean(), color=color, ls="--", lw=1)
+    ax.set(xlabel=xlabel or "regret per task (exact optimum - exact value)", ylabel="tasks")
+    ax.set_yscale("log")
+    ax.legend()
+    return ax
