@@ -258,23 +258,28 @@ def test_load_or_train_loads_on_a_matching_hash_and_retrains_otherwise(
 
 
 def test_run_curriculum_for_sweeps(tmp_path):
-    config = CurriculumRunConfig(TINY, model_path=str(tmp_path / "p.pt"))
+    config = CurriculumRunConfig(TINY, out_dir=str(tmp_path), name="plain")
+    path = tmp_path / "models" / "dqn_plain_seed0.pt"
     row = run_curriculum(config, 0)
-    assert (tmp_path / "p.pt").is_file() and not row["loaded"]
+    assert path.is_file() and not row["loaded"]
     assert row["final"]["env_steps"] == TINY_DQN.total_env_steps
     assert row["curriculum_hash"] == TINY.with_(dqn={"seed": 0}).hash()
-    assert set(row["state_dict"]) == set(weights(read_policy(tmp_path / "p.pt")[0]))
-    assert run_curriculum(config, 0)["loaded"]  # seed 0's run is now read from the file
-    assert not run_curriculum(config, 1)["loaded"]  # other seeds always train
-    assert not run_curriculum(CurriculumRunConfig(TINY), 0)["loaded"]  # no file: it trains
+    assert set(row["state_dict"]) == set(weights(read_policy(path)[0]))
+    again = run_curriculum(config, 0)  # seed 0's run is now read from its file
+    assert again["loaded"] and again["wall_s"] == row["wall_s"]
+    assert [r["env_steps"] for r in again["log"]] == [r["env_steps"] for r in row["log"]]
+    assert not run_curriculum(config, 1)["loaded"]  # another seed: its own file, trained
+    assert (tmp_path / "models" / "dqn_plain_seed1.pt").is_file()
+    assert not run_curriculum(CurriculumRunConfig(TINY), 0)["loaded"]  # no out_dir: it trains
     with pytest.raises(ValueError, match="curriculum must be a CurriculumConfig"):
         CurriculumRunConfig(TINY.to_dict())
-    with pytest.raises(ValueError, match="model_seed must be an integer >= 0"):
-        CurriculumRunConfig(TINY, model_seed=-1)
+    with pytest.raises(ValueError, match="name must be letters"):
+        CurriculumRunConfig(TINY, name="a/b")
 
 
 def test_policy_path_is_under_models(tmp_path):
-    assert cur.policy_path(tmp_path) == tmp_path.resolve() / "models" / "dqn_curriculum.pt"
+    expected = tmp_path.resolve() / "models" / "dqn_plain_seed2.pt"
+    assert cur.policy_path(tmp_path, "plain", 2) == expected
 
 
 def test_the_exact_scores_in_the_log_are_those_of_the_network_at_the_end():

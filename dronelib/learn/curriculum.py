@@ -322,11 +322,11 @@ def train_curriculum(
 
 
 # -------------------------------------------------------------------------- saved policy
-def policy_path(out_dir) -> Path:
-    """Where notebook 05 keeps its seed-0 DQN curriculum run:
-    ``<out_dir>/models/dqn_curriculum.pt`` (the study's drone policy is PPO's,
-    ``dronelib.study.drone_policy.study_policy``)."""
-    return Path(out_dir).resolve() / "models" / "dqn_curriculum.pt"
+def policy_path(out_dir, name: str = "curriculum", seed: int = 0) -> Path:
+    """Where notebook 05 keeps a DQN run: ``<out_dir>/models/dqn_<name>_seed<seed>.pt``
+    (``name``: "curriculum" or "plain"). The study's drone policy is PPO's
+    (``dronelib.study.drone_policy.study_policy``)."""
+    return Path(out_dir).resolve() / "models" / f"dqn_{name}_seed{int(seed)}.pt"
 
 
 def build_network(config: CurriculumConfig) -> torch.nn.Module:
@@ -437,17 +437,20 @@ class CurriculumRunConfig:
 
     curriculum: CurriculumConfig
     """The run (or the baseline); its ``dqn.seed`` is replaced by the sweep's seed."""
-    model_path: str | None = None
-    """A policy file: the ``model_seed`` run goes through ``load_or_train`` into it, so it is
-    read from there when the file holds this very config (None: every run trains)."""
-    model_seed: int = 0
-    """The seed whose run is kept in ``model_path``."""
+    out_dir: str | None = None
+    """Where ``models/`` is: every seed's run goes through ``load_or_train`` into
+    ``policy_path(out_dir, name, seed)``, so it is read from there when the file holds this very
+    config (None: every run trains and nothing is saved)."""
+    name: str = "curriculum"
+    """The run's name in its file name (``policy_path``)."""
 
     def __post_init__(self):
         check_type("curriculum", self.curriculum, CurriculumConfig)
-        if self.model_path is not None:
-            check_type("model_path", self.model_path, str)
-        check_int("model_seed", self.model_seed, 0)
+        if self.out_dir is not None:
+            check_type("out_dir", self.out_dir, str)
+        check_type("name", self.name, str)
+        if not self.name.isidentifier():
+            raise ValueError(f"name must be letters, digits and underscores, got {self.name!r}")
 
 
 def run_curriculum(config: CurriculumRunConfig, seed: int) -> dict:
@@ -457,8 +460,8 @@ def run_curriculum(config: CurriculumRunConfig, seed: int) -> dict:
     ``curriculum_hash`` and the network's ``state_dict`` (CPU tensors, small).
     """
     cfg = config.curriculum.with_(dqn={"seed": int(seed)})
-    if config.model_path is not None and int(seed) == config.model_seed:
-        result = load_or_train(cfg, config.model_path)
+    if config.out_dir is not None:
+        result = load_or_train(cfg, policy_path(config.out_dir, config.name, seed))
     else:
         result = train_curriculum(cfg)
     return {
