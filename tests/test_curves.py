@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from dronelib.common.stats import mean_ci95
-from dronelib.study.curves import common_grid, curve_band, steps_to_threshold, summarize_steps
+from dronelib.study.curves import (
+    common_grid,
+    curve_band,
+    settle_point,
+    steps_to_threshold,
+    summarize_steps,
+)
 
 
 def log_of(xs, ys, y="greedy_return"):
@@ -88,3 +94,20 @@ def test_common_grid_covers_the_range_every_run_has():
     np.testing.assert_allclose(common_grid(logs, "t", n=3, log=True), [2, 4, 8])
     with pytest.raises(ValueError, match="positive"):
         common_grid([[{"t": 0}, {"t": 0}]], "t", log=True)
+
+
+def test_log_bands_are_geometric_and_stay_positive():
+    logs = [log_of([0, 1], [1e-2, 1e-4]), log_of([0, 1], [1e-2, 1e-2])]
+    band = curve_band(logs, "env_steps", "greedy_return", log=True)
+    np.testing.assert_allclose(band["mean"], [1e-2, 1e-3])  # geometric mean
+    assert (band["lo"] > 0).all() and (band["lo"] <= band["mean"]).all()
+    plain = curve_band(logs, "env_steps", "greedy_return")
+    assert plain["lo"][1] < 0  # the arithmetic band dips below zero, as Fig. 8's did
+    with pytest.raises(ValueError, match="> 0"):
+        curve_band([log_of([0, 1], [1.0, 0.0])], "env_steps", "greedy_return", log=True)
+
+
+def test_settle_point_is_where_the_curve_stays_near_its_end():
+    assert settle_point([0, 1, 2, 3], [10.0, 2.0, 1.05, 1.0]) == 2.0
+    assert settle_point([0, 1], [1.0, 1.0]) == 0.0
+    assert settle_point([0, 1, 2], [1.0, 5.0, 1.0]) == 2.0

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from dronelib.common.io import CorruptFileError
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import onehot_size
 from dronelib.learn.dqn import DQNConfig, QNetwork
@@ -96,3 +97,35 @@ def test_save_and_load_q_network(tmp_path):
     # The hash follows the configs.
     other = save_q_network(tmp_path / "o.pt", net, delivery, DQNConfig(hidden=(8, 8), lr=0.1))
     assert other["config_hash"] != meta["config_hash"]
+
+
+def test_the_single_drone_run_is_kept_and_read_back(tmp_path, caplog):
+    delivery = DeliveryConfig("delivery_5x5")
+    tasks = TaskSet(delivery, n_tasks=10, seed=0)
+    config = DQNConfig(
+        total_env_steps=256,
+        num_envs=64,
+        hidden=(8,),
+        batch_size=16,
+        buffer_size=500,
+        learning_starts=64,
+        train_every=64,
+        eval_every=128,
+        eval_episodes=0,
+    )
+    path = tmp_path / "models" / "run.pt"
+    first, loaded = per.load_or_train_single_agent(config, delivery, tasks, path)
+    assert not loaded and path.is_file()
+    again, loaded = per.load_or_train_single_agent(config, delivery, tasks, path)
+    assert loaded and again.wall_s == first.wall_s
+    assert [r["return_mean"] for r in again.log] == [r["return_mean"] for r in first.log]
+    for a, b in zip(first.q_network.parameters(), again.q_network.parameters(), strict=True):
+        assert torch.equal(a, b)
+    other_tasks = TaskSet(delivery, n_tasks=10, seed=1)  # another evaluation: trained again
+    with caplog.at_level("WARNING"):
+        _, loaded = per.load_or_train_single_agent(config, delivery, other_tasks, path)
+    assert not loaded and str(path) in caplog.text
+    path.write_bytes(b"garbage")
+    with pytest.raises(CorruptFileError, match="run.pt"):
+        per.load_or_train_single_agent(config, delivery, tasks, path)
+    assert path.read_bytes() == b"garbage"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from dronelib.common import io as common_io
-from dronelib.common.io import to_jsonable
+from dronelib.common.io import CorruptFileError, to_jsonable
 from dronelib.common.stats import mean_ci95
 from dronelib.study import pipeline as study
 from dronelib.study.pipeline import StudyRunError, render_table, run_notebooks, update_readme
@@ -328,3 +328,22 @@ def test_render_policy_tables(tmp_path):
     assert "`classification` on `uniform` states, 60000 gradient steps" in text
     assert "| GA | 0.8 |" in text and "| as given |  |" in text
     assert "| exact optimum (return) | 1.25 |" in text
+
+
+def test_render_models_reads_each_network_s_training_time(tmp_path):
+    import torch
+
+    from dronelib.study.pipeline import render_models
+
+    models = tmp_path / "models"
+    models.mkdir()
+    log = [{"env_steps": 0}, {"env_steps": 48_000_000}]
+    meta = {"learner": "ppo", "log": log, "train_wall_s": 811.0}
+    torch.save({"meta": meta, "state_dict": {}}, models / "ppo_seed2.pt")
+    torch.save({"meta": {"train_wall_s": 332.0}, "state_dict": {}}, models / "dqn.pt")
+    text = render_models(models)
+    assert "| `models/ppo_seed2.pt` | PPO | 48,000,000 | 811 s |" in text
+    assert "| `models/dqn.pt` | DQN |  | 332 s |" in text
+    (models / "broken.pt").write_bytes(b"x")
+    with pytest.raises(CorruptFileError, match="broken.pt"):
+        render_models(models)

@@ -7,14 +7,23 @@ from concurrent.futures import Future
 
 import numpy as np
 import pytest
+import torch
 
+from dronelib.env.tabular import Rendezvous
+from dronelib.learn.dqn import QNetwork
+from dronelib.learn.policy import rendezvous_greedy_values
 from dronelib.study.rendezvous import (
     RENDEZVOUS_DQN,
     RendezvousConfig,
+    RendezvousStack,
     fixed_starts,
+    log_scores,
     q_network_parameters,
     rendezvous_reference,
+    rendezvous_stacks,
     run_rendezvous_dqn,
+    sweep_rendezvous,
+    value_mse,
 )
 from dronelib.study.sweeps import run_sweep
 
@@ -96,3 +105,72 @@ def test_config_defaults_and_checks():
             TINY.with_(**changes)
     with pytest.raises(ValueError, match="dqn must be a DQNConfig, got dict"):
         RendezvousConfig(dqn={"lr": 0.1})
+
+
+def _same_rows(a: dict, b: dict) -> None:
+    """Rows equal in every column (NaN-aware) but the wall times."""
+    assert a.keys() == b.keys()
+    for key in a:
+        if key == "log":
+            for ra, rb in zip(a["log"], b["log"], strict=True):
+                np.testing.assert_equal({**ra, "wall_s": 0}, {**rb, "wall_s": 0})
+        elif key != "wall_s":
+            np.testing.assert_equal(a[key], b[key])
+
+
+def test_the_stacked_sweep_gives_the_rows_of_the_one_at_a_time_sweep():
+    """Bit for bit but the wall times, in the same order, for configs that stack together
+    (two learning rates and two batch sizes) and one that needs a stack of its own (another
+    hidden size), with stacks smaller than the runs that could share one."""
+    configs = [
+        TINY,
+        TINY.with_(dqn={"lr": 3e-3, "batch_size": 8}),
+        TINY.with_(dqn={"hidden": (8, 8)}, eval_tasks=0),
+    ]
+    seeds = [0, 1]
+    one = run_sweep(configs, seeds, run_rendezvous_dqn, executor=_Inline(), progress=False)
+    stacked = sweep_rendezvous(configs, seeds, max_stack=3, executor=_Inline(), progress=False)
+    assert [r["status"] for r in stacked] == ["ok"] * 6, stacked[0]["error"]
+    for a, b in zip(one, stacked, strict=True):
+        _same_rows(a, b)
+    stacks, pairs = rendezvous_stacks(configs, seeds, max_stack=3)
+    assert [len(p) for p in pairs] == [2, 2, 2]  # 4 runs split evenly, and the other hidden size
+    assert sorted(p for chunk in pairs for p in chunk) == [(i, s) for i in range(3) for s in seeds]
+
+
+def test_the_exact_return_column_is_the_greedy_policy_s_exact_value():
+    """The mean, over the non-terminal joint states, of the greedy policy's exact values on the
+    joint table (no rollouts), bounded by the exact optimum."""
+    reference = rendezvous_reference(2)
+    torch.manual_seed(0)
+    net = QNetwork(50, 25, (16,)).eval()
+    scores = log_scores(TINY, 0.99, reference)(net)
+    values = rendezvous_greedy_values(net, Rendezvous(2))
+    assert scores["exact_return"] == pytest.approx(values[reference.states].mean())
+    assert scores["exact_return"] <= reference.optimum
+    assert scores["mse"] == pytest.approx(value_mse(net, reference))
+    row = run_rendezvous_dqn(TINY.with_(eval_tasks=0), 0)
+    assert row["final_exact_return"] == row["log"][-1]["exact_return"]
+    assert all(r["exact_return"] <= reference.optimum + 1e-12 for r in row["log"])
+
+
+def test_a_failing_stack_marks_each_of_its_runs():
+    class Dead(_Inline):
+        def submit(self, fn, *args):
+            future = Future()
+            future.set_exception(RuntimeError("the worker died"))
+            return future
+
+    rows = sweep_rendezvous([TINY], [0, 1], executor=Dead(), progress=False)
+    assert [r["status"] for r in rows] == ["error", "error"]
+    assert all("the worker died" in r["error"] for r in rows)
+    assert [r["seed"] for r in rows] == [0, 1]
+
+
+def test_stack_checks():
+    with pytest.raises(ValueError, match="one seed per config"):
+        RendezvousStack((TINY,), (0, 1))
+    with pytest.raises(ValueError, match="share n_agents"):
+        RendezvousStack((TINY, TINY.with_(dqn={"hidden": (8,)})), (0, 1))
+    with pytest.raises(ValueError, match="max_stack must be an integer >= 1"):
+        rendezvous_stacks([TINY], [0], max_stack=0)

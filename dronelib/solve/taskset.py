@@ -29,7 +29,7 @@ class TaskSet:
     """
 
     def __init__(self, config: DeliveryConfig, n_tasks: int = 1000, seed=0):
-        self.config = config
+        self.config, self.seed = config, seed
         self.env = DeliveryEnv(config, n_tasks, seed)
         self._start = self.env.get_state()
         env = self.env

@@ -19,13 +19,15 @@ from scipy import stats
 from dronelib.common.stats import mean_ci95
 
 
-def curve_band(logs: list[list[dict]], x: str, y: str, grid=None) -> dict:
+def curve_band(logs: list[list[dict]], x: str, y: str, grid=None, log: bool = False) -> dict:
     """Mean of ``y`` over runs, with its 95% t-interval, on a common grid of ``x``.
 
     Each run's curve is interpolated linearly onto ``grid`` (default: the x values of the
     first run, clipped to the range every run covers). Returns ``x``, ``mean``, ``lo``, ``hi``
     (arrays) and ``n`` (runs). Rows without ``y`` are left out (a sparse column, such as the
-    exact scores that only every few log rows carry).
+    exact scores that only every few log rows carry). With ``log`` (for a log axis; ``y`` must
+    be > 0) the mean and interval are those of log10(y), back-transformed: a geometric mean with
+    a band that stays positive.
     """
     if not logs:
         raise ValueError("curve_band needs at least one run")
@@ -38,6 +40,11 @@ def curve_band(logs: list[list[dict]], x: str, y: str, grid=None) -> dict:
         lo, hi = max(v[0] for v in xs), min(v[-1] for v in xs)
         grid = xs[0][(xs[0] >= lo) & (xs[0] <= hi)]
     grid = np.asarray(grid, np.float64)
+    if log:
+        bad = [float(v.min()) for v in ys if v.size and not (v > 0).all()]
+        if bad:
+            raise ValueError(f"curve_band(log=True) needs {y!r} > 0, got a value {min(bad)!r}")
+        ys = [np.log10(v) for v in ys]
     values = np.stack([np.interp(grid, xv, yv) for xv, yv in zip(xs, ys, strict=True)])
     mean = values.mean(axis=0)
     n = len(logs)
@@ -45,7 +52,22 @@ def curve_band(logs: list[list[dict]], x: str, y: str, grid=None) -> dict:
         half = stats.t.ppf(0.975, n - 1) * values.std(axis=0, ddof=1) / math.sqrt(n)
     else:
         half = np.zeros_like(mean)
-    return {"x": grid, "mean": mean, "lo": mean - half, "hi": mean + half, "n": n}
+    lo, hi = mean - half, mean + half
+    if log:
+        mean, lo, hi = 10.0**mean, 10.0**lo, 10.0**hi
+    return {"x": grid, "mean": mean, "lo": lo, "hi": hi, "n": n}
+
+
+def settle_point(x, y, rel_tol: float = 0.1) -> float:
+    """Where a curve settles: the first ``x`` from which every later ``y`` stays within
+    ``rel_tol`` (relative) of the last one; for an MSE curve on a log axis, where it plateaus.
+    The last x when it never settles earlier."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.shape != y.shape or x.ndim != 1 or x.size == 0:
+        raise ValueError("x and y must be 1-D arrays of the same, non-zero length")
+    inside = np.abs(y - y[-1]) <= rel_tol * abs(y[-1])
+    outside = np.flatnonzero(~inside)
+    return float(x[outside[-1] + 1] if outside.size else x[0])
 
 
 def common_grid(logs: list[list[dict]], x: str, n: int = 60, log: bool = False) -> np.ndarray:

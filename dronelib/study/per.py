@@ -1,19 +1,23 @@
 """The experiments of notebook 03: prioritized replay on the rendezvous (Fig. 10) and DQN+PER on
 single-drone 10x10 delivery (Fig. 12a), with the rules the notebook applies.
 
-The rendezvous runs are ``dronelib.study.rendezvous.run_rendezvous_dqn`` (scored on fixed
-starts, ``RendezvousConfig(eval_tasks=...)``) and their curves and steps to 95% of the optimum
+The rendezvous runs are ``dronelib.study.rendezvous.sweep_rendezvous`` (scored exactly, column
+``exact_return``) and their curves and steps to 95% of the optimum
 come from ``dronelib.study.curves``; this module adds:
 
 - ``trend_verdict``: the rule that turns steps-to-threshold by alpha into a verdict on C3.
 - ``train_single_agent``: DQN on one-drone delivery, scored during training by ``QPolicy`` on
-  a fixed ``TaskSet`` against the exact optimum of those tasks.
+  a fixed ``TaskSet`` against the exact optimum of those tasks; ``load_or_train_single_agent``
+  keeps that run (network, log, training time) in a file and reads it back when the config,
+  the problem and the evaluation tasks are the same.
 - ``ratio_ci95``: a ratio of paired means with its bootstrap interval (the C5 rule's number).
 """
 
 from __future__ import annotations
 
 import functools
+import logging
+from pathlib import Path
 
 import numpy as np
 from scipy import stats
@@ -21,9 +25,11 @@ from scipy import stats
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.learn.dqn import DQNConfig, TrainResult, train
-from dronelib.learn.policy import QPolicy
+from dronelib.learn.policy import QPolicy, load_q_network, network_hash, save_q_network
 from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
+
+LOG = logging.getLogger(__name__)
 
 
 # ------------------------------------------------------------------------------ rendezvous
@@ -98,6 +104,44 @@ def train_single_agent(
 
     make_task = functools.partial(DeliveryTask, delivery, obs=obs)
     return train(config, make_task, eval_fn=eval_fn, log_dir=log_dir, progress=progress)
+
+
+def load_or_train_single_agent(
+    config: DQNConfig,
+    delivery: DeliveryConfig,
+    eval_tasks: TaskSet,
+    path,
+    obs: str = "onehot",
+    progress: bool = False,
+) -> tuple[TrainResult, bool]:
+    """``(train_single_agent(...), False)``, saved to ``path`` with its log and training time;
+    or ``(the saved run, True)`` when ``path`` holds a run of this very config, problem and
+    evaluation tasks. A readable file of another run is retrained and replaced (logged); a
+    corrupt one stops with ``CorruptFileError`` naming it and is left as it is."""
+    path = Path(path)
+    tasks = [eval_tasks.n_tasks, eval_tasks.seed]
+    if path.exists():
+        net, _, meta = load_q_network(path)
+        if (
+            meta["config_hash"] == network_hash(config, delivery)
+            and meta.get("eval_tasks") == tasks
+            and meta.get("obs") == obs
+            and "log" in meta
+        ):
+            return TrainResult(config, meta["log"], net, float(meta["train_wall_s"])), True
+        LOG.warning("%s holds another run: training it again and replacing the file", path)
+    result = train_single_agent(config, delivery, eval_tasks, obs=obs, progress=progress)
+    save_q_network(
+        path,
+        result.q_network,
+        delivery,
+        config,
+        obs,
+        eval_tasks=tasks,
+        log=result.log,
+        train_wall_s=result.wall_s,
+    )
+    return result, False
 
 
 def ratio_ci95(values, optimum, n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:

@@ -493,6 +493,33 @@ def render_policy(results_dir) -> str:
 README_HINT = "it was left as it is; restore it (e.g. from git) and run the report again"
 
 
+MODELS_START, MODELS_END = "<!-- models:start -->", "<!-- models:end -->"
+
+
+def render_models(models_dir) -> str:
+    """One line per trained network under ``models_dir`` (``*.pt``): its learner, the env
+    steps it trained for and its training wall time, read from the metadata the file keeps
+    (what retraining it costs on the machine that trained it)."""
+    from dronelib.common.io import load_torch  # torch only for this table
+
+    models_dir = Path(models_dir)
+    lines = [
+        "| file | learner | env steps | training wall time |",
+        "|---|---|---|---|",
+    ]
+    for path in sorted(models_dir.glob("*.pt")):
+        meta = load_torch(path, "trained network", keys=("meta",))["meta"]
+        log = meta.get("log") or [{}]
+        steps = log[-1].get("env_steps")
+        wall = meta.get("train_wall_s")
+        lines.append(
+            f"| `{models_dir.name}/{path.name}` | {str(meta.get('learner', 'dqn')).upper()} | "
+            f"{'' if steps is None else f'{steps:,}'} | "
+            f"{'' if wall is None else format_value(wall) + ' s'} |"
+        )
+    return "\n".join(lines)
+
+
 def _replace_between(text: str, start_marker: str, end_marker: str, body: str, where) -> str:
     start, end = text.find(start_marker), text.find(end_marker)
     if start < 0 or end < start:
@@ -547,6 +574,11 @@ def update_readme(readme_path, results_dir, partial: bool = False, notebooks_dir
     if POLICY_START in text:
         body = render_policy(results_dir)
         text = _replace_between(text, POLICY_START, POLICY_END, body, readme_path)
+    models_dir = results_dir.parent / "models"
+    if MODELS_START in text and models_dir.is_dir():
+        text = _replace_between(
+            text, MODELS_START, MODELS_END, render_models(models_dir), readme_path
+        )
     if text != before:
         atomic_write(readme_path, lambda handle: handle.write(text))
     return missing

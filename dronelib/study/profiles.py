@@ -56,8 +56,6 @@ class DQNSizes(Sizes):
     """Seeds per grid-search config."""
     grid_every: int
     """Env steps between log rows of the grid-search runs."""
-    eval_episodes: int
-    """Greedy episodes from random starts at each log row."""
 
 
 @dataclass(frozen=True)
@@ -70,8 +68,6 @@ class PERSizes(Sizes):
     """Env steps of each PER run."""
     per_eval_every: int
     """Env steps between log rows of the PER runs."""
-    per_eval_tasks: int
-    """Fixed rendezvous starts that score every log row."""
     d10_env_steps: int
     """Env steps of the single-drone 10x10 run."""
     d10_eval_every: int
@@ -136,30 +132,27 @@ PROFILES = {
     "01_mdp": {"full": MDPSizes(n_tasks=1000), "smoke": MDPSizes(n_tasks=100)},
     "02_dqn": {
         "full": DQNSizes(
-            c1_steps=20_000,
-            c1_seeds=5,
+            c1_steps=40_000,
+            c1_seeds=10,
             c1_every=1000,
-            grid_steps=2_500,
-            grid_seeds=3,
-            grid_every=500,
-            eval_episodes=200,
+            grid_steps=5_000,
+            grid_seeds=5,
+            grid_every=250,
         ),
         "smoke": DQNSizes(
             c1_steps=600,
             c1_seeds=2,
             c1_every=200,
             grid_steps=200,
-            grid_seeds=1,
+            grid_seeds=2,
             grid_every=100,
-            eval_episodes=50,
         ),
     },
     "03_per": {
         "full": PERSizes(
-            per_seeds=5,
+            per_seeds=10,
             per_env_steps=48_000,
             per_eval_every=1_000,
-            per_eval_tasks=1000,
             d10_env_steps=5_632_000,
             d10_eval_every=512_000,
             d10_tasks=1000,
@@ -168,7 +161,6 @@ PROFILES = {
             per_seeds=2,
             per_env_steps=1_024,
             per_eval_every=256,
-            per_eval_tasks=50,
             d10_env_steps=10_240,
             d10_eval_every=5_120,
             d10_tasks=50,
@@ -189,8 +181,8 @@ PROFILES = {
             ppo_num_envs=512,
             ppo_num_steps=64,
             ppo_minibatch=8192,
-            bench_steps=20_000,
-            bench_long_steps=60_000,
+            bench_steps=10_000,
+            bench_long_steps=40_000,
             bench_train_tasks=2_000,
             bench_eval_tasks=300,
         ),

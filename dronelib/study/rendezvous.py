@@ -8,14 +8,25 @@ cluster. Every log row of a run holds, next to the DQN's own columns:
   non-terminal joint state (notebook 02);
 - ``eval_return``: the DQN's default evaluation, greedy episodes from random starts drawn with a
   seed of the run's own (``dqn.eval_episodes`` of them; NaN with 0; notebook 02);
+- ``exact_return``: the greedy policy's **exact** expected return from a uniformly random
+  non-terminal start (its values by one linear solve over the 625 joint states,
+  ``dronelib.learn.policy.rendezvous_greedy_values``), the reference of ``optimum``: no rollout
+  noise (notebooks 02 and 03 decide C1 and C3 on it);
 - ``greedy_return``: greedy rollouts from a fixed set of starts, the same starts and slip draws
-  in every run of a sweep (``eval_tasks`` of them, only when > 0; notebook 03).
+  in every run of a sweep (``eval_tasks`` of them, only when > 0).
+
+``sweep_rendezvous(configs, seeds)`` trains the same runs as
+``run_sweep(configs, seeds, run_rendezvous_dqn)``, with the same rows (bit for bit on CPU but
+``wall_s``), as stacks of many small DQNs in lockstep (``dronelib.learn.stacked``): runs that
+share ``stacked.SHARED`` go into one stack of at most ``max_stack`` runs, and the stacks run in
+worker processes.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,8 +35,11 @@ import torch
 from dronelib.common.checks import check_int, check_type
 from dronelib.env.tabular import Rendezvous
 from dronelib.learn.dqn import DQNConfig, greedy_returns, train
+from dronelib.learn.policy import rendezvous_greedy_values
+from dronelib.learn.stacked import SHARED, train_stacked
 from dronelib.learn.tasks import RendezvousTask
 from dronelib.solve.value_iteration import value_iteration
+from dronelib.study.sweeps import config_fields, run_sweep
 
 RENDEZVOUS_EVAL_SEED = 1_000_003
 """Seed of the fixed evaluation starts (the same for every run of a sweep)."""
@@ -132,39 +146,146 @@ class RendezvousConfig:
         return dataclasses.replace(self, **changes)
 
 
-def run_rendezvous_dqn(config: RendezvousConfig, seed: int) -> dict:
-    """One DQN run of ``config`` with seed ``seed``; its log columns are the module docstring's.
-
-    Returns ``log``, ``final_mse`` and ``final_return`` (the last row's ``mse`` and
-    ``eval_return``), ``optimum`` (mean V* over the non-terminal states, the reference of
-    ``eval_return``), ``eval_optimum`` (mean V* over the fixed starts, the reference of
-    ``greedy_return``; None without them), ``parameters`` (of the Q-network) and ``wall_s``.
-    """
-    dqn = dataclasses.replace(config.dqn, seed=int(seed))
-    reference = rendezvous_reference(config.n_agents, dqn.gamma)
+def log_scores(config: RendezvousConfig, gamma: float, reference: RendezvousReference):
+    """``eval_fn(q_network) -> dict``: the log columns of the module docstring for a run of
+    ``config`` (``gamma``: its learner's)."""
+    table = reference.problem.table()
 
     def eval_fn(q_network):
-        scores = {"mse": value_mse(q_network, reference)}
+        values = rendezvous_greedy_values(q_network, reference.problem, table)
+        scores = {
+            "mse": value_mse(q_network, reference),
+            "exact_return": float(values[reference.states].mean()),
+        }
         if config.eval_tasks:
             task = fixed_starts(reference.problem, config.eval_tasks, config.eval_seed)
-            scores["greedy_return"] = float(greedy_returns(q_network, task, dqn.gamma).mean())
+            scores["greedy_return"] = float(greedy_returns(q_network, task, gamma).mean())
         return scores
 
-    make_task = functools.partial(RendezvousTask, reference.problem)
-    result = train(dqn, make_task, eval_fn=eval_fn, progress=False)
-    last = result.log[-1]
+    return eval_fn
+
+
+def _result(config: RendezvousConfig, dqn: DQNConfig, reference, log, wall_s) -> dict:
+    last = log[-1]
     eval_optimum = None
     if config.eval_tasks:
         starts = fixed_starts(reference.problem, config.eval_tasks, config.eval_seed)
         eval_optimum = reference.start_optimum(starts)
     return {
-        "log": result.log,
+        "log": log,
         "final_mse": last["mse"],
         "final_return": last["eval_return"],
+        "final_exact_return": last["exact_return"],
         "optimum": reference.optimum,
         "eval_optimum": eval_optimum,
         "parameters": q_network_parameters(
             reference.observations.shape[1], reference.problem.n_joint_actions, dqn.hidden
         ),
-        "wall_s": result.wall_s,
+        "wall_s": wall_s,
     }
+
+
+def run_rendezvous_dqn(config: RendezvousConfig, seed: int) -> dict:
+    """One DQN run of ``config`` with seed ``seed``; its log columns are the module docstring's.
+
+    Returns ``log``, ``final_mse``, ``final_return`` and ``final_exact_return`` (the last row's
+    ``mse``, ``eval_return`` and ``exact_return``), ``optimum`` (mean V* over the non-terminal
+    states, the reference of ``eval_return`` and ``exact_return``), ``eval_optimum`` (mean V*
+    over the fixed starts, the reference of ``greedy_return``; None without them),
+    ``parameters`` (of the Q-network) and ``wall_s``.
+    """
+    dqn = dataclasses.replace(config.dqn, seed=int(seed))
+    reference = rendezvous_reference(config.n_agents, dqn.gamma)
+    make_task = functools.partial(RendezvousTask, reference.problem)
+    result = train(dqn, make_task, eval_fn=log_scores(config, dqn.gamma, reference), progress=False)
+    return _result(config, dqn, reference, result.log, result.wall_s)
+
+
+# ---------------------------------------------------------------------- stacked sweeps
+@dataclass(frozen=True)
+class RendezvousStack:
+    """Runs trained together by ``run_rendezvous_stack``: run k is ``configs[k]`` with seed
+    ``seeds[k]``. The configs share ``n_agents`` and the ``stacked.SHARED`` DQN fields."""
+
+    configs: tuple[RendezvousConfig, ...]
+    seeds: tuple[int, ...]
+
+    def __post_init__(self):
+        if not self.configs or len(self.configs) != len(self.seeds):
+            raise ValueError(
+                f"a stack needs one seed per config and at least one run, got "
+                f"{len(self.configs)} configs and {len(self.seeds)} seeds"
+            )
+        for i, config in enumerate(self.configs):
+            check_type(f"configs[{i}]", config, RendezvousConfig)
+            check_int(f"seeds[{i}]", self.seeds[i], 0)
+        if len({_stack_key(c) for c in self.configs}) > 1:
+            raise ValueError(f"a stack's configs must share n_agents and {', '.join(SHARED)}")
+
+
+def _stack_key(config: RendezvousConfig) -> tuple:
+    return (config.n_agents, config.dqn.gamma, *(getattr(config.dqn, f) for f in SHARED))
+
+
+def run_rendezvous_stack(stack: RendezvousStack, seed: int = 0) -> dict:
+    """The runs of ``stack`` in lockstep (``learn.stacked.train_stacked``); ``seed`` is unused
+    (each run has its own). Returns ``{"runs": [...]}``, one ``run_rendezvous_dqn`` result per
+    run, in order; each run's ``wall_s`` is the stack's."""
+    first = stack.configs[0]
+    reference = rendezvous_reference(first.n_agents, first.dqn.gamma)
+    pairs = list(zip(stack.configs, stack.seeds, strict=True))
+    dqns = [dataclasses.replace(c.dqn, seed=int(s)) for c, s in pairs]
+    eval_fns = [log_scores(c, d.gamma, reference) for c, d in zip(stack.configs, dqns, strict=True)]
+    make_task = functools.partial(RendezvousTask, reference.problem)
+    results = train_stacked(dqns, make_task, eval_fn=eval_fns, progress=False)
+    return {
+        "runs": [
+            _result(c, d, reference, r.log, r.wall_s)
+            for c, d, r in zip(stack.configs, dqns, results, strict=True)
+        ]
+    }
+
+
+def rendezvous_stacks(configs, seeds, max_stack: int = 36) -> tuple[list, list]:
+    """The stacks of a sweep: ``(stacks, pairs)``, where ``pairs[k]`` lists the (config index,
+    seed) of each run of ``stacks[k]``. Runs that can share a stack are split into stacks of
+    nearly equal size, at most ``max_stack`` each."""
+    check_int("max_stack", max_stack, 1)
+    groups: dict[tuple, list[tuple[int, int]]] = {}
+    for i, config in enumerate(configs):
+        check_type(f"configs[{i}]", config, RendezvousConfig)
+        for s in seeds:
+            groups.setdefault(_stack_key(config), []).append((i, int(s)))
+    stacks, pairs = [], []
+    for members in groups.values():
+        n_stacks = math.ceil(len(members) / max_stack)
+        for k in range(n_stacks):
+            chunk = members[k::n_stacks]  # round robin: each stack gets every kind of run
+            stacks.append(
+                RendezvousStack(tuple(configs[i] for i, _ in chunk), tuple(s for _, s in chunk))
+            )
+            pairs.append(chunk)
+    return stacks, pairs
+
+
+def sweep_rendezvous(
+    configs, seeds, max_stack: int = 36, executor=None, progress: bool = True
+) -> list[dict]:
+    """``run_sweep(configs, seeds, run_rendezvous_dqn)``'s rows, in its order, trained as
+    stacks (``rendezvous_stacks``) on ``executor`` (default: a process pool, one stack per
+    worker). A stack that fails marks each of its runs ``status="error"`` with its traceback."""
+    configs = list(configs)
+    stacks, pairs = rendezvous_stacks(configs, seeds, max_stack)
+    done = run_sweep(stacks, [0], run_rendezvous_stack, executor=executor, progress=progress)
+    by_pair = {}
+    for row, chunk in zip(done, pairs, strict=True):
+        if row["status"] == "ok":
+            runs = [{**run, "status": "ok", "error": None} for run in row["runs"]]
+        else:
+            runs = [{"status": "error", "error": row["error"]}] * len(chunk)
+        by_pair.update(zip(chunk, runs, strict=True))
+    return [
+        {"config_index": i, **config_fields(c), "seed": int(s), **by_pair[i, int(s)]}
+        for i, c in enumerate(configs)
+        for s in seeds
+    ]
