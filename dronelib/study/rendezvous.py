@@ -249,18 +249,28 @@ def run_rendezvous_stack(stack: RendezvousStack, seed: int = 0) -> dict:
 def rendezvous_stacks(configs, seeds, max_stack: int = 36) -> tuple[list, list]:
     """The stacks of a sweep: ``(stacks, pairs)``, where ``pairs[k]`` lists the (config index,
     seed) of each run of ``stacks[k]``. Runs that can share a stack are split into stacks of
-    nearly equal size, at most ``max_stack`` each."""
+    nearly equal size, at most ``max_stack`` each, runs with the same gradient-step schedule
+    side by side."""
     check_int("max_stack", max_stack, 1)
     groups: dict[tuple, list[tuple[int, int]]] = {}
     for i, config in enumerate(configs):
         check_type(f"configs[{i}]", config, RendezvousConfig)
         for s in seeds:
             groups.setdefault(_stack_key(config), []).append((i, int(s)))
+
+    def schedule(pair):
+        dqn = configs[pair[0]].dqn
+        return (dqn.train_every, dqn.gradient_steps, dqn.learning_starts, dqn.batch_size)
+
     stacks, pairs = [], []
     for members in groups.values():
+        # Runs that take their gradient steps in the same rounds go together: a stack whose
+        # runs are all due in every round does the most work per batched step.
+        members = sorted(members, key=schedule)
         n_stacks = math.ceil(len(members) / max_stack)
+        bounds = np.linspace(0, len(members), n_stacks + 1).round().astype(int)
         for k in range(n_stacks):
-            chunk = members[k::n_stacks]  # round robin: each stack gets every kind of run
+            chunk = members[bounds[k] : bounds[k + 1]]
             stacks.append(
                 RendezvousStack(tuple(configs[i] for i, _ in chunk), tuple(s for _, s in chunk))
             )
