@@ -16,7 +16,7 @@ export MPLBACKEND := Agg
 export PYTHONHASHSEED := 0
 
 .DEFAULT_GOAL := help
-.PHONY: help all smoke test test-browser lint bench report lab lock clean
+.PHONY: help all smoke test test-browser lint bench bench-stacked report lab lock clean
 
 help:  ## print this help
 	@echo "dronelib targets:"
@@ -53,6 +53,9 @@ bench: $(STAMP)  ## throughput benchmarks into results/benchmarks.json
 	$(PY) benchmarks/env_throughput.py
 	$(PY) benchmarks/train_throughput.py
 	$(PY) benchmarks/assignment_timing.py
+
+bench-stacked: $(STAMP)  ## lockstep DQNs vs one at a time (about 10 min; not part of make all)
+	$(PY) benchmarks/stacked_dqn.py
 
 report: $(STAMP)  ## regenerate the README reproduction table from results/*.json
 	$(PY) -m dronelib.study report

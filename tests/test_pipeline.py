@@ -347,3 +347,13 @@ def test_render_models_reads_each_network_s_training_time(tmp_path):
     (models / "broken.pt").write_bytes(b"x")
     with pytest.raises(CorruptFileError, match="broken.pt"):
         render_models(models)
+
+
+def test_render_benchmarks_shows_the_stacked_speedups(tmp_path):
+    from dronelib.study.pipeline import render_benchmarks
+
+    data = {"env_agent_steps_per_s": 1e6, "stacked_dqn_speedup": {"h16": 6.56, "h64": 4.0}}
+    (tmp_path / "benchmarks.json").write_text(json.dumps(data))
+    text = render_benchmarks(tmp_path)
+    assert "| 36 rendezvous DQNs in lockstep vs one at a time, hidden 16 | 6.56 | x |" in text
+    assert "| delivery env, best batch size | 1,000,000 | agent-steps/s |" in text

@@ -385,6 +385,12 @@ def render_benchmarks(results_dir) -> str:
     for key, (label, unit, fmt) in BENCHMARK_ROWS.items():
         if isinstance(data.get(key), int | float):
             lines.append(f"| {label} | {fmt.format(data[key])} | {unit} |")
+    speedup = data.get("stacked_dqn_speedup")
+    if isinstance(speedup, dict):
+        for name, value in speedup.items():
+            if isinstance(value, int | float):
+                label = f"36 rendezvous DQNs in lockstep vs one at a time, hidden {name[1:]}"
+                lines.append(f"| {label} | {value:.3g} | x |")
     machine = data.get("machine")
     if machine:
         lines += ["", f"Measured on: {format_value(machine)}; {data.get('date', '')}."]
