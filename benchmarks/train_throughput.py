@@ -82,19 +82,19 @@ def part_rates(iterations: int) -> tuple[float, float]:
 
 # Buckets of the breakdown: (file suffix, function name[, only when called from this]).
 BUCKETS = {
-    "env_step": [("dronelib/tasks.py", "step"), ("dronelib/tasks.py", "reset")],
-    "encoder": [("dronelib/tasks.py", "observe")],
-    "action_mask": [("dronelib/tasks.py", "action_mask")],
+    "env_step": [("dronelib/learn/tasks.py", "step"), ("dronelib/learn/tasks.py", "reset")],
+    "encoder": [("dronelib/learn/tasks.py", "observe")],
+    "action_mask": [("dronelib/learn/tasks.py", "action_mask")],
     "acting": [
         ("torch/nn/modules/module.py", "_wrapped_call_impl", "collect"),
-        ("dronelib/dqn.py", "select_actions"),
+        ("dronelib/learn/dqn.py", "select_actions"),
     ],
-    "nstep": [("dronelib/dqn.py", "push")],
-    "replay_add": [("dronelib/replay.py", "add_batch")],
-    "replay_sample": [("dronelib/replay.py", "sample")],
+    "nstep": [("dronelib/learn/dqn.py", "push")],
+    "replay_add": [("dronelib/learn/replay.py", "add_batch")],
+    "replay_sample": [("dronelib/learn/replay.py", "sample")],
     "forward": [
         ("torch/nn/modules/module.py", "_wrapped_call_impl", "gradient_step"),
-        ("dronelib/dqn.py", "td_target"),
+        ("dronelib/learn/dqn.py", "td_target"),
         ("torch/nn/functional.py", "huber_loss"),
     ],
     "backward": [("torch/_tensor.py", "backward")],
@@ -125,7 +125,9 @@ def profile(steps: int) -> dict:
     dqn.train(config(steps), MAKE_TASK, progress=False)
     profiler.disable()
     stats = pstats.Stats(profiler).stats
-    total = _cumtime(stats, "dronelib/dqn.py", "_loop")
+    total = _cumtime(stats, "dronelib/learn/dqn.py", "_loop")
+    if total <= 0:  # the profile found no training loop: the buckets name stale modules
+        raise SystemExit("profile: dronelib/learn/dqn.py's _loop was not in the profile")
     out = {k: sum(_cumtime(stats, *spec) for spec in specs) / total for k, specs in BUCKETS.items()}
     out["other"] = 1.0 - sum(out.values())
     return {k: round(v, 4) for k, v in out.items()}
