@@ -587,7 +587,8 @@ def _write_log(log_dir: Path, log: list[dict]) -> None:
 
 
 @contextlib.contextmanager
-def _deterministic(device: torch.device):
+def deterministic(device: torch.device):
+    """Deterministic torch algorithms while training on CPU (both DQN trainers use it)."""
     # On CPU this costs nothing measurable. On CUDA cuBLAS would also need
     # CUBLAS_WORKSPACE_CONFIG set before start-up, so GPU runs are left to the defaults.
     previous = torch.are_deterministic_algorithms_enabled()
@@ -633,7 +634,7 @@ def train(
     raises ``CorruptFileError`` naming it, and one of another DQNConfig ValueError; both leave
     the file as it is.
     """
-    with _deterministic(torch.device(config.device)):
+    with deterministic(torch.device(config.device)):
         run = _Run(config, make_task, eval_fn, init_state)
         path = None
         if log_dir is not None:

@@ -51,7 +51,6 @@ the runs one at a time for hidden (16, 16), about 3.7x for (64, 64).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -67,6 +66,7 @@ from dronelib.learn.dqn import (
     QNetwork,
     RunData,
     TrainResult,
+    deterministic,
     td_target,
 )
 
@@ -348,17 +348,6 @@ class _Stack:
 
 
 # ------------------------------------------------------------------------------ training
-@contextlib.contextmanager
-def _deterministic(device: torch.device):
-    # As dqn.train: deterministic algorithms on CPU, GPU runs left to the defaults.
-    previous = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(previous or device.type == "cpu")
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(previous)
-
-
 def train_stacked(
     configs: Sequence[DQNConfig],
     make_task,
@@ -385,7 +374,7 @@ def train_stacked(
         if len(eval_fns) != len(configs):
             raise ValueError(f"eval_fn must be one callable or {len(configs)}, got {len(eval_fns)}")
     first = configs[0]
-    with _deterministic(torch.device(first.device)):
+    with deterministic(torch.device(first.device)):
         members = [_Member(c, make_task, f) for c, f in zip(configs, eval_fns, strict=True)]
         sizes = {(m.obs_dim, m.n_actions) for m in members}
         if len(sizes) > 1:
