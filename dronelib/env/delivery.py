@@ -36,14 +36,25 @@ Episode end
 Starting state
     Drones, packets and delivery points on distinct free cells drawn from a seeded
     ``numpy.random.Generator`` (fuel stations count as free), every drone at ``F_max``; or given
-    explicitly to ``reset``.
+    explicitly to ``reset``. With ``shared_cells`` (a cell fits several drones, as in the paper)
+    each cell is drawn uniformly from the free cells on its own, so drones, packets and delivery
+    points of different drones may share cells; only each drone's own start, packet and delivery
+    point stay three different cells (also required of cells given to ``reset``).
+
+Continuous operation
+    ``assign_tasks`` hands idle drones (delivered, fuel left: ``idle()``) a new packet and
+    delivery point mid-episode; the drone flies on from where it stands with the fuel it has.
+    Termination is unchanged (every drone done), so a dispatcher simply keeps stepping
+    (``dronelib.assign.dispatch``).
 
 Arguments (``DeliveryConfig``)
     ``map`` (GridMap, template name or text), ``n_agents``, ``f_max`` (default ``max(W, H)``:
     10 on 10x10, 5 on 5x5), ``horizon`` (default ``10 * max(W, H)``: 100 on 10x10, 50 on 5x5),
     ``p_act = 0.8``, ``gamma = 0.99``, the four reward weights, and two switches for the
     curriculum: ``fuel_limit = False`` (moves burn no fuel) and ``start_carrying = True`` (the
-    packet starts picked up, so the task is to navigate to the delivery point).
+    packet starts picked up, so the task is to navigate to the delivery point); and
+    ``shared_cells = False``: True lets drones, packets and delivery points share cells, so any
+    number of drones fits a map with 3 free cells (off, the map needs ``3 * n_agents``).
 """
 
 from __future__ import annotations
@@ -52,7 +63,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from dronelib.common.checks import check_bool, check_finite, check_gamma, check_int
+from dronelib.common.checks import (
+    check_bool,
+    check_finite,
+    check_gamma,
+    check_indices,
+    check_int,
+)
 from dronelib.env.maps import GridMap, as_map
 from dronelib.env.moves import N_ACTIONS, NOOP, check_p_act, realized_action
 
@@ -88,6 +105,10 @@ class DeliveryConfig:
     start_carrying: bool = False
     """True: every drone starts with its packet picked up (curriculum level 1: navigate to a
     cell, the delivery point)."""
+    shared_cells: bool = False
+    """True: drones, packets and delivery points may share cells (a cell fits several drones);
+    each drone's own start, packet and delivery point stay three different cells. False: all
+    3 * n_agents cells of an episode are distinct, so the map needs that many free cells."""
     grid: GridMap = field(init=False, repr=False, compare=False)
     _given: tuple = field(init=False, repr=False, compare=False)
 
@@ -109,11 +130,18 @@ class DeliveryConfig:
             object.__setattr__(self, name, check_finite(name, getattr(self, name)))
         check_bool("fuel_limit", self.fuel_limit)
         check_bool("start_carrying", self.start_carrying)
-        need = 3 * self.n_agents
-        if grid.n_free < need:
+        check_bool("shared_cells", self.shared_cells)
+        if self.shared_cells:
+            if grid.n_free < 3:
+                raise ValueError(
+                    f"shared_cells=True still needs 3 free cells (each drone's start, packet "
+                    f"and delivery point differ) but the map has {grid.n_free}"
+                )
+        elif grid.n_free < 3 * self.n_agents:
             raise ValueError(
-                f"n_agents={self.n_agents} needs {need} distinct free cells (a start, a packet "
-                f"and a delivery point each) but the map has {grid.n_free}"
+                f"n_agents={self.n_agents} needs {3 * self.n_agents} distinct free cells (a "
+                f"start, a packet and a delivery point each) but the map has {grid.n_free}; "
+                "pass shared_cells=True to let drones, packets and delivery points share cells"
             )
 
     def with_(self, **changes) -> DeliveryConfig:
@@ -129,8 +157,8 @@ class DeliveryEnv:
     """B independent delivery episodes x n drones, stepped together (see the module docstring).
 
     Cells are held as flat indices ``y * width + x``; packets and delivery points as the task
-    (never overwritten) plus ``picked`` / ``delivered`` flags, from which ``state()`` builds the
-    -1 sentinels of eq. 16.
+    (replaced only by ``assign_tasks``) plus ``picked`` / ``delivered`` flags, from which
+    ``state()`` builds the -1 sentinels of eq. 16.
     """
 
     def __init__(self, config: DeliveryConfig | None = None, batch_size: int = 1, seed=None):
@@ -200,6 +228,8 @@ class DeliveryEnv:
         return self.state() if observe else None
 
     def _random_cells(self, k: int):
+        if self.config.shared_cells:
+            return self._shared_random_cells(k)
         # 3n distinct free cells per episode, drawn column by column: each column uniform over
         # the cells its row has not used yet (redraw on a clash), i.e. sampling without
         # replacement, vectorized over episodes (much cheaper than a per-row permutation).
@@ -214,6 +244,21 @@ class DeliveryEnv:
             idx[:, j] = col
         cells = self._free_flat[idx]
         return cells[:, :n], cells[:, n : 2 * n], cells[:, 2 * n :]
+
+    def _shared_random_cells(self, k: int):
+        # Each drone on its own: a start uniform over the m free cells, a packet uniform over
+        # the other m - 1, a delivery point uniform over the remaining m - 2 (drawn as an index
+        # among fewer cells, then shifted past the ones taken), independently across drones and
+        # episodes, so cells of different drones may coincide.
+        shape, m = (k, self.n_agents), self._free_flat.size
+        start = self.rng.integers(0, m, size=shape)
+        packet = self.rng.integers(0, m - 1, size=shape)
+        packet += packet >= start
+        dest = self.rng.integers(0, m - 2, size=shape)
+        low, high = np.minimum(start, packet), np.maximum(start, packet)
+        dest += dest >= low
+        dest += dest >= high
+        return self._free_flat[start], self._free_flat[packet], self._free_flat[dest]
 
     def _explicit_cells(self, name: str, value, k: int) -> np.ndarray:
         xy = np.asarray(value)
@@ -242,6 +287,81 @@ class DeliveryEnv:
     def active(self) -> np.ndarray:
         """(B, n) bool: drones that may still move (not delivered, fuel left)."""
         return ~self.delivered & (self.fuel > 0)
+
+    def idle(self) -> np.ndarray:
+        """(B, n) bool: drones that have delivered and have fuel left, free for a new task
+        (``assign_tasks``)."""
+        return self.delivered & (self.fuel > 0)
+
+    def assign_tasks(self, episodes, agents, packets, destinations) -> None:
+        """Give idle drones new tasks mid-episode (continuous operation).
+
+        Drone ``agents[k]`` of episode ``episodes[k]`` is to pick up a packet at flat cell
+        ``packets[k]`` and bring it to ``destinations[k]``; all four are 1-D integer arrays of
+        one length K. Each named drone must be idle (``idle()``: delivered, fuel > 0), appear
+        once, and stand off its new packet's cell; packet and delivery point are different free
+        cells. The drone's task is replaced and it is back to collecting (``picked`` and
+        ``delivered`` False, also with ``start_carrying``); its cell, fuel and the episode's
+        ``t`` stay as they are. A bad argument raises ValueError naming it (or the first
+        offending drone) and changes nothing.
+        """
+        names = ("episodes", "agents", "packets", "destinations")
+        arrays = []
+        for name, value in zip(names, (episodes, agents, packets, destinations), strict=True):
+            arr = np.asarray(value)
+            if arr.ndim != 1 or (arr.size and not np.issubdtype(arr.dtype, np.integer)):
+                raise ValueError(
+                    f"{name} must be a 1-D integer array, got shape {arr.shape} dtype {arr.dtype}"
+                )
+            arrays.append(arr.astype(np.int64))
+        lengths = {name: arr.size for name, arr in zip(names, arrays, strict=True)}
+        if len(set(lengths.values())) != 1:
+            raise ValueError(
+                f"episodes, agents, packets and destinations differ in length: {lengths}"
+            )
+        if arrays[0].size == 0:
+            return
+        ep = check_indices(arrays[0], self.batch_size, "episodes")
+        ag = check_indices(arrays[1], self.n_agents, "agents")
+        packet = self.grid.check_flat("packets", arrays[2])
+        dest = self.grid.check_flat("destinations", arrays[3])
+        same = np.flatnonzero(packet == dest)
+        if same.size:
+            k = int(same[0])
+            raise ValueError(
+                f"packets[{k}] = destinations[{k}] = {packet[k]}: a packet and its delivery point "
+                "must be different cells"
+            )
+        key = ep * self.n_agents + ag
+        _, first, counts = np.unique(key, return_index=True, return_counts=True)
+        if (counts > 1).any():
+            k = int(first[np.argmax(counts > 1)])
+            raise ValueError(
+                f"drone {ag[k]} of episode {ep[k]} is named more than once (episodes, agents): "
+                "one new task per drone and call"
+            )
+        idle = self.idle()[ep, ag]
+        if not idle.all():
+            k = int(np.argmin(idle))
+            b, i = ep[k], ag[k]
+            why = (
+                "has not delivered its packet yet" if not self.delivered[b, i] else "is out of fuel"
+            )
+            raise ValueError(
+                f"episodes[{k}], agents[{k}]: drone {i} of episode {b} {why}; only idle drones "
+                "(idle(): delivered, fuel > 0) take a new task"
+            )
+        on = np.flatnonzero(packet == self.cell[ep, ag])
+        if on.size:
+            k = int(on[0])
+            raise ValueError(
+                f"packets[{k}] = {packet[k]} is the cell drone {ag[k]} of episode {ep[k]} stands "
+                "on: a new packet must be on another cell (a pick-up happens on arrival)"
+            )
+        self.task_packet[ep, ag] = packet
+        self.task_dest[ep, ag] = dest
+        self.picked[ep, ag] = False
+        self.delivered[ep, ag] = False
 
     def action_mask(self) -> np.ndarray:
         """(B, n, 5) bool: allowed actions per 4.1.2 (moves while active, else do-nothing)."""
