@@ -15,6 +15,7 @@ algorithms, so a seeded run repeats bit for bit at a given thread count.
 from __future__ import annotations
 
 import contextlib
+import copy
 import csv
 import io
 import json
@@ -356,11 +357,20 @@ class RunData:
         self.episode_return = np.zeros(cfg.num_envs)
         self.log: list[dict] = []
 
-    def new_network(self) -> QNetwork:
-        """The run's seeded initial network (the global torch generator is left alone)."""
+    def new_network(self, network_fn=None) -> nn.Module:
+        """The run's seeded initial network (the global torch generator is left alone):
+        ``QNetwork(obs_dim, n_actions, hidden)``, or ``network_fn(obs_dim, n_actions)``."""
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.config.seed)
-            return QNetwork(self.obs_dim, self.n_actions, self.config.hidden).to(self.device)
+            if network_fn is None:
+                network = QNetwork(self.obs_dim, self.n_actions, self.config.hidden)
+            else:
+                network = network_fn(self.obs_dim, self.n_actions)
+                if not isinstance(network, nn.Module):
+                    raise TypeError(
+                        f"network_fn must return a torch.nn.Module, got {type(network).__name__}"
+                    )
+            return network.to(self.device)
 
     def epsilon(self) -> float:
         cfg = self.config
@@ -447,17 +457,21 @@ class _Run(RunData):
     """One training run: ``RunData`` plus its online and target networks and Adam; ``train``
     drives it."""
 
-    def __init__(self, config: DQNConfig, make_task, eval_fn, init_state=None):
+    def __init__(self, config: DQNConfig, make_task, eval_fn, init_state=None, network_fn=None):
         super().__init__(config, make_task, eval_fn)
         cfg = config
-        self.q = self.new_network()
+        self.q = self.new_network(network_fn)
         if init_state is not None:  # start from given weights (a curriculum's next level)
             self.q.load_state_dict(init_state["q"])
-        self.target = QNetwork(self.obs_dim, self.n_actions, cfg.hidden).to(self.device)
-        self.target.load_state_dict(self.q.state_dict())
+        self.target = copy.deepcopy(self.q)
         self.target.requires_grad_(False)
+        # Only what requires a gradient learns: a network_fn may hold frozen parts (the
+        # decomposition under a deep correction).
+        self.learned = [p for p in self.q.parameters() if p.requires_grad]
+        if not self.learned:
+            raise ValueError("the Q-network has no parameter that requires a gradient")
         # The fused kernel: about twice as fast as the per-tensor loop for small MLPs.
-        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr, fused=True)
+        self.optimizer = torch.optim.Adam(self.learned, lr=cfg.lr, fused=True)
         if init_state is not None and init_state.get("optimizer") is not None:
             self.optimizer.load_state_dict(init_state["optimizer"])
             for group in self.optimizer.param_groups:
@@ -504,7 +518,7 @@ class _Run(RunData):
             )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        nn.utils.clip_grad_norm_(self.q.parameters(), cfg.max_grad_norm)
+        nn.utils.clip_grad_norm_(self.learned, cfg.max_grad_norm)
         self.optimizer.step()
         if cfg.prioritized:
             td = (y - q).detach().abs().cpu().numpy()
@@ -609,6 +623,7 @@ def train(
     stop_after_env_steps: int | None = None,
     init_state: dict | None = None,
     stop_when=None,
+    network_fn=None,
 ) -> TrainResult:
     """Train a DQN on the task that ``make_task(seed=..., batch_size=...)`` builds.
 
@@ -628,14 +643,18 @@ def train(
     ``init_state`` starts the network (key ``"q"``: a state_dict) and optionally Adam
     (``"optimizer"``: ``TrainResult.optimizer_state``) from given states instead of the seeded
     init. ``stop_when(row)``, called on every log row, ends the run early when it is true
-    (a curriculum's promotion); the final checkpoint is still written.
+    (a curriculum's promotion); the final checkpoint is still written. ``network_fn(obs_dim,
+    n_actions)`` builds the Q-network instead of ``QNetwork(obs_dim, n_actions, hidden)``
+    (under the run's seed); only its parameters that require a gradient are trained, and the
+    target is a copy of it (``dronelib.learn.correction`` passes a frozen decomposition plus
+    a learned correction).
     Raises FloatingPointError, naming the gradient and env step, on a NaN or infinite loss.
     A checkpoint that does not load (truncated, empty, garbage, or missing part of the run)
     raises ``CorruptFileError`` naming it, and one of another DQNConfig ValueError; both leave
     the file as it is.
     """
     with deterministic(torch.device(config.device)):
-        run = _Run(config, make_task, eval_fn, init_state)
+        run = _Run(config, make_task, eval_fn, init_state, network_fn)
         path = None
         if log_dir is not None:
             log_dir = Path(log_dir)

@@ -36,7 +36,7 @@ from dronelib.env.encoders import check_obs, drone_states, encode, obs_size
 from dronelib.env.moves import N_ACTIONS, NOOP
 from dronelib.env.tabular import Rendezvous, TabularMDP
 from dronelib.learn.dqn import QNetwork
-from dronelib.learn.tasks import RendezvousTask
+from dronelib.learn.tasks import RendezvousTask, joint_action_digits, joint_action_mask
 from dronelib.solve.single_drone import SingleDroneModel
 from dronelib.solve.table_policy import TablePolicy, distinct_tasks, task_keys
 from dronelib.solve.value_iteration import evaluate_policy
@@ -99,6 +99,37 @@ class QPolicy:
         """(B, n) max over allowed actions of Q at every drone's current state (the start
         state after a reset: the network's own estimate of the value of each drone's task)."""
         return self.q_values(env).max(axis=2).astype(np.float64)
+
+
+class JointQPolicy:
+    """Greedy policy of a joint Q-network over n drones: its input is the concatenation of the
+    drones' encodings and its ``5**n`` outputs are joint actions ``a = sum_i a_i 5**i``, as in
+    ``dronelib.learn.tasks.DeliveryTask`` (joint DQN, deep correction). Only allowed joint
+    actions are taken; the network is only read."""
+
+    def __init__(self, q_network: nn.Module, config: DeliveryConfig, obs: str = "onehot"):
+        check_obs(obs)
+        self.q_network, self.config, self.obs = q_network, config, obs
+        g = config.grid
+        self._shape = (g.width, g.height, config.f_max)
+        self.digits = joint_action_digits(config.n_agents)
+
+    def q_values(self, env: DeliveryEnv) -> np.ndarray:
+        """(B, 5**n) float32 joint Q-values of the current states; -inf where not allowed."""
+        obs = encode(env.state(), self.obs, *self._shape).reshape(env.batch_size, -1)
+        device = _device(self.q_network)
+        with torch.inference_mode():
+            q = self.q_network(torch.from_numpy(obs).to(device)).cpu().numpy()
+        if q.shape != (env.batch_size, len(self.digits)):
+            raise ValueError(
+                f"the network must map the joint observation of {env.n_agents} drones to "
+                f"{len(self.digits)} joint Q-values, got output shape {q.shape}"
+            )
+        return np.where(joint_action_mask(env.action_mask(), self.digits), q, -np.inf)
+
+    def act(self, env: DeliveryEnv) -> np.ndarray:
+        """(B, n) per-drone actions of the greedy joint action."""
+        return self.digits[self.q_values(env).argmax(axis=1)]
 
 
 # ------------------------------------------------------------------- exact policy evaluation
@@ -220,8 +251,11 @@ def rendezvous_greedy_values(
 
 # ------------------------------------------------------------------------- saved networks
 def _delivery_fields(config: DeliveryConfig) -> dict:
-    """Every init field of the config, the map as its text (so a load needs no template)."""
+    """Every init field of the config, the map as its text (so a load needs no template).
+    ``shared_cells`` only when on: it came later, and saved networks keep their hashes."""
     out = {f.name: getattr(config, f.name) for f in fields(config) if f.init}
+    if not out.get("shared_cells", True):
+        del out["shared_cells"]
     return {**out, "map": config.grid.text()}
 
 

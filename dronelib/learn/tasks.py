@@ -32,6 +32,15 @@ def joint_action_digits(n_agents: int) -> np.ndarray:
     return (joint[:, None] // N_ACTIONS ** np.arange(n_agents)) % N_ACTIONS
 
 
+def joint_action_mask(per_drone: np.ndarray, digits: np.ndarray) -> np.ndarray:
+    """(B, 5**n) joint mask from the (B, n, 5) per-drone one: a joint action is allowed where
+    every drone's own action (``digits`` (5**n, n), ``joint_action_digits``) is."""
+    n = per_drone.shape[1]
+    if n == 1:
+        return per_drone[:, 0]
+    return per_drone[:, np.arange(n), digits].all(axis=-1)
+
+
 def _check_actions(actions, batch_size: int, n_actions: int) -> np.ndarray:
     actions = np.asarray(actions)
     if actions.shape != (batch_size,) or not np.issubdtype(actions.dtype, np.integer):
@@ -157,7 +166,6 @@ class DeliveryTask(_EnvTask):
         self.obs_dim = n * per_drone
         self.n_actions = N_ACTIONS**n
         self._digits = joint_action_digits(n)  # (A, n)
-        self._agents = np.arange(n)
 
     def reset(self, mask=None) -> None:
         self.env.reset(mask=mask)
@@ -167,10 +175,7 @@ class DeliveryTask(_EnvTask):
         return encode(state, self.obs, *self._shape).reshape(self.batch_size, self.obs_dim)
 
     def action_mask(self) -> np.ndarray:
-        per_drone = self.env.action_mask()  # (B, n, 5)
-        if self.config.n_agents == 1:
-            return per_drone[:, 0]
-        return per_drone[:, self._agents, self._digits].all(axis=-1)
+        return joint_action_mask(self.env.action_mask(), self._digits)
 
     def step(self, actions):
         actions = _check_actions(actions, self.batch_size, self.n_actions)

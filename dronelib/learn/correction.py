@@ -1,0 +1,334 @@
+"""Utility decomposition with deep correction (paper Section 5.3, eqs. 23-34; Bouton et al.,
+"Utility decomposition with deep corrections", AAMAS 2018).
+
+The method, for n drones that each carry their own packet:
+
+- **Decomposition** (``DecomposedQ``). The joint observation is the concatenation of the n
+  single-drone observations (``learn.tasks.DeliveryTask``). A frozen single-drone network maps
+  each to ``Q_i(s_i, .)`` (5 values); a drone that is done (delivered, or out of fuel) has
+  ``Q_i = 0``, its exact value. The n x 5 table is broadcast to every joint action
+  ``a = sum_i a_i 5**i`` at once (``joint_q``): ``Q_lo(s, a) = sum_i Q_i(s_i, a_i)`` (eq. 24) or
+  ``min_i`` over the drones still flying (eq. 25).
+- **Correction** (``CorrectedQ``). ``Q(s, a) = Q_lo(s, a) + weight * delta(s, a; theta)``
+  (eq. 26). ``delta`` is an MLP over the joint observation with one output per joint action; its
+  last layer starts at zero, so at step 0 the greedy policy is exactly the decomposed one.
+- **Training** (``train_correction``): ``learn.dqn.train`` on the joint task, DQN with
+  prioritized replay (eqs. 27-34). The target uses the full ``Q``; only ``delta``'s parameters
+  require a gradient, so only they learn; invalid joint actions (any drone's mask) are masked when
+  acting and in the target's max (``learn.dqn``). ``method="joint"`` trains a plain
+  ``QNetwork`` on the same joint task from scratch: the baseline of the paper's Fig. 12b.
+
+Why it can only repair: the drones do not interact and rewards add up, so for fixed tasks the
+exact joint ``Q*`` is exactly ``sum_i Q_i*``; the sum fusion is exact when each ``Q_i`` is. What
+the correction can learn is the single-drone network's own error.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from dronelib.common.checks import check_choice, check_finite, check_int, check_type
+from dronelib.common.io import to_jsonable
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.env.encoders import check_obs, obs_size, onehot_sizes
+from dronelib.env.moves import N_ACTIONS
+from dronelib.learn.dqn import DQNConfig, QNetwork, train
+from dronelib.learn.policy import JointQPolicy, QPolicy, greedy_policy_values
+from dronelib.learn.tasks import DeliveryTask, joint_action_digits
+from dronelib.solve.taskset import TaskSet
+
+FUSIONS = ("sum", "min")
+"""Utility fusions: eq. 24 (sum over drones) and eq. 25 (min over drones)."""
+METHODS = ("correction", "joint")
+"""``train_correction``'s methods: deep correction on a frozen decomposition, or joint DQN from
+scratch (the baseline)."""
+EVAL_SEED = 20_241_104
+"""Seed of the fixed joint evaluation tasks."""
+
+
+# -------------------------------------------------------------------------- pure pieces
+def joint_q(per_drone: torch.Tensor, digits: torch.Tensor, fusion: str = "sum") -> torch.Tensor:
+    """(B, 5**n) joint Q-values from (B, n, 5) per-drone ones, every joint action at once.
+
+    ``digits`` (5**n, n): drone i's action in joint action a (``joint_action_digits``). The gather
+    ``per_drone[:, i, digits[a, i]]`` builds the (B, 5**n, n) table without a loop over joint
+    actions; ``fusion`` "sum" adds over drones (eq. 24), "min" takes the smallest (eq. 25).
+    """
+    check_choice("fusion", fusion, FUSIONS)
+    if per_drone.ndim != 3 or per_drone.shape[2] != N_ACTIONS:
+        raise ValueError(f"per_drone must have shape (B, n, {N_ACTIONS}), got {per_drone.shape}")
+    n = per_drone.shape[1]
+    if digits.shape != (N_ACTIONS**n, n):
+        raise ValueError(f"digits must have shape ({N_ACTIONS**n}, {n}), got {tuple(digits.shape)}")
+    agents = torch.arange(n, device=per_drone.device)
+    table = per_drone[:, agents, digits]  # (B, A, n)
+    return table.sum(dim=2) if fusion == "sum" else table.min(dim=2).values
+
+
+def done_drones(obs: np.ndarray | torch.Tensor, kind: str, width: int, height: int, f_max: int):
+    """(..., n) bool: the drones whose (..., n, d) observation chunks say they are done
+    (delivered, or out of fuel: fuel 0 only happens off a fuel station), read back from the
+    encoding ``kind`` (``env.encoders``)."""
+    check_obs(kind)
+    if kind == "raw":
+        return (obs[..., 2] == 0) | (obs[..., 5] < 0)
+    sizes = onehot_sizes(width, height, f_max)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    fuel_zero = obs[..., int(starts[2])] > 0.5  # slot 0 of the fuel block
+    delivered = obs[..., int(starts[5] + sizes[5] - 1)] > 0.5  # the dx block's sentinel slot
+    return fuel_zero | delivered
+
+
+# ------------------------------------------------------------------------------ networks
+class DecomposedQ(nn.Module):
+    """``Q_lo`` of n drones from one frozen single-drone network (see the module docstring).
+
+    ``single`` maps one drone's observation (``obs_size(obs, W, H, F)`` floats) to 5 Q-values.
+    It is frozen here (``requires_grad=False``, kept in eval mode).
+    """
+
+    def __init__(self, single: nn.Module, config: DeliveryConfig, obs: str, fusion: str = "sum"):
+        super().__init__()
+        check_type("single", single, nn.Module)
+        check_type("config", config, DeliveryConfig)
+        self.obs = check_obs(obs)
+        self.fusion = check_choice("fusion", fusion, FUSIONS)
+        g = config.grid
+        self.shape = (g.width, g.height, config.f_max)
+        self.n_agents = config.n_agents
+        self.per_drone_dim = obs_size(obs, *self.shape)
+        self.single = single
+        self.single.requires_grad_(False)
+        self.single.eval()
+        digits = torch.from_numpy(joint_action_digits(self.n_agents))
+        self.register_buffer("digits", digits, persistent=False)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.single.eval()  # frozen: never back in training mode
+        return self
+
+    def per_drone_q(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, n, 5) ``Q_i(s_i, .)`` (0 for drones that are done) and the (B, n) done flags."""
+        b = obs.shape[0]
+        chunks = obs.reshape(b, self.n_agents, self.per_drone_dim)
+        q = self.single(chunks.reshape(-1, self.per_drone_dim)).reshape(b, self.n_agents, -1)
+        done = done_drones(chunks, self.obs, *self.shape)
+        return q.masked_fill(done[..., None], 0.0), done
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        q, done = self.per_drone_q(obs)
+        if self.fusion == "sum":
+            return joint_q(q, self.digits, "sum")
+        # A drone that is done takes no part in the min (it cannot limit the joint value);
+        # when all are done the joint value is 0.
+        joint = joint_q(q.masked_fill(done[..., None], torch.inf), self.digits, "min")
+        return joint.masked_fill(done.all(dim=1, keepdim=True), 0.0)
+
+
+def correction_network(obs_dim: int, n_actions: int, hidden: tuple[int, ...]) -> QNetwork:
+    """The correction ``delta``: an MLP whose last layer is zero, so ``delta = 0`` at init."""
+    net = QNetwork(obs_dim, n_actions, hidden)
+    last = net.net[-1]
+    nn.init.zeros_(last.weight)
+    nn.init.zeros_(last.bias)
+    return net
+
+
+class CorrectedQ(nn.Module):
+    """``Q(s, a) = Q_lo(s, a) + weight * delta(s, a)`` (eq. 26); only ``delta`` learns."""
+
+    def __init__(self, decomposed: DecomposedQ, delta: nn.Module, weight: float = 1.0):
+        super().__init__()
+        check_type("decomposed", decomposed, DecomposedQ)
+        check_type("delta", delta, nn.Module)
+        self.decomposed = decomposed
+        self.delta = delta
+        self.weight = check_finite("weight", weight)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            low = self.decomposed(obs)
+        return low + self.weight * self.delta(obs)
+
+
+# ------------------------------------------------------------------------------ training
+CORRECTION_DQN = DQNConfig(
+    total_env_steps=200_000,
+    num_envs=64,
+    hidden=(256, 256),
+    lr=1e-4,
+    batch_size=64,
+    buffer_size=100_000,
+    learning_starts=2_000,
+    train_every=4,
+    gradient_steps=1,
+    target_update_every=500,
+    double_dqn=True,
+    prioritized=True,
+    per_alpha=0.6,
+    eps_start=0.1,
+    eps_end=0.02,
+    eps_decay_fraction=0.3,
+    eval_every=20_000,
+    eval_episodes=0,
+)
+"""The learner of the correction: DQN + PER, lr 1e-4 (DeepCorrections.jl's practice for a
+correction, smaller than from scratch) and little exploration, since the decomposition is a good
+policy to start from. The joint baseline uses ``JOINT_DQN``."""
+
+JOINT_DQN = dataclasses.replace(CORRECTION_DQN, lr=5e-4, eps_start=1.0, eps_end=0.05)
+"""The joint DQN+PER baseline from scratch: the same budget, a from-scratch learning rate and
+full exploration."""
+
+
+@dataclass(frozen=True)
+class CorrectionConfig:
+    """One deep-correction (or joint-DQN) run on n drones (``train_correction``)."""
+
+    map: str = "delivery_10x10"
+    """Template name or map text (``env.maps``)."""
+    n_agents: int = 3
+    """Drones; the joint problem has 5**n_agents actions."""
+    method: str = "correction"
+    """"correction": ``CorrectedQ`` on the frozen single-drone network; "joint": a plain
+    ``QNetwork`` from scratch on the same joint problem (the baseline)."""
+    fusion: str = "sum"
+    """Utility fusion of the decomposition (``FUSIONS``)."""
+    weight: float = 1.0
+    """Weight of the correction in ``Q = Q_lo + weight * delta``."""
+    obs: str = "relative"
+    """Observation encoding of each drone (the single-drone network's)."""
+    dqn: DQNConfig = CORRECTION_DQN
+    """The learner; ``hidden`` is delta's (or the joint network's) hidden layers."""
+    eval_tasks: int = 200
+    """Fixed joint tasks every log row scores the greedy joint policy on."""
+    eval_seed: int = EVAL_SEED
+    """Seed of those tasks."""
+
+    def __post_init__(self):
+        check_type("map", self.map, str)
+        check_int("n_agents", self.n_agents, 1)
+        check_choice("method", self.method, METHODS)
+        check_choice("fusion", self.fusion, FUSIONS)
+        object.__setattr__(self, "weight", check_finite("weight", self.weight))
+        check_obs(self.obs)
+        check_type("dqn", self.dqn, DQNConfig)
+        check_int("eval_tasks", self.eval_tasks, 1)
+        check_int("eval_seed", self.eval_seed, 0)
+        self.delivery()  # the map and n_agents must make a valid problem
+
+    def delivery(self) -> DeliveryConfig:
+        """The joint delivery problem."""
+        return DeliveryConfig(self.map, n_agents=self.n_agents)
+
+    def with_(self, **changes) -> CorrectionConfig:
+        """A copy with some fields changed; ``dqn`` may be a dict of DQNConfig changes."""
+        if isinstance(changes.get("dqn"), dict):
+            changes["dqn"] = dataclasses.replace(self.dqn, **changes["dqn"])
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return to_jsonable(dataclasses.asdict(self))
+
+
+def decomposition_scores(single: nn.Module, config: CorrectionConfig, tasks: TaskSet) -> dict:
+    """The decomposition alone (every drone flies the single-drone network's greedy policy) on
+    ``tasks``: its exact value (the sum over drones of each drone's exact greedy value,
+    ``learn.policy.greedy_policy_values``) and its rollouts, both as fractions of the exact joint
+    optimum. With the sum fusion this is the greedy policy of ``Q_lo``, i.e. ``delta = 0``."""
+    joint = config.delivery()
+    one = joint.with_(n_agents=1)
+    env = tasks.reset()
+    values = greedy_policy_values(
+        single, one, env.cell, env.task_packet, env.task_dest, config.obs
+    ).sum(axis=1)
+    optimum = float(tasks.values.mean())
+    rollouts = tasks.evaluate(QPolicy(single, joint, config.obs), optimal=False)
+    return {
+        "exact_value_mean": float(values.mean()),
+        "exact_ratio_to_optimum": float(values.mean()) / optimum,
+        "rollout_ratio_to_optimum": rollouts["ratio_to_optimum"],
+        "optimum_mean": optimum,
+    }
+
+
+def network_factory(config: CorrectionConfig, single: nn.Module | None):
+    """``network_fn(obs_dim, n_actions)`` for ``learn.dqn.train``: the corrected network on a
+    frozen copy of ``single``, or a plain ``QNetwork`` for the joint baseline."""
+    if config.method == "joint":
+        return None
+    if single is None:
+        raise ValueError("method='correction' needs the single-drone network (single=...)")
+    delivery = config.delivery()
+
+    def build(obs_dim: int, n_actions: int) -> CorrectedQ:
+        frozen = DecomposedQ(_frozen_copy(single), delivery, config.obs, config.fusion)
+        delta = correction_network(obs_dim, n_actions, config.dqn.hidden)
+        return CorrectedQ(frozen, delta, config.weight)
+
+    return build
+
+
+def _frozen_copy(single: nn.Module) -> nn.Module:
+    return copy.deepcopy(single).cpu()
+
+
+def train_correction(
+    config: CorrectionConfig, single: nn.Module | None = None, progress: bool = False
+) -> dict:
+    """Train one run of ``config`` (its ``dqn.seed`` is the run's seed) and score it.
+
+    ``single``: the frozen single-drone network (``method="correction"``). Every log row adds
+    ``ratio_to_optimum`` (greedy joint rollouts on ``eval_tasks`` fixed tasks, the same random
+    draws at every row, over their exact joint optimum), ``return_mean`` and ``success_rate``.
+    Returns ``log``, ``wall_s`` (training seconds, evaluations excluded), ``final`` (the last
+    row), ``decomposition`` (``decomposition_scores``; None for the joint baseline),
+    ``bellman_updates`` and the network's ``state_dict``.
+    """
+    check_type("config", config, CorrectionConfig)
+    delivery = config.delivery()
+    if single is not None:
+        check_type("single", single, nn.Module)
+        g = delivery.grid
+        expected = obs_size(config.obs, g.width, g.height, delivery.f_max)
+        first = next(m for m in single.modules() if isinstance(m, nn.Linear))
+        last = [m for m in single.modules() if isinstance(m, nn.Linear)][-1]
+        if first.in_features != expected or last.out_features != N_ACTIONS:
+            raise ValueError(
+                f"single must map one drone's {config.obs!r} observation ({expected} floats on "
+                f"{g.width}x{g.height}) to {N_ACTIONS} Q-values, got {first.in_features} -> "
+                f"{last.out_features}"
+            )
+    tasks = TaskSet(delivery, config.eval_tasks, seed=config.eval_seed)
+
+    def eval_fn(q_network):
+        scores = tasks.evaluate(JointQPolicy(q_network, delivery, config.obs), optimal=False)
+        return {k: scores[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
+
+    result = train(
+        config.dqn,
+        functools.partial(DeliveryTask, delivery, obs=config.obs),
+        eval_fn=eval_fn,
+        progress=progress,
+        network_fn=network_factory(config, single),
+    )
+    decomposition = None
+    if config.method == "correction":
+        decomposition = decomposition_scores(single, config, tasks)
+    state = result.q_network.state_dict()
+    return {
+        "log": result.log,
+        "wall_s": result.wall_s,
+        "final": result.log[-1],
+        "decomposition": decomposition,
+        "bellman_updates": int(result.log[-1]["bellman_updates"]),
+        "state_dict": {k: v.detach().cpu() for k, v in state.items()},
+    }

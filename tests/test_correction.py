@@ -1,0 +1,306 @@
+"""Utility decomposition with deep correction (``dronelib.learn.correction``): the joint-action
+broadcast against loops, masks, ``delta = 0`` at init, and the sum fusion of exact single-drone
+values against a brute-force joint solver."""
+
+from __future__ import annotations
+
+import functools
+import itertools
+
+import numpy as np
+import pytest
+import torch
+from test_exact import free_cells, outcomes, read
+
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.encoders import encode, obs_size
+from dronelib.env.rollout import RandomPolicy
+from dronelib.learn.correction import (
+    CORRECTION_DQN,
+    CorrectedQ,
+    CorrectionConfig,
+    DecomposedQ,
+    correction_network,
+    done_drones,
+    joint_q,
+    train_correction,
+)
+from dronelib.learn.dqn import QNetwork
+from dronelib.learn.policy import JointQPolicy, QPolicy
+from dronelib.learn.tasks import DeliveryTask, joint_action_digits, joint_action_mask
+from dronelib.solve.single_drone import SingleDroneModel
+
+
+def single_network(config: DeliveryConfig, obs: str, seed: int = 0) -> QNetwork:
+    torch.manual_seed(seed)
+    g = config.grid
+    return QNetwork(obs_size(obs, g.width, g.height, config.f_max), 5, (32,)).eval()
+
+
+def random_states(config: DeliveryConfig, batch: int, steps: int, seed: int) -> DeliveryEnv:
+    """An env after ``steps`` random moves: some drones delivered, some out of fuel."""
+    env = DeliveryEnv(config, batch, seed)
+    policy = RandomPolicy(seed)
+    for _ in range(steps):
+        env.step(policy.act(env))
+    return env
+
+
+# ------------------------------------------------------------------------ joint actions
+@pytest.mark.parametrize("n", [1, 2, 3])
+@pytest.mark.parametrize("fusion", ["sum", "min"])
+def test_joint_q_equals_a_loop_over_joint_actions(n, fusion):
+    rng = np.random.default_rng(n)
+    per_drone = torch.from_numpy(rng.normal(size=(4, n, 5)))
+    digits = torch.from_numpy(joint_action_digits(n))
+    got = joint_q(per_drone, digits, fusion).numpy()
+    assert got.shape == (4, 5**n)
+    for b in range(4):
+        for a, actions in enumerate(itertools.product(range(5), repeat=n)):
+            # a = sum_i a_i 5**i: itertools' last item varies fastest, so reverse it
+            joint = sum(x * 5**i for i, x in enumerate(actions[::-1]))
+            values = [per_drone[b, i, actions[::-1][i]].item() for i in range(n)]
+            want = sum(values) if fusion == "sum" else min(values)
+            assert got[b, joint] == pytest.approx(want, abs=1e-12), (b, a)
+
+
+def test_joint_q_rejects_bad_shapes_and_fusions():
+    digits = torch.from_numpy(joint_action_digits(2))
+    with pytest.raises(ValueError, match="fusion"):
+        joint_q(torch.zeros(1, 2, 5), digits, "max")
+    with pytest.raises(ValueError, match="per_drone"):
+        joint_q(torch.zeros(1, 2, 4), digits)
+    with pytest.raises(ValueError, match="digits"):
+        joint_q(torch.zeros(1, 3, 5), digits)
+
+
+def test_joint_action_mask_equals_a_loop():
+    rng = np.random.default_rng(0)
+    per_drone = rng.random((6, 3, 5)) < 0.6
+    digits = joint_action_digits(3)
+    got = joint_action_mask(per_drone, digits)
+    for b in range(6):
+        for a in range(125):
+            assert got[b, a] == all(per_drone[b, i, digits[a, i]] for i in range(3))
+
+
+@pytest.mark.parametrize("obs", ["onehot", "relative", "raw"])
+def test_done_drones_read_back_from_the_encoding(obs):
+    cfg = DeliveryConfig("delivery_5x5", n_agents=3)
+    env = random_states(cfg, 64, 12, seed=1)
+    g = cfg.grid
+    encoded = encode(env.state(), obs, g.width, g.height, cfg.f_max)
+    done = done_drones(encoded, obs, g.width, g.height, cfg.f_max)
+    np.testing.assert_array_equal(done, ~env.active())
+    assert done.any() and not done.all()  # both kinds occur
+    tensor = torch.from_numpy(encoded)
+    np.testing.assert_array_equal(done_drones(tensor, obs, g.width, g.height, cfg.f_max), done)
+
+
+# ------------------------------------------------------------------------ the networks
+def corrected(config, obs, seed=0, fusion="sum"):
+    single = single_network(config.with_(n_agents=1), obs, seed)
+    decomposed = DecomposedQ(single, config, obs, fusion)
+    g = config.grid
+    obs_dim = config.n_agents * obs_size(obs, g.width, g.height, config.f_max)
+    torch.manual_seed(seed + 1)
+    delta = correction_network(obs_dim, 5**config.n_agents, (16,))
+    return single, decomposed, CorrectedQ(decomposed, delta)
+
+
+def test_decomposition_is_the_single_network_per_drone_and_zero_when_done():
+    cfg = DeliveryConfig("delivery_5x5", n_agents=3)
+    single, decomposed, _ = corrected(cfg, "relative")
+    env = random_states(cfg, 32, 10, seed=2)
+    g = cfg.grid
+    obs = encode(env.state(), "relative", g.width, g.height, cfg.f_max)
+    with torch.no_grad():
+        q, done = decomposed.per_drone_q(torch.from_numpy(obs.reshape(32, -1)))
+        own = single(torch.from_numpy(obs)).numpy()
+    np.testing.assert_array_equal(done.numpy(), ~env.active())
+    np.testing.assert_allclose(q.numpy(), np.where(env.active()[..., None], own, 0.0), atol=1e-6)
+
+
+def test_delta_is_zero_at_init_and_reproduces_the_decomposed_greedy_actions():
+    cfg = DeliveryConfig("delivery_5x5", n_agents=3)
+    single, decomposed, full = corrected(cfg, "relative")
+    env = random_states(cfg, 128, 6, seed=3)
+    task_obs = encode(env.state(), "relative", 5, 5, cfg.f_max).reshape(128, -1)
+    with torch.no_grad():
+        x = torch.from_numpy(task_obs)
+        assert torch.equal(full(x), decomposed(x))
+        assert not full.delta(x).any()
+    joint = JointQPolicy(full, cfg, "relative").act(env)
+    np.testing.assert_array_equal(joint, QPolicy(single, cfg, "relative").act(env))
+
+
+def test_min_fusion_ignores_drones_that_are_done():
+    cfg = DeliveryConfig("delivery_5x5", n_agents=2)
+    _, decomposed, _ = corrected(cfg, "onehot", fusion="min")
+    env = random_states(cfg, 64, 12, seed=4)
+    obs = torch.from_numpy(encode(env.state(), "onehot", 5, 5, cfg.f_max).reshape(64, -1))
+    with torch.no_grad():
+        q, done = decomposed.per_drone_q(obs)
+        got = decomposed(obs).numpy()
+    digits = joint_action_digits(2)
+    for b in range(64):
+        live = [i for i in range(2) if not done[b, i]]
+        for a in range(25):
+            want = min(q[b, i, digits[a, i]].item() for i in live) if live else 0.0
+            assert got[b, a] == pytest.approx(want, abs=1e-6)
+
+
+def test_joint_policy_never_takes_a_masked_action():
+    cfg = DeliveryConfig("delivery_5x5", n_agents=2)
+    torch.manual_seed(0)
+    net = QNetwork(2 * obs_size("onehot", 5, 5, cfg.f_max), 25, (16,))
+    env = random_states(cfg, 64, 8, seed=5)
+    actions = JointQPolicy(net, cfg, "onehot").act(env)
+    assert env.action_mask()[np.arange(64)[:, None], np.arange(2), actions].all()
+    with pytest.raises(ValueError, match="25 joint Q-values"):
+        JointQPolicy(QNetwork(2 * obs_size("onehot", 5, 5, 5), 5, (4,)), cfg, "onehot").act(env)
+
+
+def test_training_moves_only_delta():
+    cfg = CorrectionConfig("delivery_5x5", n_agents=2, obs="onehot", eval_tasks=8)
+    cfg = cfg.with_(
+        dqn=dict(total_env_steps=512, num_envs=16, learning_starts=64, hidden=(16,), eval_every=256)
+    )
+    single = single_network(cfg.delivery().with_(n_agents=1), "onehot")
+    before = {k: v.clone() for k, v in single.state_dict().items()}
+    out = train_correction(cfg, single)
+    state = out["state_dict"]
+    for k, v in before.items():
+        assert torch.equal(state[f"decomposed.single.{k}"], v), k  # the frozen part is untouched
+        assert torch.equal(single.state_dict()[k], v)  # and so is the caller's network
+    assert state["delta.net.2.weight"].abs().sum() > 0  # the zero last layer did learn
+    first = out["log"][0]
+    assert first["bellman_updates"] == 0
+    assert first["ratio_to_optimum"] == pytest.approx(
+        out["decomposition"]["rollout_ratio_to_optimum"]
+    )
+    assert out["final"]["bellman_updates"] > 0
+
+
+def test_the_joint_baseline_trains_a_plain_network():
+    cfg = CorrectionConfig("delivery_5x5", n_agents=2, method="joint", obs="onehot", eval_tasks=8)
+    cfg = cfg.with_(dqn=dict(total_env_steps=256, num_envs=16, learning_starts=64, hidden=(8,)))
+    out = train_correction(cfg)
+    assert out["decomposition"] is None
+    assert set(out["state_dict"]) == {"net.0.weight", "net.0.bias", "net.2.weight", "net.2.bias"}
+
+
+def test_bad_input_is_named():
+    with pytest.raises(ValueError, match="method"):
+        CorrectionConfig(method="tabular")
+    with pytest.raises(ValueError, match="fusion"):
+        CorrectionConfig(fusion="max")
+    with pytest.raises(ValueError, match="n_agents"):
+        CorrectionConfig(n_agents=0)
+    with pytest.raises(ValueError, match="needs the single-drone network"):
+        train_correction(CorrectionConfig("delivery_5x5", n_agents=2))
+    wrong = QNetwork(7, 5, (4,))
+    with pytest.raises(ValueError, match="single must map"):
+        train_correction(CorrectionConfig("delivery_5x5", n_agents=2), wrong)
+    with pytest.raises(ValueError, match="single"):
+        train_correction(CorrectionConfig("delivery_5x5", n_agents=2), {"not": "a network"})
+
+
+# ---------------------------------------------------- exact Q_i against a joint solver
+MAP_5X5 = ".....\n.#...\n...F.\n.....\n....."
+
+
+def brute_joint_q(text, f_max, horizon, gamma, p_act, starts, tasks):
+    """Q(0, s, a) of two drones from ``starts`` by explicit recursion over the JOINT state and
+    joint moves (no decomposition), for every pair of moves. A drone's state is (cell, fuel,
+    phase): phase 0 before the pick-up, 1 carrying, 2 delivered; done when delivered or out of
+    fuel (it then does nothing and earns nothing)."""
+    rows, _, _ = read(text)
+
+    def drone_step(state, a, task):
+        """[(p, reward, next state)] of one drone; a done drone stays with reward 0."""
+        cell, f, ph = state
+        if ph == 2 or f == 0:
+            return [(1.0, 0.0, state)]
+        packet, dest = task
+        out = []
+        for p, nxt in outcomes(cell[0], cell[1], a, p_act, rows):
+            f2, r = f - (nxt != cell), -0.04
+            if rows[nxt[1]][nxt[0]] == "F":
+                r += 0.05 if f2 < f_max else 0.0
+                f2 = f_max
+            ph2 = ph
+            if ph == 0 and nxt == packet:
+                r, ph2 = r + 0.1, 1
+            elif ph == 1 and nxt == dest:
+                r, ph2 = r + 1.0, 2
+            out.append((p, r, (nxt, f2, ph2)))
+        return out
+
+    def moves(state):
+        cell, f, ph = state
+        return (0,) if ph == 2 or f == 0 else (1, 2, 3, 4)
+
+    @functools.cache
+    def value(t, s1, s2):
+        if t == horizon:
+            return 0.0
+        return max(q(t, s1, s2, a1, a2) for a1 in moves(s1) for a2 in moves(s2))
+
+    def q(t, s1, s2, a1, a2):
+        total = 0.0
+        for p1, r1, n1 in drone_step(s1, a1, tasks[0]):
+            for p2, r2, n2 in drone_step(s2, a2, tasks[1]):
+                total += p1 * p2 * (r1 + r2 + gamma * value(t + 1, n1, n2))
+        return total
+
+    s1, s2 = ((starts[i], f_max, 0) for i in range(2))
+    return {(a1, a2): q(0, s1, s2, a1, a2) for a1 in (1, 2, 3, 4) for a2 in (1, 2, 3, 4)}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_sum_of_exact_single_drone_q_is_the_exact_joint_q(seed):
+    """With exact Q_i plugged in, Q_lo = sum_i Q_i* is the brute-force joint Q*, so its greedy
+    joint action is an optimal one (5x5, 2 drones, a short horizon so fuel and time bind)."""
+    f_max, horizon, gamma, p_act = 3, 5, 0.95, 0.8
+    cfg = DeliveryConfig(MAP_5X5, n_agents=2, f_max=f_max, horizon=horizon, gamma=gamma)
+    rows, w, _ = read(MAP_5X5)
+    cells = free_cells(rows)
+    rng = np.random.default_rng(seed)
+    # Tasks near the start, so that deliveries happen within the horizon.
+    picks = rng.choice(len(cells), 6, replace=False)
+    starts = [cells[picks[0]], cells[picks[1]]]
+    tasks = [(cells[picks[2]], cells[picks[3]]), (cells[picks[4]], cells[picks[5]])]
+    flat = lambda xy: xy[1] * w + xy[0]  # noqa: E731
+    model = SingleDroneModel.of(cfg.with_(n_agents=1))
+    q_single = model.q_values([flat(p) for p, _ in tasks], [flat(d) for _, d in tasks])
+    # q[k, phase, f - 1, cell, a - 1]: drone k at its start, phase 0, full fuel
+    per_drone = np.zeros((1, 2, 5))
+    for k in range(2):
+        per_drone[0, k, 1:] = q_single[k, 0, f_max - 1, flat(starts[k])]
+    digits = joint_action_digits(2)
+    mask = np.zeros((1, 2, 5), bool)
+    mask[..., 1:] = True
+    low = joint_q(torch.from_numpy(per_drone), torch.from_numpy(digits), "sum").numpy()[0]
+    low = np.where(joint_action_mask(mask, digits)[0], low, -np.inf)
+    brute = brute_joint_q(MAP_5X5, f_max, horizon, gamma, p_act, starts, tasks)
+    for (a1, a2), want in brute.items():
+        assert low[a1 + 5 * a2] == pytest.approx(want, abs=1e-9)
+    best = digits[int(low.argmax())]
+    assert brute[tuple(int(a) for a in best)] == pytest.approx(max(brute.values()), abs=1e-12)
+    assert any(abs(v) > 0.05 for v in brute.values())  # the rewards are really in play
+
+
+def test_decomposed_network_is_the_drones_own_greedy_policy_on_a_training_task():
+    cfg = DeliveryConfig("delivery_5x5", n_agents=3)
+    single, _, full = corrected(cfg, "onehot")
+    task = DeliveryTask(cfg, 64, seed=7, obs="onehot")
+    with torch.no_grad():
+        q = full(torch.from_numpy(task.observe())).numpy()
+    greedy = np.where(task.action_mask(), q, -np.inf).argmax(axis=1)
+    own = QPolicy(single, cfg, "onehot").act(task.env)
+    np.testing.assert_array_equal(joint_action_digits(3)[greedy], own)
+
+
+def test_default_learner_is_the_papers_dqn_with_per():
+    assert CORRECTION_DQN.prioritized and CORRECTION_DQN.double_dqn
