@@ -304,3 +304,25 @@ def test_decomposed_network_is_the_drones_own_greedy_policy_on_a_training_task()
 
 def test_default_learner_is_the_papers_dqn_with_per():
     assert CORRECTION_DQN.prioritized and CORRECTION_DQN.double_dqn
+
+
+def test_correction_explorer_builds_and_steps():
+    from dronelib.viz import widgets
+
+    cfg = DeliveryConfig("delivery_5x5", n_agents=2)
+    single, _, full = corrected(cfg, "onehot")
+    policies = {
+        "decomposition": QPolicy(single, cfg, "onehot"),
+        "corrected": JointQPolicy(full, cfg, "onehot"),
+    }
+    box = widgets.correction_explorer(policies, cfg, seed=1)
+    c = box.controls
+    assert c["image"].value and "exact optimum" in c["status"].value
+    runs = box.episode["runs"]
+    # delta = 0: the corrected network flies exactly the decomposition's episode
+    assert runs["decomposition"]["return"] == runs["corrected"]["return"]
+    c["step"].value = c["step"].max
+    c["new_episode"].click()
+    assert c["seed"].value == 2 and c["image"].value
+    with pytest.raises(ValueError, match="policies"):
+        widgets.correction_explorer({}, cfg)

@@ -164,7 +164,7 @@ CORRECTION_DQN = DQNConfig(
     total_env_steps=200_000,
     num_envs=64,
     hidden=(256, 256),
-    lr=1e-4,
+    lr=1e-5,
     batch_size=64,
     buffer_size=100_000,
     learning_starts=2_000,
@@ -180,9 +180,13 @@ CORRECTION_DQN = DQNConfig(
     eval_every=20_000,
     eval_episodes=0,
 )
-"""The learner of the correction: DQN + PER, lr 1e-4 (DeepCorrections.jl's practice for a
-correction, smaller than from scratch) and little exploration, since the decomposition is a good
-policy to start from. The joint baseline uses ``JOINT_DQN``."""
+"""The learner of the correction: DQN + PER with little exploration, since the decomposition is a
+good policy to start from, and lr 1e-5. DeepCorrections.jl uses 1e-4, ten times smaller than
+from scratch; here 1e-4 made the greedy policy collapse within the first ~1e5 Bellman updates
+(on 5x5 with 2 drones from 0.89 of the optimum to about 0.5; notebook 04 shows it as an
+ablation): Adam moves every weight of delta by about lr per step whatever the gradient's size,
+which soon outweighs the small gaps between the decomposed Q-values of the moves. The joint
+baseline uses ``JOINT_DQN``."""
 
 JOINT_DQN = dataclasses.replace(CORRECTION_DQN, lr=5e-4, eps_start=1.0, eps_end=0.05)
 """The joint DQN+PER baseline from scratch: the same budget, a from-scratch learning rate and

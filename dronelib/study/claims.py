@@ -17,6 +17,13 @@ The rules, one line each ("interval" is a 95% t-interval of the mean unless said
   by alpha, runs that never get there counted as the budget: a slope below 0 beyond its interval
   and alpha 1's interval below alpha 0's is reproduced; one of them, or any alpha's interval
   below alpha 0's, partly; neither, not reproduced.
+- C4 (04): every drone count 1-4 at >= 0.9 of the exact joint optimum (final greedy policy)
+  reproduced; one of them at 0.9, or all at >= 0.75, partly; else not reproduced.
+- C6 (04): joint DQN+PER's interval below 0.5 of the optimum and deep correction at >= 0.9 by
+  2e6 Bellman updates reproduced; joint DQN below 0.5 and the correction's interval above the
+  joint DQN's, without a significant loss against the decomposition, partly; else not.
+- C7 (04): deep correction at >= 0.9 of the optimum by 3.5e7 Bellman updates (or earlier)
+  reproduced; its paired gain over the decomposition above 0 partly; else not reproduced.
 - C5 (03): exact value of the greedy policy / exact optimum >= 0.9 reproduced; else partly when
   the intervals of its exact value and of its rollout return both lie above the random policy's;
   else not reproduced.
@@ -65,6 +72,13 @@ C2_PARTLY_RANK = 6
 """C2: the paper's configuration within this rank is "partly"."""
 C5_RATIO = 0.9
 """C5: exact ratio to the optimum from which the single drone counts as converged."""
+C4_RATIO, C4_PARTLY_RATIO = 0.9, 0.75
+"""C4: the fraction of the exact joint optimum from which a drone count counts as learned (the
+same bar as C5's convergence), and the one every drone count reaching makes it partly."""
+C6_FAIL_RATIO = 0.5
+"""C6: the joint DQN fails when its interval lies below this fraction of the optimum."""
+PAPER_C7_UPDATES = 3.5e7
+"""C7: the paper's Bellman updates to convergence with 5 drones."""
 PAPER_C10_GAIN = 0.15
 """C10: the paper's relative gain of the GA over as given, 10 drones."""
 PAPER_C11_SECONDS = 5.74 * 60
@@ -336,6 +350,125 @@ def c5_verdict(
     )
     verdict, note = one_sample_note(verdict, note, n_tasks, "task")
     return Verdict(verdict, note, value[0], value[1:], optimum, {"learned": learned})
+
+
+# -------------------------------------------------------------------- 04: C4, C6, C7
+def _by_drones(name: str, value) -> dict:
+    if not isinstance(value, Mapping) or not value:
+        raise ValueError(f"{name} must map drone counts to (mean, lo, hi), got {value!r}")
+    return {n: _mean_interval(f"{name}[{n!r}]", v) for n, v in value.items()}
+
+
+def _fmt(interval) -> str:
+    return f"{interval[0]:.3f} [{interval[1]:.3f}, {interval[2]:.3f}]"
+
+
+def c4_verdict(*, ratios, decomposition, gains, n_seeds, updates) -> Verdict:
+    """C4: deep correction learns 5x5 delivery for 1-4 drones.
+
+    ``ratios``: {drones: (mean, lo, hi)} of the final greedy policy's return as a fraction of
+    the exact joint optimum (1 drone: the single-drone DQN, scored exactly; 2-4: the corrected
+    joint policy, by rollouts on fixed tasks) over ``n_seeds`` seeds; ``decomposition`` and
+    ``gains``: {drones: (mean, lo, hi)} of the decomposition alone and of the paired gain of the
+    correction over it (2-4 drones); ``updates``: {drones: Bellman updates of the run}. ``ours``
+    is the smallest mean ratio over the drone counts.
+    """
+    ratios = _by_drones("ratios", ratios)
+    decomposition = _by_drones("decomposition", decomposition)
+    gains = _by_drones("gains", gains)
+    if not set(decomposition) <= set(ratios) or set(gains) != set(decomposition):
+        raise ValueError("decomposition and gains must have the same drone counts, within ratios'")
+    n_seeds = check_int("n_seeds", n_seeds, 1)
+    means = {n: r[0] for n, r in ratios.items()}
+    verdict = _by_rule(
+        all(m >= C4_RATIO for m in means.values()),
+        any(m >= C4_RATIO for m in means.values())
+        or all(m >= C4_PARTLY_RATIO for m in means.values()),
+    )
+    worst = min(ratios, key=lambda n: ratios[n][0])
+    parts = []
+    for n, r in ratios.items():
+        text = f"{n} drone{'s' if n != 1 else ''}: {_fmt(r)}"
+        if n in gains:
+            text += f" (decomposition alone {_fmt(decomposition[n])}, gain {_fmt(gains[n])})"
+        parts.append(text + f" after {float(updates[n]):.3g} Bellman updates")
+    note = (
+        f"final greedy return / exact joint optimum, {n_seeds} seeds; "
+        + "; ".join(parts)
+        + f" (rule: every drone count >= {C4_RATIO:g} reproduced; one of them, or all "
+        f">= {C4_PARTLY_RATIO:g}, partly)"
+    )
+    verdict, note = one_sample_note(verdict, note, n_seeds, "seed")
+    return Verdict(verdict, note, ratios[worst][0], ratios[worst][1:], 1.0, {"worst": worst})
+
+
+def _check_optional(name: str, value):
+    return None if value is None else _mean_interval(name, value)
+
+
+def c6_verdict(
+    *, correction_at_paper, correction_final, joint_final, gain, decomposition, budget, n_seeds
+) -> Verdict:
+    """C6: 10x10 with 3 drones, joint DQN+PER fails and deep correction converges in fewer than
+    2e6 Bellman updates.
+
+    Every value is the greedy joint return as a fraction of the exact joint optimum, (mean, lo,
+    hi) over ``n_seeds`` seeds: ``correction_at_paper`` at 2e6 Bellman updates (None when the
+    budget ended before), ``correction_final`` and ``joint_final`` at the end of the ``budget``
+    (Bellman updates), ``gain``: the correction's paired gain over the decomposition alone, whose
+    ratio is ``decomposition``. Converged: at least ``C5_RATIO`` of the optimum at 2e6; failed:
+    the joint DQN's interval below ``C6_FAIL_RATIO``.
+    """
+    at_paper = _check_optional("correction_at_paper", correction_at_paper)
+    final = _mean_interval("correction_final", correction_final)
+    joint = _mean_interval("joint_final", joint_final)
+    gain = _mean_interval("gain", gain)
+    decomposition = _real("decomposition", decomposition)
+    budget = _real("budget", budget)
+    n_seeds = check_int("n_seeds", n_seeds, 1)
+    fails = joint[2] < C6_FAIL_RATIO
+    converged = at_paper is not None and at_paper[0] >= C5_RATIO
+    beats = final[1] > joint[2] and gain[2] >= 0
+    verdict = _by_rule(fails and converged, fails and beats)
+    shown = at_paper if at_paper is not None else final
+    where = "at 2e6 Bellman updates" if at_paper is not None else f"at the end ({budget:.3g})"
+    note = (
+        f"deep correction {where}: {_fmt(shown)} of the exact optimum; at the end "
+        f"({budget:.3g} updates) {_fmt(final)}, the decomposition alone {decomposition:.3f}, "
+        f"gain {_fmt(gain)}; joint DQN+PER {_fmt(joint)}; {n_seeds} seeds (rule: joint DQN "
+        f"below {C6_FAIL_RATIO:g} and the correction >= {C5_RATIO:g} by 2e6 reproduced; joint "
+        "DQN below and the correction above it without losing to the decomposition partly)"
+    )
+    verdict, note = one_sample_note(verdict, note, n_seeds, "seed")
+    details = {"joint_fails": fails, "converged": converged, "beats_joint": beats}
+    return Verdict(verdict, note, shown[0], shown[1:], 1.0, details)
+
+
+def c7_verdict(*, correction_at_paper, correction_final, gain, decomposition, budget, n_seeds):
+    """C7: 10x10 with 5 drones, deep correction converges at about 3.5e7 Bellman updates.
+
+    As ``c6_verdict``: ``correction_at_paper`` at 3.5e7 updates (None when the ``budget`` ended
+    before), ``correction_final`` at the end, ``gain`` over the ``decomposition`` alone.
+    Converged (by 3.5e7, or within a shorter budget): at least ``C5_RATIO`` of the optimum.
+    """
+    at_paper = _check_optional("correction_at_paper", correction_at_paper)
+    final = _mean_interval("correction_final", correction_final)
+    gain = _mean_interval("gain", gain)
+    decomposition = _real("decomposition", decomposition)
+    budget = _real("budget", budget)
+    n_seeds = check_int("n_seeds", n_seeds, 1)
+    shown = at_paper if at_paper is not None else final
+    converged = shown[0] >= C5_RATIO
+    verdict = _by_rule(converged, gain[1] > 0)
+    note = (
+        f"deep correction after {budget:.3g} Bellman updates: {_fmt(final)} of the exact optimum, "
+        f"the decomposition alone {decomposition:.3f}, gain {_fmt(gain)}; {n_seeds} seeds"
+    )
+    if at_paper is None:
+        note += f"; the budget stops {PAPER_C7_UPDATES / budget:.0f}x short of the paper's 3.5e7"
+    note += f" (rule: >= {C5_RATIO:g} reproduced; a gain over the decomposition above 0 partly)"
+    verdict, note = one_sample_note(verdict, note, n_seeds, "seed")
+    return Verdict(verdict, note, shown[0], shown[1:], 1.0, {"converged": converged})
 
 
 # ------------------------------------------------------------------------------- 05: C8

@@ -118,6 +118,32 @@ class CurriculumSizes(Sizes):
 
 
 @dataclass(frozen=True)
+class CorrectionSizes(Sizes):
+    """Notebook 04: deep correction on 5x5 (Fig. 11) and 10x10 (Fig. 12b)."""
+
+    n_seeds: int
+    """Seeds per curve (correction seed s sits on base network seed s)."""
+    base_env_steps: int
+    """Env steps of the 5x5 single-drone DQN (the base network of the 5x5 corrections)."""
+    base_eval_every: int
+    """Env steps between its log rows (each scores it exactly)."""
+    small_env_steps: int
+    """Env steps of each 5x5 correction run."""
+    small_eval_every: int
+    """Env steps between their log rows."""
+    large_env_steps: int
+    """Env steps of each 10x10 run with 3 drones (correction and joint DQN)."""
+    five_env_steps: int
+    """Env steps of each 10x10 correction run with 5 drones."""
+    large_eval_every: int
+    """Env steps between the log rows of the 10x10 runs."""
+    small_eval_tasks: int
+    """Fixed 5x5 joint tasks each log row scores the greedy joint policy on."""
+    large_eval_tasks: int
+    """Fixed 10x10 joint tasks each log row scores the greedy joint policy on."""
+
+
+@dataclass(frozen=True)
 class GASizes(Sizes):
     """Notebook 06: GA packet distribution for 2 to 10 drones (C9-C12)."""
 
@@ -204,6 +230,32 @@ PROFILES = {
             bench_long_steps=200,
             bench_train_tasks=50,
             bench_eval_tasks=30,
+        ),
+    },
+    "04_correction": {
+        "full": CorrectionSizes(
+            n_seeds=3,
+            base_env_steps=1_000_000,
+            base_eval_every=100_000,
+            small_env_steps=40_000,
+            small_eval_every=4_000,
+            large_env_steps=64_000,
+            five_env_steps=12_000,
+            large_eval_every=8_000,
+            small_eval_tasks=300,
+            large_eval_tasks=200,
+        ),
+        "smoke": CorrectionSizes(
+            n_seeds=2,
+            base_env_steps=4_096,
+            base_eval_every=2_048,
+            small_env_steps=512,
+            small_eval_every=256,
+            large_env_steps=512,
+            five_env_steps=256,
+            large_eval_every=256,
+            small_eval_tasks=16,
+            large_eval_tasks=8,
         ),
     },
     "06_ga": {

@@ -315,3 +315,68 @@ def assignment_explorer(
     box.controls = c
     box.scenario = scenario
     return box
+
+
+def correction_explorer(policies: dict, config: DeliveryConfig, seed: int = 0) -> W.VBox:
+    """Fly one joint episode under each of ``policies`` ({label: policy with ``act(env)``}, e.g.
+    the decomposition and the corrected network of notebook 04) side by side, with the same slip
+    draws; "new episode" moves to the next seed. The status line gives each policy's episode
+    return and the exact optimum of the episode."""
+    if not isinstance(policies, dict) or not policies:
+        raise ValueError("policies must be a non-empty dict {label: policy}")
+    style = {"description_width": "70px"}
+    c = {
+        "seed": W.IntText(seed, description="seed", style=style),
+        "new_episode": W.Button(description="new episode", icon="refresh"),
+        "play": W.Play(value=0, min=0, max=0, interval=400, description="play"),
+        "step": W.IntSlider(0, min=0, max=0, description="step", style=style),
+        "image": W.Image(format="png"),
+        "status": W.HTML(),
+    }
+    W.jslink((c["play"], "value"), (c["step"], "value"))
+    episode = {}
+
+    def show(_=None):
+        k = int(c["step"].value)
+        fig = Figure(figsize=(5.0 * len(policies), 4.6 if config.grid.width > 5 else 3.6))
+        axes = np.atleast_1d(fig.subplots(1, len(policies)))
+        for ax, (label, run) in zip(axes, episode["runs"].items(), strict=True):
+            env = episode["env"]
+            env.set_state(run["states"][min(k, len(run["states"]) - 1)])
+            render.draw_delivery(ax, env, title=f"{label}, t = {k}")
+        c["image"].value = _png(fig)
+        c["status"].value = (
+            " &nbsp; ".join(
+                f"{label}: return {run['return']:+.3f}, delivered {run['delivered']}/"
+                f"{config.n_agents}"
+                for label, run in episode["runs"].items()
+            )
+            + f" &nbsp; <b>exact optimum {episode['optimum']:+.3f}</b>"
+        )
+
+    def new_episode(_=None):
+        env = DeliveryEnv(config, batch_size=1, seed=int(c["seed"].value))
+        start = env.get_state()
+        runs = {}
+        for label, policy in policies.items():
+            env.set_state(start)  # the same start and the same draws for every policy
+            recorded = rollout(env, policy, record=True)
+            runs[label] = {
+                "states": recorded.states,
+                "return": float(recorded.returns[0]),
+                "delivered": int(env.delivered[0].sum()),
+            }
+        env.set_state(start)
+        episode.update(env=env, runs=runs, optimum=float(joint_optimum(env)[0]))
+        _rewind(c, max(len(r["states"]) for r in runs.values()) - 1, show)
+
+    c["seed"].observe(new_episode, names="value")
+    c["new_episode"].on_click(lambda _: setattr(c["seed"], "value", int(c["seed"].value) + 1))
+    c["step"].observe(show, names="value")
+    new_episode()
+    box = W.VBox(
+        [W.HBox([c["seed"], c["new_episode"], c["play"], c["step"]]), c["status"], c["image"]]
+    )
+    box.controls = c
+    box.episode = episode
+    return box
