@@ -53,6 +53,7 @@ bench: $(STAMP)  ## throughput benchmarks into results/benchmarks.json
 	$(PY) benchmarks/env_throughput.py
 	$(PY) benchmarks/train_throughput.py
 	$(PY) benchmarks/assignment_timing.py
+	$(PY) benchmarks/scaling.py
 
 bench-stacked: $(STAMP)  ## lockstep DQNs vs one at a time (about 10 min; not part of make all)
 	$(PY) benchmarks/stacked_dqn.py

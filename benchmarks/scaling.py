@@ -1,0 +1,174 @@
+"""Scaling to large fleets: one joint decision for 10,000 drones, Hungarian on Q for 1000, and
+the batched env's throughput at 10,000 drones (issue #13, notebook 07).
+
+Three measurements on the 10x10 template with ``shared_cells=True`` (its 90 free cells hold
+only 30 drones on distinct cells), the study's drone network being PPO's actor
+(``models/ppo_seed0.pt``, notebook 05), torch on one thread:
+
+1. **Inference**: the median latency of one greedy joint decision (encode, forward pass, mask,
+   argmax: ``QPolicy.act`` via ``study.assignment.decision_latency_ms``) for 10,000 drones in
+   one episode (target <= 30 ms).
+2. **Hungarian on Q, 1000 drones and 1000 packets**: the network's ``max_a Q(s0, a)`` matrix
+   (``study.scaling.q_value_matrix``: one batched forward pass over the distinct (start cell,
+   task) pairs) plus ``linear_sum_assignment``; the median over ``--fleets`` random fleets, and
+   its two parts (target <= 2 s).
+3. **Env throughput at 10,000 drones**: agent-steps per second of ``DeliveryEnv`` with random
+   valid actions and autoreset, as ``benchmarks/env_throughput.py`` drives it, for batch 1 x
+   10,000 drones and batch 100 x 100; the best of ``REPEATS`` timed runs each.
+
+Writes ``inference_10000_agents_ms``, ``hungarian_q_1000_agents_s``,
+``env_agent_steps_per_s_10000`` and a ``scaling`` block into ``results/benchmarks.json``
+(read-modify-write: other keys are kept). About half a minute.
+
+Run: ``python benchmarks/scaling.py [--fleets 5] [--seconds 1.5] [--model PATH] [--out PATH]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dronelib.assign.baselines import hungarian_on_values
+from dronelib.common.io import update_json
+from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.learn.policy import load_q_network
+from dronelib.study.assignment import decision_latency_ms
+from dronelib.study.drone_policy import ppo_model_path
+from dronelib.study.scaling import draw_fleet, q_value_matrix
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results" / "benchmarks.json"
+MAP = "delivery_10x10"
+INFERENCE_AGENTS = 10_000
+HUNGARIAN_AGENTS = 1000
+ENV_SHAPES = ((1, 10_000), (100, 100))  # (batch_size, n_agents)
+REPEATS = 3
+
+
+def timed(step, seconds: float) -> float:
+    """Calls of ``step`` per second: the best of REPEATS runs of ``seconds / REPEATS`` each."""
+    for _ in range(3):  # warm-up: caches, first allocations
+        step()
+    best = 0.0
+    for _ in range(REPEATS):
+        calls, start = 0, time.perf_counter()
+        while (elapsed := time.perf_counter() - start) < seconds / REPEATS:
+            step()
+            calls += 1
+        best = max(best, calls / elapsed)
+    return best
+
+
+def bench_env(batch_size: int, n_agents: int, seconds: float) -> float:
+    """Agent-steps per second of ``DeliveryEnv`` on 10x10 with shared cells (random valid
+    actions, autoreset)."""
+    cfg = DeliveryConfig(MAP, n_agents=n_agents, shared_cells=True)
+    env = DeliveryEnv(cfg, batch_size=batch_size, seed=0)
+    rng = np.random.default_rng(0)
+    shape = (batch_size, n_agents)
+
+    def step():
+        actions = np.where(env.active(), rng.integers(1, 5, size=shape), 0)
+        _, terminated, truncated, _ = env.step(actions)
+        done = terminated | truncated
+        if done.any():
+            env.reset(mask=done)
+
+    return timed(step, seconds) * batch_size * n_agents
+
+
+def measure_hungarian_q(q_network, obs: str, fleets: int, seed: int) -> dict:
+    """Median seconds (and the parts) of Hungarian on the network's Q for 1000 drones, over
+    ``fleets`` random fleets, after one untimed warm-up fleet."""
+    cfg = DeliveryConfig(MAP, n_agents=HUNGARIAN_AGENTS, shared_cells=True)
+    q_value_matrix(q_network, cfg, *draw_fleet(cfg.with_(n_agents=10), [seed, 99]), obs)
+    matrix_s, lap_s, totals = [], [], []
+    for k in range(fleets):
+        starts, packets, dests = draw_fleet(cfg, [seed, k])
+        t0 = time.perf_counter()
+        q = q_value_matrix(q_network, cfg, starts, packets, dests, obs)
+        t1 = time.perf_counter()
+        hungarian_on_values(q)
+        t2 = time.perf_counter()
+        matrix_s.append(t1 - t0)
+        lap_s.append(t2 - t1)
+        totals.append(t2 - t0)
+    return {
+        "total_s": float(np.median(totals)),
+        "matrix_s": float(np.median(matrix_s)),
+        "lap_s": float(np.median(lap_s)),
+        "fleets": fleets,
+    }
+
+
+def main() -> None:
+    """Print the figures and update RESULTS."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--fleets", type=int, default=5, help="1000-drone fleets to time")
+    parser.add_argument("--seconds", type=float, default=1.5, help="per env throughput figure")
+    parser.add_argument("--repeat", type=int, default=50, help="decisions timed (median)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--model", type=Path, default=ppo_model_path(ROOT, 0))
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    if not args.model.is_file():
+        raise SystemExit(f"--model: no drone policy at {args.model} (run notebook 05 first)")
+    q_network, _, meta = load_q_network(args.model)
+    obs = meta["obs"]
+
+    cfg = DeliveryConfig(MAP, n_agents=INFERENCE_AGENTS, shared_cells=True)
+    inference_ms = decision_latency_ms(q_network, cfg, obs, episodes=1, repeat=args.repeat)
+    print(
+        f"one joint decision, {INFERENCE_AGENTS:,} drones ({args.model.name}, obs {obs!r}, "
+        f"1 thread): {inference_ms:.2f} ms (median of {args.repeat}; target <= 30 ms)"
+    )
+
+    hungarian = measure_hungarian_q(q_network, obs, args.fleets, args.seed)
+    print(
+        f"Hungarian on Q, {HUNGARIAN_AGENTS} drones x {HUNGARIAN_AGENTS} packets: "
+        f"{hungarian['total_s']:.3f} s (Q matrix {hungarian['matrix_s']:.3f} s + assignment "
+        f"{hungarian['lap_s']:.3f} s; median of {args.fleets} fleets; target <= 2 s)"
+    )
+
+    print(
+        f"\ndelivery env throughput, 10x10, shared cells, random valid actions, best of {REPEATS}"
+    )
+    print(f"{'batch':>8}{'agents':>8}{'steps/s':>14}{'agent-steps/s':>18}")
+    env_rows = []
+    for batch_size, n_agents in ENV_SHAPES:
+        rate = bench_env(batch_size, n_agents, args.seconds)
+        env_rows.append(
+            {"batch_size": batch_size, "n_agents": n_agents, "agent_steps_per_s": round(rate)}
+        )
+        print(f"{batch_size:>8}{n_agents:>8}{rate / (batch_size * n_agents):>14,.0f}{rate:>18,.0f}")
+    best = max(r["agent_steps_per_s"] for r in env_rows)
+    print(f"best at 10,000 agents: {best:,.0f} agent-steps/s")
+
+    update_json(
+        args.out,
+        {
+            "inference_10000_agents_ms": inference_ms,
+            "hungarian_q_1000_agents_s": hungarian["total_s"],
+            "env_agent_steps_per_s_10000": best,
+            "scaling": {
+                "hungarian_q_1000_agents": hungarian,
+                "env_10000_agents": env_rows,
+                "inference_repeat": args.repeat,
+                "threads": torch.get_num_threads(),
+                "nproc": len(os.sched_getaffinity(0)),
+                "date": datetime.date.today().isoformat(),
+            },
+        },
+    )
+    print(f"updated {args.out}")
+
+
+if __name__ == "__main__":
+    main()
