@@ -154,6 +154,26 @@ class GASizes(Sizes):
     ``GAConfig.patience`` generations)."""
 
 
+@dataclass(frozen=True)
+class ScalingSizes(Sizes):
+    """Notebook 07: assignment against fleet size and continuous operation (issue #13)."""
+
+    fleet_sizes: tuple
+    """Fleet sizes of the assignment sweep (above 1000 only greedy nearest, time only)."""
+    fleet_seeds: int
+    """Random fleets (seeds) per fleet size."""
+    ga_max_agents: int
+    """Largest fleet the paper's GA (K rollouts) runs on."""
+    ga_generations: int
+    """Generations at most of both GAs."""
+    dispatch_drones: int
+    """Drones of each continuous-operation episode."""
+    dispatch_episodes: int
+    """Independent episodes per arrival rate and dispatcher."""
+    dispatch_steps: int
+    """Steps of each continuous-operation episode."""
+
+
 PROFILES = {
     "01_mdp": {"full": MDPSizes(n_tasks=1000), "smoke": MDPSizes(n_tasks=100)},
     "02_dqn": {
@@ -261,6 +281,26 @@ PROFILES = {
     "06_ga": {
         "full": GASizes(scenarios=200, generations=GAConfig.generations),
         "smoke": GASizes(scenarios=8, generations=4),
+    },
+    "07_scaling": {
+        "full": ScalingSizes(
+            fleet_sizes=(2, 10, 30, 100, 300, 1000, 10_000),
+            fleet_seeds=5,
+            ga_max_agents=30,
+            ga_generations=GAConfig.generations,
+            dispatch_drones=10,
+            dispatch_episodes=20,
+            dispatch_steps=500,
+        ),
+        "smoke": ScalingSizes(
+            fleet_sizes=(2, 10, 30),
+            fleet_seeds=2,
+            ga_max_agents=10,
+            ga_generations=4,
+            dispatch_drones=4,
+            dispatch_episodes=4,
+            dispatch_steps=40,
+        ),
     },
 }
 """Notebook (file stem) -> profile -> that notebook's sizes."""
