@@ -71,7 +71,7 @@ from dronelib.common.checks import (
     check_int,
 )
 from dronelib.env.maps import GridMap, as_map
-from dronelib.env.moves import N_ACTIONS, NOOP, check_p_act, realized_action
+from dronelib.env.moves import N_ACTIONS, NOOP, OUTCOMES, check_p_act
 
 REWARD_TERMS = ("deliver", "pick", "refuel", "move")
 
@@ -168,6 +168,9 @@ class DeliveryEnv:
         self.grid = grid
         self.n_agents = self.config.n_agents
         self._next_cell = grid.next_cell
+        # (cell, intended action, outcome slot) -> the cell reached, flat: one gather per step
+        # instead of the realized action and then the next cell.
+        self._move_cell = grid.next_cell[:, OUTCOMES].reshape(-1)
         self._station = grid.fuel.reshape(-1)
         self._free_flat = grid.free_cells[:, 1] * grid.width + grid.free_cells[:, 0]
         self.rng = np.random.default_rng(seed)
@@ -401,12 +404,15 @@ class DeliveryEnv:
             draws = self.rng.random(shape)
         elif np.shape(draws) != shape:
             raise ValueError(f"draws must have shape {shape}, got {np.shape(draws)}")
-        real = realized_action(actions, draws, cfg.p_act)
-        new = self._next_cell[self.cell, real]
+        # The outcome slot as in moves.realized_action (intended, first or second drift).
+        index = self.cell * (3 * N_ACTIONS) + 3 * actions
+        index += draws >= cfg.p_act
+        index += draws >= cfg.p_act + (1.0 - cfg.p_act) / 2.0
+        new = self._move_cell.take(index)
         fuel = self.fuel - (new != self.cell) if cfg.fuel_limit else self.fuel.copy()
-        at_station = self._station[new]
+        at_station = self._station.take(new)
         refuel = at_station & (fuel < cfg.f_max)
-        fuel[at_station] = cfg.f_max
+        np.putmask(fuel, at_station, cfg.f_max)
         pick = ~self.picked & (new == self.task_packet)
         deliver = self.picked & ~self.delivered & (new == self.task_dest)
         self.cell, self.fuel = new, fuel
