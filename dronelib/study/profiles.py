@@ -289,8 +289,8 @@ PROFILES = {
             ga_max_agents=30,
             ga_generations=GAConfig.generations,
             dispatch_drones=10,
-            dispatch_episodes=20,
-            dispatch_steps=500,
+            dispatch_episodes=30,
+            dispatch_steps=200,
         ),
         "smoke": ScalingSizes(
             fleet_sizes=(2, 10, 30),

@@ -547,9 +547,19 @@ def continuous_rows(
     ``dispatchers``: name -> ``(dispatch, policy)``: a dispatcher or its name in
     ``dispatch.DISPATCHERS``, and the policy flying the drones (None: ``ExactPolicy``). Every
     dispatcher sees the same arrivals at a rate (one seed per rate); one ``ExactTables`` cache
-    serves all runs.
+    serves all runs, filled with every task of the map up front when the runs' expected
+    arrivals exceed a quarter of them.
     """
     tables = ExactTables(config.with_(shared_cells=True))
+    grid = tables.config.grid
+    free = grid.free_cells[:, 1] * grid.width + grid.free_cells[:, 0]
+    packets, dests = (a.reshape(-1) for a in np.meshgrid(free, free, indexing="ij"))
+    packets, dests = packets[packets != dests], dests[packets != dests]
+    # Solving tasks as they come costs a backward induction per dispatch event that meets a
+    # new one; when the arrivals will meet a good share of all tasks anyway, solving them all
+    # in large chunks up front is cheaper (same values).
+    if sum(rates) * steps * episodes > packets.size / 4:
+        tables.rows(packets, dests)
     jobs = [(rate, name) for rate in rates for name in dispatchers]
     rows = []
     for rate, name in progress(jobs, desc="continuous operation") if progress else jobs:
