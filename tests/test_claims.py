@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dronelib.common.stats import mean_ci95
 from dronelib.study import claims, per
 from dronelib.study.claims import Verdict
 from dronelib.study.results import VERDICTS
@@ -538,6 +539,94 @@ def test_c12_checks_its_inputs():
         c12(10.0, (8.0, 8.5, 9.0))
 
 
+# ------------------------------------------------------------------------- C4, C6, C7
+def c4(ratios, n_seeds=3):
+    pairs = {n: (0.8, 0.7, 0.9) for n in ratios if n > 1}
+    gains = {n: (0.0, -0.1, 0.1) for n in pairs}
+    updates = {n: 1e6 for n in ratios}
+    return claims.c4_verdict(
+        ratios=ratios, decomposition=pairs, gains=gains, n_seeds=n_seeds, updates=updates
+    )
+
+
+def test_c4_branches():
+    good, fair, poor = (0.95, 0.92, 0.98), (0.8, 0.7, 0.9), (0.5, 0.4, 0.6)
+    assert c4({1: good, 2: good, 3: good, 4: good}).verdict == "reproduced"
+    assert c4({1: good, 2: poor, 3: poor, 4: poor}).verdict == "partly"  # one drone count
+    assert c4({1: fair, 2: fair, 3: fair, 4: fair}).verdict == "partly"  # all >= 0.75
+    v = c4({1: fair, 2: fair, 3: poor, 4: fair})
+    assert v.verdict == "not reproduced"
+    assert (v.ours, v.ci95, v.details["worst"]) == (0.5, (0.4, 0.6), 3)
+    edge = c4({1: (0.9, 0.8, 1.0), 2: (0.9, 0.8, 1.0)})  # exactly the bar is in (inclusive)
+    assert edge.verdict == "reproduced"
+    assert "2 drones: 0.900 [0.800, 1.000] (decomposition alone 0.800" in edge.note
+
+
+def test_c4_one_seed_and_inputs():
+    assert c4({1: (0.95, 0.95, 0.95)}, n_seeds=1).verdict == "partly"
+    with pytest.raises(ValueError, match="ratios must map"):
+        claims.c4_verdict(ratios={}, decomposition={}, gains={}, n_seeds=3, updates={})
+    with pytest.raises(ValueError, match=r"ratios\[2\] must have lo <= mean"):
+        c4({2: (0.5, 0.6, 0.7)})
+    with pytest.raises(ValueError, match="same drone counts"):
+        claims.c4_verdict(
+            ratios={2: (0.5, 0.4, 0.6)},
+            decomposition={2: (0.5, 0.4, 0.6)},
+            gains={3: (0.0, -0.1, 0.1)},
+            n_seeds=3,
+            updates={2: 1},
+        )
+
+
+def c6(at_paper, final, joint, gain=(0.0, -0.1, 0.1), n_seeds=3):
+    return claims.c6_verdict(
+        correction_at_paper=at_paper,
+        correction_final=final,
+        joint_final=joint,
+        gain=gain,
+        decomposition=0.33,
+        budget=3e6,
+        n_seeds=n_seeds,
+    )
+
+
+def test_c6_branches():
+    fails = (-1.0, -1.5, -0.5)
+    good = (0.92, 0.9, 0.95)
+    assert c6(good, good, fails).verdict == "reproduced"
+    assert c6(good, good, (0.6, 0.4, 0.8)).verdict == "not reproduced"  # joint DQN does not fail
+    low = (0.3, 0.2, 0.4)
+    assert c6(low, low, fails).verdict == "partly"  # beats joint DQN, no loss to the decomposition
+    assert c6(low, low, fails, gain=(-0.1, -0.2, -0.05)).verdict == "not reproduced"
+    assert c6(low, (0.3, -0.5, 0.4), fails).verdict == "not reproduced"  # overlaps the joint DQN
+    v = c6(None, low, fails)  # the budget ended before 2e6
+    assert v.verdict == "partly" and "at the end (3e+06)" in v.note and v.ours == 0.3
+    assert c6(good, good, fails, n_seeds=1).verdict == "partly"
+    with pytest.raises(ValueError, match="joint_final"):
+        c6(good, good, (0.1, 0.2, 0.0))
+
+
+def c7(at_paper, final, gain, budget=3e6):
+    return claims.c7_verdict(
+        correction_at_paper=at_paper,
+        correction_final=final,
+        gain=gain,
+        decomposition=0.2,
+        budget=budget,
+        n_seeds=3,
+    )
+
+
+def test_c7_branches():
+    up, flat = (0.1, 0.05, 0.2), (0.0, -0.1, 0.1)
+    assert c7((0.95, 0.9, 1.0), (0.95, 0.9, 1.0), up, budget=4e7).verdict == "reproduced"
+    assert c7(None, (0.95, 0.9, 1.0), flat).verdict == "reproduced"  # converged sooner
+    v = c7(None, (0.3, 0.2, 0.4), up)
+    assert v.verdict == "partly" and "12x short of the paper's 3.5e7" in v.note
+    assert c7(None, (0.3, 0.2, 0.4), flat).verdict == "not reproduced"
+    assert c7(None, (0.3, 0.2, 0.4), (0.05, 0.0, 0.1)).verdict == "not reproduced"  # touches 0
+
+
 def test_every_rule_returns_a_known_verdict():
     verdicts = {
         c1([100], [300]).verdict,
@@ -641,6 +730,64 @@ def test_results_03_per(results_dir):
     if not decided:
         v = dataclasses.replace(v, verdict=recorded["C5"]["verdict"])
     assert_same(v, recorded["C5"])
+
+
+def test_results_04_correction(results_dir):
+    data = load(results_dir, "04_correction")
+    metrics, recorded = data["metrics"], data["claims"]
+    settings, base = metrics["settings"], metrics["base_5x5"]
+
+    def triple(entry):
+        return (entry["mean"], *entry["ci95"])
+
+    def curve_at(key, x):
+        curve = metrics["curves"][key]
+        if min(xs[-1] for xs in curve["bellman_updates"]) < x:
+            return None
+        values = [
+            float(np.interp(x, xs, ys))
+            for xs, ys in zip(curve["bellman_updates"], curve["ratio_to_optimum"], strict=True)
+        ]
+        return mean_ci95(values)
+
+    n_seeds = len(data["seeds"])
+    v = claims.c4_verdict(
+        ratios={
+            1: mean_ci95(base["exact_ratio"]["values"]),
+            **{n: triple(settings[f"5x5_n{n}"]["final_ratio"]) for n in (2, 3, 4)},
+        },
+        decomposition={
+            n: triple(settings[f"5x5_n{n}"]["decomposition"]["exact_ratio"]) for n in (2, 3, 4)
+        },
+        gains={n: triple(settings[f"5x5_n{n}"]["gain"]) for n in (2, 3, 4)},
+        n_seeds=n_seeds,
+        updates={
+            1: base["bellman_updates"],
+            **{n: settings[f"5x5_n{n}"]["bellman_updates"] for n in (2, 3, 4)},
+        },
+    )
+    assert_same(v, recorded["C4"])
+    three = settings["10x10_n3"]
+    v = claims.c6_verdict(
+        correction_at_paper=curve_at("10x10_n3", 2e6),
+        correction_final=triple(three["final_ratio"]),
+        joint_final=triple(settings["10x10_n3_joint"]["final_ratio"]),
+        gain=triple(three["gain"]),
+        decomposition=three["decomposition"]["exact_ratio"]["mean"],
+        budget=three["bellman_updates"],
+        n_seeds=n_seeds,
+    )
+    assert_same(v, recorded["C6"])
+    five = settings["10x10_n5"]
+    v = claims.c7_verdict(
+        correction_at_paper=curve_at("10x10_n5", 3.5e7),
+        correction_final=triple(five["final_ratio"]),
+        gain=triple(five["gain"]),
+        decomposition=five["decomposition"]["exact_ratio"]["mean"],
+        budget=five["bellman_updates"],
+        n_seeds=n_seeds,
+    )
+    assert_same(v, recorded["C7"])
 
 
 def test_results_05_curriculum(results_dir):

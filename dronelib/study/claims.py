@@ -353,8 +353,8 @@ def c5_verdict(
 
 
 # -------------------------------------------------------------------- 04: C4, C6, C7
-def _by_drones(name: str, value) -> dict:
-    if not isinstance(value, Mapping) or not value:
+def _by_drones(name: str, value, allow_empty: bool = False) -> dict:
+    if not isinstance(value, Mapping) or not (value or allow_empty):
         raise ValueError(f"{name} must map drone counts to (mean, lo, hi), got {value!r}")
     return {n: _mean_interval(f"{name}[{n!r}]", v) for n, v in value.items()}
 
@@ -374,8 +374,8 @@ def c4_verdict(*, ratios, decomposition, gains, n_seeds, updates) -> Verdict:
     is the smallest mean ratio over the drone counts.
     """
     ratios = _by_drones("ratios", ratios)
-    decomposition = _by_drones("decomposition", decomposition)
-    gains = _by_drones("gains", gains)
+    decomposition = _by_drones("decomposition", decomposition, allow_empty=True)
+    gains = _by_drones("gains", gains, allow_empty=True)
     if not set(decomposition) <= set(ratios) or set(gains) != set(decomposition):
         raise ValueError("decomposition and gains must have the same drone counts, within ratios'")
     n_seeds = check_int("n_seeds", n_seeds, 1)
