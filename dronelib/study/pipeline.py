@@ -369,6 +369,17 @@ BENCHMARK_ROWS = {
     "hungarian_q_10_agents_s": ("Hungarian on the network's Q, 10 drones", "s", "{:.3g}"),
     "inference_10_agents_ms": ("joint decision, 10 drones", "ms", "{:.3g}"),
     "inference_1000_agents_ms": ("joint decision, 1000 drones", "ms", "{:.3g}"),
+    "inference_10000_agents_ms": ("joint decision, 10,000 drones (target 30)", "ms", "{:.3g}"),
+    "hungarian_q_1000_agents_s": (
+        "Hungarian on the network's Q, 1000 drones, value matrix included (target 2)",
+        "s",
+        "{:.3g}",
+    ),
+    "env_agent_steps_per_s_10000": (
+        "delivery env, 10,000 drones, shared cells (goal 20M)",
+        "agent-steps/s",
+        "{:,.0f}",
+    ),
 }
 
 
