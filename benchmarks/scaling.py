@@ -3,11 +3,12 @@ the batched env's throughput at 10,000 drones (issue #13, notebook 07).
 
 Three measurements on the 10x10 template with ``shared_cells=True`` (its 90 free cells hold
 only 30 drones on distinct cells), the study's drone network being PPO's actor
-(``models/ppo_seed0.pt``, notebook 05), torch on one thread:
+(``models/ppo_seed0.pt``, notebook 05), torch on one thread unless said:
 
 1. **Inference**: the median latency of one greedy joint decision (encode, forward pass, mask,
    argmax: ``QPolicy.act`` via ``study.assignment.decision_latency_ms``) for 10,000 drones in
-   one episode (target <= 30 ms).
+   one episode (target <= 30 ms), on ``--threads`` torch threads (default: every core; the key
+   ``inference_10000_agents_ms``) and on one (``inference_10000_agents_1_thread_ms``).
 2. **Hungarian on Q, 1000 drones and 1000 packets**: the network's ``max_a Q(s0, a)`` matrix
    (``study.scaling.q_value_matrix``: one batched forward pass over the distinct (start cell,
    task) pairs) plus ``linear_sum_assignment``; the median over ``--fleets`` random fleets, and
@@ -16,11 +17,13 @@ only 30 drones on distinct cells), the study's drone network being PPO's actor
    valid actions and autoreset, as ``benchmarks/env_throughput.py`` drives it, for batch 1 x
    10,000 drones and batch 100 x 100; the best of ``REPEATS`` timed runs each.
 
-Writes ``inference_10000_agents_ms``, ``hungarian_q_1000_agents_s``,
+Writes ``inference_10000_agents_ms``, ``inference_10000_agents_1_thread_ms``,
+``hungarian_q_1000_agents_s``,
 ``env_agent_steps_per_s_10000`` and a ``scaling`` block into ``results/benchmarks.json``
 (read-modify-write: other keys are kept). About half a minute.
 
-Run: ``python benchmarks/scaling.py [--fleets 5] [--seconds 1.5] [--model PATH] [--out PATH]``
+Run: ``python benchmarks/scaling.py [--fleets 5] [--seconds 1.5] [--threads N] [--model PATH]
+[--out PATH]``
 """
 
 from __future__ import annotations
@@ -114,6 +117,12 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=1.5, help="per env throughput figure")
     parser.add_argument("--repeat", type=int, default=50, help="decisions timed (median)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=len(os.sched_getaffinity(0)),
+        help="torch threads of the 10,000-drone decision (default: every core; 1 is also timed)",
+    )
     parser.add_argument("--model", type=Path, default=ppo_model_path(ROOT, 0))
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
@@ -124,11 +133,21 @@ def main() -> None:
     obs = meta["obs"]
 
     cfg = DeliveryConfig(MAP, n_agents=INFERENCE_AGENTS, shared_cells=True)
-    inference_ms = decision_latency_ms(q_network, cfg, obs, episodes=1, repeat=args.repeat)
-    print(
-        f"one joint decision, {INFERENCE_AGENTS:,} drones ({args.model.name}, obs {obs!r}, "
-        f"1 thread): {inference_ms:.2f} ms (median of {args.repeat}; target <= 30 ms)"
-    )
+    # A decision for a whole fleet may use every core of the machine; the one-thread figure is
+    # kept beside it (the forward pass is about 85% of the time).
+    inference = {}
+    for threads in sorted({1, args.threads}):
+        torch.set_num_threads(threads)
+        inference[threads] = decision_latency_ms(
+            q_network, cfg, obs, episodes=1, repeat=args.repeat
+        )
+        print(
+            f"one joint decision, {INFERENCE_AGENTS:,} drones ({args.model.name}, obs {obs!r}, "
+            f"{threads} thread(s)): {inference[threads]:.2f} ms (median of {args.repeat}; "
+            "target <= 30 ms)"
+        )
+    torch.set_num_threads(1)
+    inference_ms = inference[args.threads]
 
     hungarian = measure_hungarian_q(q_network, obs, args.fleets, args.seed)
     print(
@@ -155,12 +174,14 @@ def main() -> None:
         args.out,
         {
             "inference_10000_agents_ms": inference_ms,
+            "inference_10000_agents_1_thread_ms": inference[1],
             "hungarian_q_1000_agents_s": hungarian["total_s"],
             "env_agent_steps_per_s_10000": best,
             "scaling": {
                 "hungarian_q_1000_agents": hungarian,
                 "env_10000_agents": env_rows,
                 "inference_repeat": args.repeat,
+                "inference_threads": args.threads,
                 "threads": torch.get_num_threads(),
                 "nproc": len(os.sched_getaffinity(0)),
                 "date": datetime.date.today().isoformat(),

@@ -369,7 +369,16 @@ BENCHMARK_ROWS = {
     "hungarian_q_10_agents_s": ("Hungarian on the network's Q, 10 drones", "s", "{:.3g}"),
     "inference_10_agents_ms": ("joint decision, 10 drones", "ms", "{:.3g}"),
     "inference_1000_agents_ms": ("joint decision, 1000 drones", "ms", "{:.3g}"),
-    "inference_10000_agents_ms": ("joint decision, 10,000 drones (target 30)", "ms", "{:.3g}"),
+    "inference_10000_agents_ms": (
+        "joint decision, 10,000 drones, every core (target 30)",
+        "ms",
+        "{:.3g}",
+    ),
+    "inference_10000_agents_1_thread_ms": (
+        "joint decision, 10,000 drones, 1 thread",
+        "ms",
+        "{:.3g}",
+    ),
     "hungarian_q_1000_agents_s": (
         "Hungarian on the network's Q, 1000 drones, value matrix included (target 2)",
         "s",
