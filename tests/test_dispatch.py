@@ -408,3 +408,37 @@ def test_exact_dispatch_delivers_and_is_no_worse_than_greedy():
         assert h.delivered.sum() > 0 and (h.mean_delivery_time[h.delivered > 0] >= 1).all()
     assert sum(h.delivered.sum() for h in exact) >= sum(g.delivered.sum() for g in greedy)
     assert sum(h.lost.sum() for h in exact) <= sum(g.lost.sum() for g in greedy)
+
+
+def test_recorded_states_and_the_queue_agree_with_the_log():
+    cfg = DeliveryConfig("delivery_5x5", n_agents=3)
+    plain = simulate(cfg, 2, 30, 0.3, dispatch="greedy_nearest", seed=4)
+    result = simulate(cfg, 2, 30, 0.3, dispatch="greedy_nearest", seed=4, record=True)
+    assert len(result.states) == 31 and plain.states is None
+    np.testing.assert_array_equal(result.delivered, plain.delivered)  # recording changes nothing
+    for episode in (0, 1):
+        end = result.queue_at(30, episode)
+        mine = result.packet_episode == episode
+        assert end["waiting"].size == result.waiting[episode]
+        assert end["delivered"].size == result.delivered[episode]
+        assert end["in_flight"].size == result.in_flight[episode]
+        assert end["lost"] == result.lost[episode]
+        assert sum(result.queue_at(0, episode)[k].size for k in ("waiting", "in_flight")) == int(
+            (mine & (result.packet_arrived == 0)).sum()
+        )
+
+
+def test_dispatch_explorer_plays_a_run():
+    from dronelib.viz import widgets
+
+    box = widgets.dispatch_explorer(DeliveryConfig("delivery_5x5", n_agents=3), 0.3, 20, seed=1)
+    c = box.controls
+    assert c["image"].value and "waiting" in c["status"].value
+    c["step"].value = c["step"].max
+    last = box.run["result"].queue_at(20)
+    assert f"waiting <b>{last['waiting'].size}</b>" in c["status"].value
+    assert c["dispatcher"].value == "greedy_nearest"
+    c["dispatcher"].value = "hungarian_exact"
+    assert c["step"].value == 0 and c["image"].value
+    with pytest.raises(ValueError, match="dispatchers"):
+        widgets.dispatch_explorer(dispatchers={})

@@ -50,7 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from dronelib.common.checks import check_float, check_indices, check_int
+from dronelib.common.checks import check_bool, check_float, check_indices, check_int
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.moves import NOOP
 from dronelib.solve.single_drone import SingleDroneModel
@@ -197,6 +197,28 @@ class DispatchResult:
     """(P,) ``WAITING``, ``IN_FLIGHT`` or ``DELIVERED`` at the end."""
     final_state: dict
     """``DeliveryEnv.get_state()`` at the end."""
+    states: list | None = None
+    """With ``simulate(record=True)``: ``DeliveryEnv.get_state()`` after each step's dispatch
+    (``states[t]``, before its move) and at the end (``states[steps]``); else None."""
+
+    def queue_at(self, t: int, episode: int = 0) -> dict:
+        """Episode ``episode``'s packets after step ``t``'s dispatch: ``waiting`` (arrived, no
+        drone yet), ``in_flight`` (assigned, not delivered) and ``delivered`` packet ids, and the
+        ``lost`` drones so far (from ``states``, when recorded)."""
+        mine = self.packet_episode == episode
+        arrived = mine & (self.packet_arrived <= t)
+        assigned = arrived & (self.packet_assigned >= 0) & (self.packet_assigned <= t)
+        delivered = assigned & (self.packet_delivered >= 0) & (self.packet_delivered <= t)
+        out = {
+            "waiting": np.flatnonzero(arrived & ~assigned),
+            "in_flight": np.flatnonzero(assigned & ~delivered),
+            "delivered": np.flatnonzero(delivered),
+        }
+        if self.states is not None:
+            out["lost"] = int(
+                (self.states[min(t, len(self.states) - 1)]["fuel"][episode] == 0).sum()
+            )
+        return out
 
 
 def simulate(
@@ -209,6 +231,7 @@ def simulate(
     every: int = 1,
     seed=None,
     tables: ExactTables | None = None,
+    record: bool = False,
 ) -> DispatchResult:
     """Continuous operation of ``batch_size`` independent episodes for ``steps`` steps (module
     docstring).
@@ -219,13 +242,15 @@ def simulate(
     ``policy``: any object with ``act(env) -> (B, n)`` actions; None: ``ExactPolicy``.
     ``seed`` seeds two independent streams, one for the env (starts, drift) and one for the
     arrivals, so two dispatchers on one seed see the same packets. ``tables``: an
-    ``ExactTables`` of the config to reuse its cache across calls.
+    ``ExactTables`` of the config to reuse its cache across calls. ``record`` keeps every
+    step's state (``DispatchResult.states``, for ``viz.widgets.dispatch_explorer``).
     """
     config = config.with_(shared_cells=True)
     batch_size = check_int("batch_size", batch_size, 1)
     steps = check_int("steps", steps, 0)
     rate = check_float("rate", rate, 0.0, float("inf"))
     every = check_int("every", every, 1)
+    check_bool("record", record)
     if isinstance(dispatch, str):
         if dispatch not in DISPATCHERS:
             raise ValueError(f"dispatch must be one of {sorted(DISPATCHERS)}, got {dispatch!r}")
@@ -247,6 +272,7 @@ def simulate(
     n_free = free.size
     log = _PacketLog()
     carrying = np.full((batch_size, config.n_agents), -1, np.int64)  # packet id held by a drone
+    states = [] if record else None
 
     for t in range(steps):
         counts = arrivals.poisson(rate, size=batch_size)
@@ -258,6 +284,8 @@ def simulate(
             log.add(np.repeat(np.arange(batch_size), counts), free[cell], free[dest], t)
         if t % every == 0:
             _dispatch_event(env, log, carrying, dispatch, tables, t)
+        if record:
+            states.append(env.get_state())
         actions = np.where(env.active(), np.asarray(policy.act(env)), NOOP)
         before = env.delivered.copy()
         env.step(actions.astype(np.int64))
@@ -267,7 +295,11 @@ def simulate(
             log.status[ids] = DELIVERED
             log.delivered[ids] = t + 1
             carrying[done] = -1
-    return log.result(steps, batch_size, env)
+    result = log.result(steps, batch_size, env)
+    if record:
+        states.append(env.get_state())
+        result.states = states
+    return result
 
 
 def _dispatch_event(env, log, carrying, dispatch, tables, t: int) -> None:

@@ -380,3 +380,87 @@ def correction_explorer(policies: dict, config: DeliveryConfig, seed: int = 0) -
     box.controls = c
     box.episode = episode
     return box
+
+
+def dispatch_explorer(
+    config: DeliveryConfig | None = None,
+    rate: float = 0.1,
+    steps: int = 100,
+    seed: int = 0,
+    dispatchers=None,
+) -> W.VBox:
+    """Play one run of continuous operation (``assign.dispatch.simulate``, the exact policy
+    flying) and show the queue: waiting packets are grey squares, drones carry their assigned
+    packets as in ``draw_delivery``. ``dispatchers``: {label: dispatcher or name} (default: every
+    one in ``DISPATCHERS``); the arrival rate and the seed draw a new run."""
+    from dronelib.assign.dispatch import DISPATCHERS, ExactTables, simulate
+
+    base = DeliveryConfig("delivery_10x10", n_agents=10) if config is None else config
+    base = base.with_(shared_cells=True)
+    dispatchers = dict(DISPATCHERS) if dispatchers is None else dict(dispatchers)
+    if not dispatchers:
+        raise ValueError("dispatchers must name at least one dispatcher")
+    style = {"description_width": "70px"}
+    c = {
+        "dispatcher": W.Dropdown(options=list(dispatchers), description="dispatch", style=style),
+        "rate": W.FloatSlider(rate, min=0.0, max=1.0, step=0.05, description="rate", style=style),
+        "seed": W.IntText(seed, description="seed", style=style),
+        "play": W.Play(value=0, min=0, max=0, interval=300, description="play"),
+        "step": W.IntSlider(0, min=0, max=0, description="step", style=style),
+        "image": W.Image(format="png"),
+        "status": W.HTML(),
+    }
+    c["rate"].continuous_update = False
+    W.jslink((c["play"], "value"), (c["step"], "value"))
+    tables = ExactTables(base)  # shared by every run: each task is solved once
+    run = {}
+
+    def show(_=None):
+        result, env = run["result"], run["env"]
+        k = min(int(c["step"].value), result.steps)
+        env.set_state(result.states[k])
+        queue = result.queue_at(k)
+        fig = Figure(figsize=(5.6, 5.0))
+        ax = fig.subplots()
+        render.draw_delivery(ax, env, title=f"{c['dispatcher'].value}, t = {k}")
+        cells = result.packet_cell[queue["waiting"]]
+        if cells.size:
+            y, x = np.divmod(cells, base.grid.width)
+            ax.scatter(x, y, marker="s", s=60, color="0.55", edgecolor="black", zorder=6)
+        c["image"].value = _png(fig)
+        c["status"].value = (
+            f"step {k}/{result.steps} &nbsp; waiting <b>{queue['waiting'].size}</b> &nbsp; "
+            f"in flight {queue['in_flight'].size} &nbsp; delivered {queue['delivered'].size} "
+            f"&nbsp; drones lost to fuel {queue['lost']}/{base.n_agents} &nbsp; (run: "
+            f"{result.deliveries_per_100[0]:.1f} deliveries per 100 steps)"
+        )
+
+    def new_run(_=None):
+        result = simulate(
+            base,
+            1,
+            steps,
+            float(c["rate"].value),
+            dispatch=dispatchers[c["dispatcher"].value],
+            seed=int(c["seed"].value),
+            tables=tables,
+            record=True,
+        )
+        run.update(result=result, env=DeliveryEnv(base, 1, seed=0))
+        _rewind(c, result.steps, show)
+
+    for name in ("dispatcher", "rate", "seed"):
+        c[name].observe(new_run, names="value")
+    c["step"].observe(show, names="value")
+    new_run()
+    box = W.VBox(
+        [
+            W.HBox([c["dispatcher"], c["rate"], c["seed"]]),
+            W.HBox([c["play"], c["step"]]),
+            c["status"],
+            c["image"],
+        ]
+    )
+    box.controls = c
+    box.run = run
+    return box
