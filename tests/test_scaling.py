@@ -206,3 +206,29 @@ def test_continuous_rows_with_every_task_solved_up_front_match_simulate():
     direct = simulate(cfg, 4, 40, 1.0, dispatch="hungarian_exact", seed=[2, 1000])
     for metric in ("deliveries_per_100", "waiting", "lost"):
         assert rows[0][metric]["mean"] == pytest.approx(getattr(direct, metric).mean())
+
+
+def test_ga_dispatcher_hands_out_only_worthwhile_pairs_and_matches_hungarian_on_small_cases():
+    from dronelib.assign.dispatch import ExactTables, hungarian_exact, simulate
+
+    cfg = DeliveryConfig("delivery_5x5", n_agents=3, shared_cells=True)
+    tables = ExactTables(cfg)
+    rng = np.random.default_rng(0)
+    free = cfg.grid.free_cells[:, 1] * cfg.grid.width + cfg.grid.free_cells[:, 0]
+    ga = scaling.GADispatcher()
+    for k, m in ((3, 2), (2, 3), (3, 3), (1, 4)):
+        idle = rng.choice(free, k)
+        fuel = rng.integers(1, cfg.f_max + 1, k)
+        packets = rng.choice(free, m, replace=False)
+        dests = np.array([rng.choice(free[free != p]) for p in packets])
+        drone, packet = ga(idle, fuel, packets, dests, tables)
+        assert np.unique(drone).size == drone.size and np.unique(packet).size == packet.size
+        rows = tables.rows(packets, dests)
+        values = tables.values[rows[packet], 0, fuel[drone], idle[drone]]
+        assert (values > 0).all() and (idle[drone] != packets[packet]).all()
+        # With at most 4 x 4 pairs the GA finds the optimum the Hungarian method finds.
+        hd, hp = hungarian_exact(idle, fuel, packets, dests, tables)
+        best = tables.values[rows[hp], 0, fuel[hd], idle[hd]].sum()
+        assert values.sum() == pytest.approx(best)
+    result = simulate(cfg, 2, 30, 0.3, dispatch=ga, seed=1, tables=tables)
+    assert result.delivered.sum() > 0

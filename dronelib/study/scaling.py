@@ -531,6 +531,36 @@ def _summary(values: np.ndarray) -> dict:
     return {"mean": mean, "ci95": [lo, hi], "episodes": int(finite.size)}
 
 
+@dataclass
+class GADispatcher:
+    """Dispatcher (``dronelib.assign.dispatch``'s signature) by the paper's GA with a noise-free
+    fitness (``evolve_on_values``) on the same exact values ``hungarian_exact`` uses: each new
+    task's value from the idle drone's cell and fuel. The (idle drones x waiting packets) matrix
+    is padded square with "stay idle" / "keep waiting" entries worth 0; a pair the GA makes is
+    handed out only when its task is worth > 0 and the packet is not on the drone's cell, so a
+    permutation's fitness is the sum of its pairs' values clipped at 0."""
+
+    config: GAConfig = field(default_factory=GAConfig)
+
+    def __call__(self, idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
+        idle_cells = np.asarray(idle_cells, np.int64)
+        idle_fuel = np.asarray(idle_fuel, np.int64)
+        packet_cells = np.asarray(packet_cells, np.int64)
+        rows = tables.rows(packet_cells, dest_cells)
+        values = tables.values[rows[None, :], 0, idle_fuel[:, None], idle_cells[:, None]]
+        allowed = (idle_cells[:, None] != packet_cells[None, :]) & (values > 0)
+        k, m = values.shape
+        square = np.zeros((max(k, m), max(k, m)))
+        square[:k, :m] = np.where(allowed, values, 0.0)
+        perm = evolve_on_values(square, self.config).perm
+        drone = np.arange(k)
+        packet = perm[:k]
+        keep = packet < m
+        drone, packet = drone[keep], packet[keep]
+        keep = allowed[drone, packet]
+        return drone[keep].astype(np.int64), packet[keep].astype(np.int64)
+
+
 def continuous_rows(
     config: DeliveryConfig,
     rates,
