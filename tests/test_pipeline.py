@@ -357,3 +357,38 @@ def test_render_benchmarks_shows_the_stacked_speedups(tmp_path):
     text = render_benchmarks(tmp_path)
     assert "| 36 rendezvous DQNs in lockstep vs one at a time, hidden 16 | 6.56 | x |" in text
     assert "| delivery env, best batch size | 1,000,000 | agent-steps/s |" in text
+
+
+def test_render_scaling_tables(tmp_path):
+    results = tmp_path / "results"
+    results.mkdir()
+    assert study.render_scaling(results) == "Notebook 07 has not been run yet."
+    interval = {"mean": 2.0, "ci95": [1.5, 2.5], "episodes": 4}
+    metrics = {
+        "fleet_seeds": 3,
+        "fleet_size": [
+            {"n_agents": 10, "method": "greedy_nearest", "seconds": [0.001, 0, 0.002],
+             "fraction": [0.9, 0.8, 1.0], "runs": 3},
+            {"n_agents": 10000, "method": "greedy_nearest", "seconds": [0.2, 0.1, 0.3],
+             "fraction": [None, None, None], "runs": 3},
+            {"n_agents": 10, "method": "hungarian_exact", "seconds": [0.1, 0.05, 0.15],
+             "fraction": [1.0, 1.0, 1.0], "runs": 3},
+        ],
+        "continuous_operation": [
+            {"rate": 0.1, "dispatcher": "ga", "deliveries_per_100": interval,
+             "mean_delivery_time": {"mean": None, "ci95": None, "episodes": 0},
+             "waiting": interval, "lost": interval},
+        ],
+    }  # fmt: skip
+    path = results / "07_scaling.json"
+    head = {"notebook": "07_scaling", "profile": "smoke", "seeds": [0], "wall_s": 1.0, "claims": {}}
+    path.write_text(json.dumps({**head, "metrics": metrics}))
+    text = study.render_scaling(results)
+    assert "| drones | greedy nearest | Hungarian on exact values |" in text
+    assert "| 10 | 0.001 s / 0.900 | 0.1 s / 1.000 |" in text
+    assert "| 10,000 | 0.2 s | - |" in text
+    assert "| 0.1 | ga | 2 (1.5 to 2.5) | n/a | 2 (1.5 to 2.5) | 2 (1.5 to 2.5) |" in text
+    del metrics["continuous_operation"]
+    path.write_text(json.dumps({**head, "metrics": metrics}))
+    with pytest.raises(CorruptFileError, match="metrics are malformed"):
+        study.render_scaling(results)

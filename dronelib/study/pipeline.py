@@ -516,6 +516,85 @@ def render_policy(results_dir) -> str:
     return "\n".join(lines) if lines else "Notebooks 05 and 06 have not been run yet."
 
 
+SCALING_START, SCALING_END = "<!-- scaling:start -->", "<!-- scaling:end -->"
+SCALING_METHODS = {
+    "greedy_nearest": "greedy nearest",
+    "hungarian_q": "Hungarian on Q",
+    "hungarian_exact": "Hungarian on exact values",
+    "ga": "GA (paper)",
+    "ga_noise_free": "GA, noise-free fitness",
+    "policy_optimal": "best for the policy (the reference)",
+}
+DISPATCH_COLUMNS = (
+    ("deliveries_per_100", "deliveries / 100 steps"),
+    ("mean_delivery_time", "steps, arrival to delivery"),
+    ("waiting", "waiting at the end"),
+    ("lost", "drones lost to fuel"),
+)
+
+
+def _interval(entry: dict) -> str:
+    if entry.get("mean") is None:
+        return "n/a"
+    lo, hi = entry["ci95"]
+    return f"{entry['mean']:.3g} ({lo:.3g} to {hi:.3g})"
+
+
+def render_scaling(results_dir) -> str:
+    """Notebook 07's fleet-size table (decision time and quality by method) and its
+    continuous-operation table (``07_scaling.json``, metrics ``fleet_size`` and
+    ``continuous_operation``)."""
+    path = check_results_dir(results_dir) / "07_scaling.json"
+    if not path.exists():
+        return "Notebook 07 has not been run yet."
+    try:
+        metrics = read_results_file(path)["metrics"]
+        fleet, continuous = metrics["fleet_size"], metrics["continuous_operation"]
+        methods = [m for m in SCALING_METHODS if any(r["method"] == m for r in fleet)]
+        sizes = sorted({int(r["n_agents"]) for r in fleet})
+        cells = {(int(r["n_agents"]), r["method"]): r for r in fleet}
+        lines = [
+            f"Assignment against fleet size (`{path.name}`, metric `fleet_size`): mean decision "
+            "time, then the expected return as a fraction of the best assignment for the same "
+            f"policy, over {metrics.get('fleet_seeds', '?')} random fleets each (- : not run at "
+            "that size).",
+            "",
+            "| drones | " + " | ".join(SCALING_METHODS[m] for m in methods) + " |",
+            "|---|" + "---|" * len(methods),
+        ]
+        for n in sizes:
+            row = []
+            for m in methods:
+                r = cells.get((n, m))
+                if r is None:
+                    row.append("-")
+                    continue
+                text = f"{r['seconds'][0]:.3g} s"
+                if r.get("fraction") and r["fraction"][0] is not None:
+                    text += f" / {r['fraction'][0]:.3f}"
+                row.append(text)
+            lines.append(f"| {n:,} | " + " | ".join(row) + " |")
+        lines += [
+            "",
+            "Continuous operation (metric `continuous_operation`): mean over episodes with the 95% "
+            "interval.",
+            "",
+            "| packets per step | dispatcher | "
+            + " | ".join(c for _, c in DISPATCH_COLUMNS)
+            + " |",
+            "|---|---|" + "---|" * len(DISPATCH_COLUMNS),
+        ]
+        for r in continuous:
+            values = " | ".join(_interval(r[key]) for key, _ in DISPATCH_COLUMNS)
+            lines.append(f"| {r['rate']:g} | {r['dispatcher']} | {values} |")
+    except CorruptFileError:
+        raise
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError) as error:
+        reason = f"its metrics are malformed ({type(error).__name__}: {error})"
+        raise CorruptFileError(path, "results file", reason, results_hint(path)) from error
+    return "\n".join(lines)
+
+
 README_HINT = "it was left as it is; restore it (e.g. from git) and run the report again"
 
 
@@ -600,6 +679,9 @@ def update_readme(readme_path, results_dir, partial: bool = False, notebooks_dir
     if POLICY_START in text:
         body = render_policy(results_dir)
         text = _replace_between(text, POLICY_START, POLICY_END, body, readme_path)
+    if SCALING_START in text:
+        body = render_scaling(results_dir)
+        text = _replace_between(text, SCALING_START, SCALING_END, body, readme_path)
     models_dir = results_dir.parent / "models"
     if MODELS_START in text and models_dir.is_dir():
         text = _replace_between(
