@@ -288,17 +288,49 @@ class GAResult:
     """Fitness of every assignment evaluated, keyed by the permutation tuple."""
 
 
+def search(n: int, fitness, config: GAConfig, rng: np.random.Generator):
+    """The GA's generations over permutations of ``n``: ``fitness(population (P, n)) -> (P,)``.
+
+    Generation 0 is a random population; each next one keeps ``elite`` members and fills up with
+    children of rank-selected pairs (OX1, then a swap with probability ``mutation_rate``), until
+    ``generations`` or ``patience`` generations without a better best. Returns the best
+    permutation, its fitness, and the best and mean fitness after each generation. ``evolve``
+    (rollout fitness) and ``study.scaling.evolve_on_values`` (a noise-free one) share it.
+    """
+    cfg = config
+    pop = initial_population(n, cfg.population, rng, as_given=cfg.seed_as_given)
+    fit = fitness(pop)
+    best_i = int(np.argmax(fit))
+    best_perm, best_fit = pop[best_i].copy(), float(fit[best_i])
+    history, mean_history, stale = [best_fit], [float(fit.mean())], 0
+    # One drone has a single assignment: nothing to evolve (and no two genes to swap).
+    for _ in range(cfg.generations if n > 1 else 0):
+        pairs = rank_select(fit, cfg.population - cfg.elite, rng)
+        children = order_one_crossover(pop[pairs[:, 0]], pop[pairs[:, 1]], rng)
+        mutate = rng.random(len(children)) < cfg.mutation_rate
+        children[mutate] = swap_mutation(children[mutate], rng)
+        pop = np.concatenate([elites(pop, fit, cfg.elite), children])
+        fit = fitness(pop)
+        i = int(np.argmax(fit))
+        if fit[i] > best_fit:
+            best_perm, best_fit, stale = pop[i].copy(), float(fit[i]), 0
+        else:
+            stale += 1
+        history.append(best_fit)
+        mean_history.append(float(fit.mean()))
+        if stale >= cfg.patience:
+            break
+    return best_perm, best_fit, np.array(history), np.array(mean_history)
+
+
 def evolve(
     scenario: Scenario,
     policy,
     config: GAConfig | None = None,
     env_config: DeliveryConfig | None = None,
 ) -> GAResult:
-    """Search the assignment of packets to drones with the GA (see the module docstring).
-
-    Generation 0 is a random population; each next one keeps ``elite`` members and fills up with
-    children of rank-selected pairs (OX1, then a swap with probability ``mutation_rate``).
-    """
+    """Search the assignment of packets to drones with the GA (see the module docstring and
+    ``search``); the fitness of a permutation is its mean return over the common rollouts."""
     t0 = time.perf_counter()
     cfg = config if config is not None else GAConfig()
     env_cfg = scenario_config(
@@ -317,33 +349,12 @@ def evolve(
             cache.update(zip(new, values.tolist(), strict=True))
         return np.array([cache[k] for k in keys])
 
-    pop = initial_population(n, cfg.population, rng, as_given=cfg.seed_as_given)
-    fit = evaluate(pop)
-    best_i = int(np.argmax(fit))
-    best_perm, best_fit = pop[best_i].copy(), float(fit[best_i])
-    history, mean_history, stale = [best_fit], [float(fit.mean())], 0
-    # One drone has a single assignment: nothing to evolve (and no two genes to swap).
-    for _ in range(cfg.generations if n > 1 else 0):
-        pairs = rank_select(fit, cfg.population - cfg.elite, rng)
-        children = order_one_crossover(pop[pairs[:, 0]], pop[pairs[:, 1]], rng)
-        mutate = rng.random(len(children)) < cfg.mutation_rate
-        children[mutate] = swap_mutation(children[mutate], rng)
-        pop = np.concatenate([elites(pop, fit, cfg.elite), children])
-        fit = evaluate(pop)
-        i = int(np.argmax(fit))
-        if fit[i] > best_fit:
-            best_perm, best_fit, stale = pop[i].copy(), float(fit[i]), 0
-        else:
-            stale += 1
-        history.append(best_fit)
-        mean_history.append(float(fit.mean()))
-        if stale >= cfg.patience:
-            break
+    best_perm, best_fit, history, mean_history = search(n, evaluate, cfg, rng)
     return GAResult(
         perm=best_perm,
         fitness=best_fit,
-        history=np.array(history),
-        mean_history=np.array(mean_history),
+        history=history,
+        mean_history=mean_history,
         n_evaluations=len(cache),
         n_rollouts=len(cache) * cfg.rollouts,
         wall_s=time.perf_counter() - t0,

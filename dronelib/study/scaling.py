@@ -49,16 +49,7 @@ from scipy.optimize import linear_sum_assignment
 
 from dronelib.assign.baselines import grid_distances, hungarian_on_values
 from dronelib.assign.dispatch import ExactTables, simulate
-from dronelib.assign.ga import (
-    GAConfig,
-    GAResult,
-    elites,
-    evolve,
-    initial_population,
-    order_one_crossover,
-    rank_select,
-    swap_mutation,
-)
+from dronelib.assign.ga import GAConfig, GAResult, evolve, search
 from dronelib.assign.scenario import Scenario
 from dronelib.common.checks import check_int
 from dronelib.common.io import read_json
@@ -300,38 +291,19 @@ def evolve_on_values(values: np.ndarray, config: GAConfig | None = None) -> GARe
     rows = np.arange(n)
     rng = np.random.default_rng([cfg.seed, 0])
 
+    evaluations = [0]
+
     def fitness(pop: np.ndarray) -> np.ndarray:
+        evaluations[0] += len(pop)
         return values[rows[None, :], pop].sum(axis=1)
 
-    pop = initial_population(n, cfg.population, rng, as_given=cfg.seed_as_given)
-    fit = fitness(pop)
-    evaluations = len(pop)
-    best_i = int(np.argmax(fit))
-    best_perm, best_fit = pop[best_i].copy(), float(fit[best_i])
-    history, mean_history, stale = [best_fit], [float(fit.mean())], 0
-    for _ in range(cfg.generations if n > 1 else 0):
-        pairs = rank_select(fit, cfg.population - cfg.elite, rng)
-        children = order_one_crossover(pop[pairs[:, 0]], pop[pairs[:, 1]], rng)
-        mutate = rng.random(len(children)) < cfg.mutation_rate
-        children[mutate] = swap_mutation(children[mutate], rng)
-        pop = np.concatenate([elites(pop, fit, cfg.elite), children])
-        fit = fitness(pop)
-        evaluations += len(pop)
-        i = int(np.argmax(fit))
-        if fit[i] > best_fit:
-            best_perm, best_fit, stale = pop[i].copy(), float(fit[i]), 0
-        else:
-            stale += 1
-        history.append(best_fit)
-        mean_history.append(float(fit.mean()))
-        if stale >= cfg.patience:
-            break
+    best_perm, best_fit, history, mean_history = search(n, fitness, cfg, rng)
     return GAResult(
         perm=best_perm,
         fitness=best_fit,
-        history=np.array(history),
-        mean_history=np.array(mean_history),
-        n_evaluations=evaluations,
+        history=history,
+        mean_history=mean_history,
+        n_evaluations=evaluations[0],
         n_rollouts=0,
         wall_s=time.perf_counter() - t0,
         cache={},
