@@ -53,9 +53,11 @@ def timed(step, seconds: float) -> float:
     return best
 
 
-def bench_core(batch_size: int, n_agents: int, seconds: float) -> float:
-    """Agent-steps per second of ``DeliveryEnv`` on 10x10 (random valid actions, autoreset)."""
-    env = DeliveryEnv(DeliveryConfig(n_agents=n_agents), batch_size=batch_size, seed=0)
+def bench_core(batch_size: int, n_agents: int, seconds: float, config=None) -> float:
+    """Agent-steps per second of ``DeliveryEnv`` on 10x10 (random valid actions, autoreset);
+    ``config``: another problem with ``n_agents`` drones (default: the 10x10 template)."""
+    config = DeliveryConfig(n_agents=n_agents) if config is None else config
+    env = DeliveryEnv(config, batch_size=batch_size, seed=0)
     rng = np.random.default_rng(0)
     shape = (batch_size, n_agents)
 

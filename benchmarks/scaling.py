@@ -37,9 +37,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+# A script beside this one (python benchmarks/scaling.py puts benchmarks/ on the path).
+from env_throughput import REPEATS, bench_core
+
 from dronelib.assign.baselines import hungarian_on_values
 from dronelib.common.io import update_json
-from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.delivery import DeliveryConfig
 from dronelib.learn.policy import load_q_network
 from dronelib.study.assignment import decision_latency_ms
 from dronelib.study.drone_policy import ppo_model_path
@@ -51,39 +54,13 @@ MAP = "delivery_10x10"
 INFERENCE_AGENTS = 10_000
 HUNGARIAN_AGENTS = 1000
 ENV_SHAPES = ((1, 10_000), (100, 100))  # (batch_size, n_agents)
-REPEATS = 3
-
-
-def timed(step, seconds: float) -> float:
-    """Calls of ``step`` per second: the best of REPEATS runs of ``seconds / REPEATS`` each."""
-    for _ in range(3):  # warm-up: caches, first allocations
-        step()
-    best = 0.0
-    for _ in range(REPEATS):
-        calls, start = 0, time.perf_counter()
-        while (elapsed := time.perf_counter() - start) < seconds / REPEATS:
-            step()
-            calls += 1
-        best = max(best, calls / elapsed)
-    return best
 
 
 def bench_env(batch_size: int, n_agents: int, seconds: float) -> float:
     """Agent-steps per second of ``DeliveryEnv`` on 10x10 with shared cells (random valid
-    actions, autoreset)."""
+    actions, autoreset), driven as ``env_throughput.bench_core`` drives it."""
     cfg = DeliveryConfig(MAP, n_agents=n_agents, shared_cells=True)
-    env = DeliveryEnv(cfg, batch_size=batch_size, seed=0)
-    rng = np.random.default_rng(0)
-    shape = (batch_size, n_agents)
-
-    def step():
-        actions = np.where(env.active(), rng.integers(1, 5, size=shape), 0)
-        _, terminated, truncated, _ = env.step(actions)
-        done = terminated | truncated
-        if done.any():
-            env.reset(mask=done)
-
-    return timed(step, seconds) * batch_size * n_agents
+    return bench_core(batch_size, n_agents, seconds, cfg)
 
 
 def measure_hungarian_q(q_network, obs: str, fleets: int, seed: int) -> dict:

@@ -274,15 +274,12 @@ def network_factory(config: CorrectionConfig, single: nn.Module | None):
     delivery = config.delivery()
 
     def build(obs_dim: int, n_actions: int) -> CorrectedQ:
-        frozen = DecomposedQ(_frozen_copy(single), delivery, config.obs, config.fusion)
+        # A copy: freezing it must not touch the caller's network.
+        frozen = DecomposedQ(copy.deepcopy(single).cpu(), delivery, config.obs, config.fusion)
         delta = correction_network(obs_dim, n_actions, config.dqn.hidden)
         return CorrectedQ(frozen, delta, config.weight)
 
     return build
-
-
-def _frozen_copy(single: nn.Module) -> nn.Module:
-    return copy.deepcopy(single).cpu()
 
 
 def train_correction(
