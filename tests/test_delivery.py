@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import (
     encode,
+    hot_slots,
     obs_size,
     onehot_observation,
     onehot_size,
@@ -512,6 +513,12 @@ def test_encoders_round_trip(scenario):
         assert rel.shape[-1] == obs_size("relative", w, h, fm)
         assert np.array_equal(rel[..., : code.shape[-1]], code)
         assert np.array_equal(decode_relative(rel[..., code.shape[-1] :], s, w, h), s[..., 3:])
+        for kind, dense in (("onehot", code), ("relative", rel)):  # the sparse form of each
+            slots = hot_slots(s, kind, w, h, fm)
+            assert slots.shape == (batch, cfg.n_agents, 7 if kind == "onehot" else 11)
+            lit = np.zeros_like(dense)
+            np.put_along_axis(lit, slots, 1.0, axis=-1)
+            assert np.array_equal(lit, dense) and (np.diff(slots, axis=-1) > 0).all()
         env.step(np.where(env.active(), rng.integers(1, 5, env.cell.shape), 0))
 
 
@@ -523,6 +530,8 @@ def test_onehot_sizes_and_single_state():
     assert np.flatnonzero(code).tolist() == [3, 5 + 4, 10 + 2, 16 + 5, 22 + 5, 28 + 0, 34 + 4]
     with pytest.raises(ValueError, match="obs must be one of 'onehot', 'raw', 'relative'"):
         encode(s, "pixels", 5, 5, 5)
+    with pytest.raises(ValueError, match="kind must be one of 'onehot', 'relative'"):
+        hot_slots(s, "raw", 5, 5, 5)
     rel = encode(s, "relative", 5, 5, 5)
     # Offsets: packet picked (sentinel slot 9 of x and y), delivery point at dx = -3, dy = 0.
     tail = np.flatnonzero(rel[onehot_size(5, 5, 5) :]).tolist()

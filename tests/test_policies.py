@@ -9,9 +9,10 @@ import torch
 from torch import nn
 
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import onehot_sizes
+from dronelib.env.encoders import obs_size, onehot_sizes
 from dronelib.env.moves import NOOP
 from dronelib.env.rollout import rollout
+from dronelib.learn.dqn import QNetwork
 from dronelib.learn.policy import QPolicy, greedy_policy_values
 from dronelib.solve.exact import task_values
 from dronelib.solve.table_policy import exact_policy
@@ -101,6 +102,34 @@ def test_qpolicy_masks_and_start_values():
     assert start.shape == (8, 2)
     assert start[0, 1] == pytest.approx(100.0)
     np.testing.assert_allclose(start[env.active()], 1.0)
+
+
+class DenseOnly(nn.Module):
+    """A QNetwork behind a plain module: QPolicy must take the dense path for it."""
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, obs):
+        return self.inner(obs)
+
+
+@pytest.mark.parametrize("obs", ["onehot", "relative"])
+def test_qpolicy_sparse_first_layer_matches_the_dense_one(obs):
+    # A QNetwork on a one-hot code runs its first layer on the hot slots (forward_slots); the
+    # Q-values and so every greedy action must be those of the plain forward pass.
+    config = DeliveryConfig("delivery_10x10", n_agents=50, shared_cells=True)
+    torch.manual_seed(0)
+    net = QNetwork(obs_size(obs, 10, 10, config.f_max), 5, (64, 32))
+    sparse, dense = QPolicy(net, config, obs), QPolicy(DenseOnly(net), config, obs)
+    env = DeliveryEnv(config, batch_size=40, seed=4)
+    for _ in range(15):
+        q_sparse, q_dense = sparse.q_values(env), dense.q_values(env)
+        np.testing.assert_allclose(q_sparse, q_dense, rtol=1e-5, atol=1e-6)
+        actions = sparse.act(env)
+        np.testing.assert_array_equal(actions, dense.act(env))
+        env.step(actions)
 
 
 def test_qpolicy_rejects_a_joint_network():

@@ -44,16 +44,9 @@ def onehot_observation(state: np.ndarray, width: int, height: int, f_max: int) -
 
     A sentinel -1 (picked / delivered) lights the extra last slot of its block.
     """
-    state = np.asarray(state)
-    sizes = onehot_sizes(width, height, f_max)
-    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    # -1 maps to the block's last slot: value % size does exactly that.
-    slots = offsets + np.mod(state, sizes)
-    lead = state.shape[:-1]
-    out = np.zeros((int(np.prod(lead, dtype=np.int64)), int(sizes.sum())), np.float32)
-    rows = np.arange(out.shape[0])[:, None]
-    out[rows, slots.reshape(-1, 7)] = 1.0
-    return out.reshape(*lead, -1)
+    return _scatter(
+        hot_slots(state, "onehot", width, height, f_max), obs_size("onehot", width, height, f_max)
+    )
 
 
 def relative_observation(state: np.ndarray, width: int, height: int, f_max: int) -> np.ndarray:
@@ -64,21 +57,51 @@ def relative_observation(state: np.ndarray, width: int, height: int, f_max: int)
     Why: "the packet is to the right" is one feature here, the same at every cell, whereas the
     plain one-hot code makes the network discover it for every pair of cells on its own.
     """
+    return _scatter(
+        hot_slots(state, "relative", width, height, f_max),
+        obs_size("relative", width, height, f_max),
+    )
+
+
+def hot_slots(state: np.ndarray, kind: str, width: int, height: int, f_max: int) -> np.ndarray:
+    """(..., m) int64: the slots that are 1 in the ``kind`` code of ``state`` (every other slot
+    is 0), m = 7 for "onehot" and 11 for "relative" (one per block, in block order).
+
+    The sparse form of ``encode``: a first linear layer applied to the code is the sum of m
+    weight columns (``QNetwork.forward_slots``), which is much cheaper than the dense product
+    for big batches.
+    """
+    check_choice("kind", kind, SPARSE_KINDS)
     state = np.asarray(state)
+    sizes = onehot_sizes(width, height, f_max)
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    # -1 maps to the block's last slot: value % size does exactly that.
+    slots = offsets + np.mod(state, sizes)
+    if kind == "onehot":
+        return slots.astype(np.int64)
     x, y = state[..., 0], state[..., 1]
-    blocks = [onehot_observation(state, width, height, f_max)]
+    blocks, start = [slots], int(sizes.sum())
     for tx, ty in ((state[..., 3], state[..., 4]), (state[..., 5], state[..., 6])):
         for target, own, size in ((tx, x, width), (ty, y, height)):
             span = 2 * size - 1
-            slot = np.where(target < 0, span, target - own + size - 1)
-            block = np.zeros((*state.shape[:-1], span + 1), np.float32)
-            np.put_along_axis(block, slot[..., None], 1.0, axis=-1)
-            blocks.append(block)
-    return np.concatenate(blocks, axis=-1)
+            blocks.append((start + np.where(target < 0, span, target - own + size - 1))[..., None])
+            start += span + 1
+    return np.concatenate(blocks, axis=-1).astype(np.int64)
+
+
+def _scatter(slots: np.ndarray, size: int) -> np.ndarray:
+    lead = slots.shape[:-1]
+    out = np.zeros((int(np.prod(lead, dtype=np.int64)), size), np.float32)
+    rows = np.arange(out.shape[0])[:, None]
+    out[rows, slots.reshape(out.shape[0], -1)] = 1.0
+    return out.reshape(*lead, size)
 
 
 OBS_KINDS = ("onehot", "raw", "relative")
 """The observation encodings every learner and policy accepts."""
+
+SPARSE_KINDS = ("onehot", "relative")
+"""The encodings that are all 0 but one slot per block (``hot_slots`` gives those slots)."""
 
 
 def check_obs(kind: str) -> str:

@@ -171,6 +171,20 @@ class QNetwork(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs)
 
+    def forward_slots(self, slots: torch.Tensor) -> torch.Tensor:
+        """``forward`` of the 0/1 code whose ones are at ``slots`` (K, m) int64
+        (``encoders.hot_slots``): the first layer sums m weight columns (``embedding_bag``)
+        instead of multiplying by a mostly-zero matrix. The same values up to float rounding
+        (the sum runs over m terms instead of every input); several times cheaper at big K."""
+        first = self.net[0]
+        hidden = F.embedding_bag(slots, first.weight.T.contiguous(), mode="sum")
+        hidden += first.bias
+        for layer in self.net[1:]:
+            # In place where it can be: at 10,000 drones a fresh (K, 256) buffer per activation
+            # costs more in page faults than the ReLU itself.
+            hidden = hidden.relu_() if isinstance(layer, nn.ReLU) else layer(hidden)
+        return hidden
+
 
 # ----------------------------------------------------------------------------- pure pieces
 def select_actions(

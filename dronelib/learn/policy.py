@@ -32,7 +32,7 @@ from torch import nn
 
 from dronelib.common.io import CorruptFileError, atomic_write, load_torch, to_jsonable
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import check_obs, drone_states, encode, obs_size
+from dronelib.env.encoders import SPARSE_KINDS, check_obs, drone_states, encode, hot_slots, obs_size
 from dronelib.env.moves import N_ACTIONS, NOOP
 from dronelib.env.tabular import Rendezvous, TabularMDP
 from dronelib.learn.dqn import QNetwork
@@ -66,11 +66,22 @@ class QPolicy:
         self._shape = (g.width, g.height, config.f_max)
 
     def q_of_states(self, states: np.ndarray) -> np.ndarray:
-        """(K, 5) float32 Q-values of (K, 7) eq. 16 states: one forward pass."""
-        obs = torch.from_numpy(encode(states, self.obs, *self._shape))
-        device = _device(self.q_network)
+        """(K, 5) float32 Q-values of (K, 7) eq. 16 states: one forward pass (for a
+        ``QNetwork`` on a one-hot code, ``forward_slots`` on the hot slots)."""
+        net = self.q_network
+        sparse = (
+            isinstance(net, QNetwork)
+            and self.obs in SPARSE_KINDS
+            and isinstance(net.net[0], nn.Linear)
+        )
+        if sparse:
+            x = torch.from_numpy(hot_slots(states, self.obs, *self._shape))
+        else:
+            x = torch.from_numpy(encode(states, self.obs, *self._shape))
+        device = _device(net)
+        x = x if device.type == "cpu" else x.to(device)
         with torch.inference_mode():
-            q = self.q_network(obs if device.type == "cpu" else obs.to(device)).cpu().numpy()
+            q = (net.forward_slots(x) if sparse else net(x)).cpu().numpy()
         if q.shape != (len(states), N_ACTIONS):
             raise ValueError(
                 f"the network must map one drone's observation to {N_ACTIONS} Q-values, "
