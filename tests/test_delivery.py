@@ -383,6 +383,18 @@ def test_explicit_starts_are_honoured():
     assert s[1, :, 0:2].tolist() == starts
 
 
+def test_shared_cells_let_a_start_lie_on_its_packet():
+    # In an assignment on shared cells a drone may be handed the packet under it: standing there
+    # does not pick it up, arriving there after a step does (here a move into the map's edge).
+    env = DeliveryEnv(DeliveryConfig("delivery_10x10", shared_cells=True), seed=0)
+    env.reset(starts=[[0, 0]], packets=[[0, 0]], destinations=[[1, 0]])
+    assert not env.picked[0, 0]
+    env.step(np.array([[1]]), draws=np.zeros((1, 1)))  # up, off the top row: stays
+    assert env.picked[0, 0] and env.cell[0, 0] == 0
+    with pytest.raises(ValueError, match="its own delivery point"):
+        env.reset(starts=[[0, 0]], packets=[[1, 0]], destinations=[[1, 0]])
+
+
 @pytest.mark.parametrize(
     ("starts", "packets", "dests", "match"),
     [

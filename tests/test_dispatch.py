@@ -65,9 +65,9 @@ def test_shared_cells_reset_many_drones():
         assert all(len(np.unique(row)) < 40 for row in start)
         assert (env.fuel == cfg.f_max).all() and not env.picked.any() and not env.delivered.any()
         env.reset(mask=np.arange(32) % 2 == 0)
-    # explicit cells keep their per-drone check
+    # explicit cells keep the per-drone check a shared fleet needs: a packet off its delivery point
     xy = np.zeros((40, 2), np.int64)
-    with pytest.raises(ValueError, match="each drone needs three different cells"):
+    with pytest.raises(ValueError, match="a packet needs its own delivery point"):
         env.reset(starts=xy, packets=xy + [1, 0], destinations=xy + [1, 0])
     env.reset(starts=xy, packets=xy + [1, 0], destinations=xy + [2, 0])  # shared across drones
     assert (env.cell == 0).all()

@@ -13,8 +13,9 @@ import torch
 
 from dronelib.assign.baselines import greedy_nearest, grid_distances, hungarian_on_values
 from dronelib.assign.dispatch import ExactTables, simulate
-from dronelib.assign.ga import GAConfig
-from dronelib.assign.scenario import random_scenarios
+from dronelib.assign.ga import GAConfig, common_noise
+from dronelib.assign.ga import simulate as ga_simulate
+from dronelib.assign.scenario import Scenario, exact_policy_for, random_scenarios
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import drone_states, obs_size
 from dronelib.env.spaces import states_per_agent
@@ -148,12 +149,13 @@ def test_fleet_run_rows_have_every_method_and_the_reference_is_the_best(model_pa
     else:
         assert row["policy_optimal_fraction"] is None
     assert row["shared_cells"] is False and row["n_agents"] == 6
-    # Shared cells: the paper's GA is refused, the rest runs.
+    # Shared cells: every method runs, the paper's GA up to ga_max_agents.
     big = scaling.fleet_configs((40,), model_path, ga_max_agents=30, ga_generations=2)[0]
     assert "ga" not in big.methods
     assert scaling.fleet_run(big, 1)["shared_cells"] is True
-    with pytest.raises(ValueError, match="needs distinct cells"):
-        scaling.fleet_run(scaling.FleetConfig(40, model_path, methods=("ga",)), 0)
+    shared = scaling.fleet_run(scaling.FleetConfig(40, model_path, ga_generations=2), 0)
+    assert shared["shared_cells"] is True and shared["ga_generations_run"] <= 2
+    assert shared["ga_return"] <= shared["policy_optimal_return"] + 1e-9
     with pytest.raises(ValueError, match="methods must be among"):
         scaling.FleetConfig(3, model_path, methods=("annealing",))
     # Without a network only greedy and the exact Hungarian run.
@@ -232,3 +234,35 @@ def test_ga_dispatcher_hands_out_only_worthwhile_pairs_and_matches_hungarian_on_
         assert values.sum() == pytest.approx(best)
     result = simulate(cfg, 2, 30, 0.3, dispatch=ga, seed=1, tables=tables)
     assert result.delivered.sum() > 0
+
+
+def test_shared_cell_assignments_fly_as_the_exact_model_values_them():
+    # With shared cells a drone may be handed a packet lying on its own start cell (or a
+    # delivery point there). The env picks up only on arrival after a step, as the exact model
+    # backs it up: the mean rollout return of such an assignment under the exact policy must be
+    # the exact value matrix's total for it.
+    cfg = scaling.fleet_config(BASE.with_(horizon=30), 40)
+    starts, packets, dests = scaling.draw_fleet(cfg, 3)
+    values = scaling.exact_matrix(cfg, starts, packets, dests)
+    perm = hungarian_on_values(values)
+    # Hand drone 0 a packet on its own cell (swapping with the drone that had it).
+    on_start = np.flatnonzero(packets == starts[0])
+    if on_start.size == 0:  # make one: move packet perm[0] onto drone 0's start
+        packets[perm[0]] = starts[0] if dests[perm[0]] != starts[0] else packets[perm[0]]
+        on_start = np.flatnonzero(packets == starts[0])
+        values = scaling.exact_matrix(cfg, starts, packets, dests)
+    j = int(on_start[0])
+    k = int(np.flatnonzero(perm == j)[0])
+    perm[[0, k]] = perm[[k, 0]]
+    assert packets[perm[0]] == starts[0]
+    xy = [np.stack(np.divmod(a, cfg.grid.width)[::-1], axis=1) for a in (starts, packets, dests)]
+    scenario = Scenario(*xy, shared_cells=True)
+    with pytest.raises(ValueError, match="Scenario.shared_cells"):
+        ga_simulate(scenario, perm[None], None, BASE, None)
+    with pytest.raises(ValueError, match="coincides"):
+        Scenario(*xy)
+    noise = common_noise(cfg, 4000, 40, 0)
+    returns = ga_simulate(scenario, perm[None], exact_policy_for(scenario, cfg), cfg, noise)[0]
+    expected = scaling.assignment_total(values, perm)
+    se = returns.std(ddof=1) / math.sqrt(returns.size)
+    assert abs(returns.mean() - expected) < 4 * se + 1e-9, (returns.mean(), expected, se)

@@ -79,7 +79,7 @@ def hungarian_on_values(values: np.ndarray) -> np.ndarray:
 
 def exact_values(scenario: Scenario, env_config: DeliveryConfig) -> np.ndarray:
     """(n, n) exact value of drone i carrying packet j (``exact.exact_value_matrix``)."""
-    cfg = scenario_config(env_config, scenario.n)
+    cfg = scenario_config(env_config, scenario.n, scenario.shared_cells)
     return exact_value_matrix(cfg, *scenario.flat(cfg.grid.width))[0]
 
 

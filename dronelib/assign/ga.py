@@ -90,7 +90,7 @@ def simulate(
         raise ValueError(f"perms must be integer permutations, got dtype {perms.dtype}")
     if perms.shape[1] != scenario.n or not is_permutation(perms):
         raise ValueError(f"perms must be rows of permutations of 0..{scenario.n - 1}")
-    cfg = scenario_config(env_config, scenario.n)
+    cfg = scenario_config(env_config, scenario.n, scenario.shared_cells)
     k = noise.shape[1]
     out = np.empty((len(perms), k))
     per_chunk = max(1, max_episodes // k)
@@ -115,7 +115,7 @@ def fitness(
 
     The same function (and the same noise for the same seed) that ``evolve`` uses, uncached.
     """
-    cfg = scenario_config(env_config, scenario.n)
+    cfg = scenario_config(env_config, scenario.n, scenario.shared_cells)
     noise = common_noise(cfg, rollouts, scenario.n, _noise_seed(seed))
     return simulate(scenario, perms, policy, cfg, noise).mean(axis=1)
 
@@ -334,7 +334,9 @@ def evolve(
     t0 = time.perf_counter()
     cfg = config if config is not None else GAConfig()
     env_cfg = scenario_config(
-        env_config if env_config is not None else DeliveryConfig(), scenario.n
+        env_config if env_config is not None else DeliveryConfig(),
+        scenario.n,
+        scenario.shared_cells,
     )
     n = scenario.n
     rng = np.random.default_rng([cfg.seed, 0])

@@ -22,6 +22,10 @@ class Scenario:
     """(n, 2): cell of packet j."""
     destinations: np.ndarray
     """(n, 2): delivery point of packet j."""
+    shared_cells: bool = False
+    """False: a start differs from every packet and delivery point (any drone may get any
+    packet). True: only a packet differs from its own delivery point, as a fleet drawn with
+    ``DeliveryConfig.shared_cells`` (needs an env config with ``shared_cells=True``)."""
 
     def __post_init__(self):
         arrays = [np.asarray(a) for a in (self.starts, self.packets, self.destinations)]
@@ -31,10 +35,14 @@ class Scenario:
         if not arrays[0].shape == arrays[1].shape == arrays[2].shape:
             raise ValueError("starts, packets and destinations must have the same shape")
         self.starts, self.packets, self.destinations = (a.astype(np.int64) for a in arrays)
+        if not isinstance(self.shared_cells, bool):
+            raise ValueError(f"shared_cells must be a bool, got {self.shared_cells!r}")
         # Any drone may get any packet, so a start must differ from every packet and delivery
         # point (DeliveryEnv.reset only checks the drone's own three cells).
         s, p, d = (a[:, None, :] for a in (self.starts, self.packets, self.destinations))
         clash = (s == p.transpose(1, 0, 2)).all(-1) | (s == d.transpose(1, 0, 2)).all(-1)
+        if self.shared_cells:
+            clash[:] = False
         if clash.any() or (self.packets == self.destinations).all(-1).any():
             raise ValueError(
                 "a start coincides with a packet or delivery point, or a packet with its "
@@ -69,7 +77,8 @@ def assigned_env(env_config: DeliveryConfig, scenarios, perms: np.ndarray, seed=
         raise ValueError(f"give one scenario or one per row of perms ({len(perms)})")
     starts, packets, dests = (np.broadcast_to(a, (len(perms), n, 2)) for a in arrays)
     order = np.repeat(perms[..., None], 2, axis=2)
-    env = DeliveryEnv(scenario_config(env_config, n), batch_size=len(perms), seed=seed)
+    shared = any(s.shared_cells for s in scenarios)
+    env = DeliveryEnv(scenario_config(env_config, n, shared), batch_size=len(perms), seed=seed)
     env.reset(
         starts=starts,
         packets=np.take_along_axis(packets, order, axis=1),
@@ -79,8 +88,16 @@ def assigned_env(env_config: DeliveryConfig, scenarios, perms: np.ndarray, seed=
     return env
 
 
-def scenario_config(env_config: DeliveryConfig, n: int) -> DeliveryConfig:
-    """``env_config`` with ``n_agents = n`` (one config serves scenarios of any size)."""
+def scenario_config(
+    env_config: DeliveryConfig, n: int, shared_cells: bool = False
+) -> DeliveryConfig:
+    """``env_config`` with ``n_agents = n`` (one config serves scenarios of any size);
+    ``shared_cells``: the scenario's (``Scenario.shared_cells``), which the config must allow."""
+    if shared_cells and not env_config.shared_cells:
+        raise ValueError(
+            "env_config: the scenario shares cells between drones (Scenario.shared_cells); "
+            "pass a DeliveryConfig with shared_cells=True"
+        )
     return env_config if env_config.n_agents == n else env_config.with_(n_agents=n)
 
 

@@ -39,7 +39,9 @@ Starting state
     explicitly to ``reset``. With ``shared_cells`` (a cell fits several drones, as in the paper)
     each cell is drawn uniformly from the free cells on its own, so drones, packets and delivery
     points of different drones may share cells; only each drone's own start, packet and delivery
-    point stay three different cells (also required of cells given to ``reset``).
+    point stay three different cells. Cells given to ``reset`` need three different cells per
+    drone without ``shared_cells``; with it only a packet apart from its delivery point (a start
+    on the drone's own packet picks it up only on arriving there after a step).
 
 Continuous operation
     ``assign_tasks`` hands idle drones (delivered, fuel left: ``idle()``) a new packet and
@@ -215,9 +217,15 @@ class DeliveryEnv:
             start = self._explicit_cells("starts", starts, k)
             packet = self._explicit_cells("packets", packets, k)
             dest = self._explicit_cells("destinations", destinations, k)
-            if np.any(start == packet) or np.any(start == dest) or np.any(packet == dest):
+            if np.any(packet == dest):
+                raise ValueError("packets and destinations: a packet needs its own delivery point")
+            # With shared cells any drone may be handed any packet (an assignment), so a start
+            # may lie on the drone's own packet or delivery point: neither counts until the drone
+            # arrives there after a step (a move into a wall included), as in the exact model.
+            if not self.config.shared_cells and (np.any(start == packet) or np.any(start == dest)):
                 raise ValueError(
-                    "starts, packets and destinations: each drone needs three different cells"
+                    "starts, packets and destinations: each drone needs three different cells "
+                    "(with shared_cells=True a start may lie on its packet or delivery point)"
                 )
         else:
             start, packet, dest = self._random_cells(k)

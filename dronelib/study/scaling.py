@@ -23,8 +23,9 @@ Fleets
 
     Methods: ``greedy_nearest_cells`` (the same assignment as
     ``dronelib.assign.baselines.greedy_nearest``, at the cost of the distinct cells instead of
-    the drones), Hungarian on each matrix, the paper's GA (K rollouts, only for fleets on
-    distinct cells and small n) and ``evolve_on_values``: the same GA with a noise-free
+    the drones), Hungarian on each matrix, the paper's GA (K rollouts of the network's greedy
+    policy, tabulated; on shared cells a ``Scenario(shared_cells=True)``) and
+    ``evolve_on_values``: the same GA with a noise-free
     fitness, the sum of the policy matrix's entries of a permutation (each drone's exact
     expected return under the network). ``fleet_run`` times and scores every method on one
     fleet; it is the run function of the sweep (``dronelib.study.sweeps.run_sweep``).
@@ -320,7 +321,7 @@ class FleetConfig:
     """Path of the drone network (``load_q_network``)."""
     map: str = "delivery_10x10"
     methods: tuple = METHODS
-    """Methods to run (``METHODS``); the paper's ``ga`` needs distinct cells (3n <= free)."""
+    """Methods to run (``METHODS``)."""
     ga_generations: int = GAConfig.generations
     """Generations at most of both GAs."""
     reference: bool = True
@@ -395,17 +396,12 @@ def fleet_run(config: FleetConfig, seed: int) -> dict:
         out["ga_noise_free_s"] = out["policy_matrix_s"] + result.wall_s
         out["ga_noise_free_search_s"] = result.wall_s
     if "ga" in methods:
-        if cfg.shared_cells:
-            raise ValueError(
-                f"methods: the paper's 'ga' needs distinct cells, but {config.n_agents} drones "
-                f"share the {cfg.grid.n_free} free cells"
-            )
         xy = [
             np.stack(np.divmod(a, cfg.grid.width)[::-1], axis=1) for a in (starts, packets, dests)
         ]
         t0 = time.perf_counter()
         table = greedy_table_policy(q_network, cfg, packets, dests, obs)
-        result = evolve(Scenario(*xy), table, ga_config, cfg)
+        result = evolve(Scenario(*xy, shared_cells=cfg.shared_cells), table, ga_config, cfg)
         perms["ga"] = result.perm
         out["ga_s"] = time.perf_counter() - t0
         out["ga_generations_run"] = len(result.history) - 1
