@@ -286,7 +286,7 @@ PROFILES = {
         "full": ScalingSizes(
             fleet_sizes=(2, 10, 30, 100, 300, 1000, 10_000),
             fleet_seeds=5,
-            ga_max_agents=30,
+            ga_max_agents=1000,
             ga_generations=GAConfig.generations,
             dispatch_drones=10,
             dispatch_episodes=30,
