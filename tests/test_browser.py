@@ -1,9 +1,11 @@
-"""End-to-end: notebook 01 in a real JupyterLab, driven by headless Chromium, as a person sees it.
+"""End-to-end: the notebooks' widgets in a real JupyterLab, driven by headless Chromium, as a
+person sees them: notebook 01 (the grid-world and delivery explorers), notebook 04 (the deep
+correction explorer) and notebook 07 (the continuous-operation explorer with its queue).
 
 Opt-in (``pytest -m browser`` or ``make test-browser``); the default run deselects it. It needs
 Debian's ``chromium`` (``apt-get install chromium``) and the ``playwright`` package, and skips
-without them. A copy of the notebook runs in a temporary folder, with every Jupyter, IPython and
-matplotlib folder under it; the screenshot goes to ``build/browser/01_mdp.png``.
+without them. A copy of each notebook runs in a temporary folder, with every Jupyter, IPython and
+matplotlib folder under it; the screenshots go to ``build/browser/<notebook>.png``.
 """
 
 from __future__ import annotations
@@ -28,8 +30,7 @@ import pytest
 pytestmark = pytest.mark.browser
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-NOTEBOOK = REPO_ROOT / "notebooks" / "01_mdp.ipynb"
-SCREENSHOT = REPO_ROOT / "build" / "browser" / "01_mdp.png"
+SCREENSHOTS = REPO_ROOT / "build" / "browser"
 CHROMIUM_ARGS = [
     "--headless",
     "--no-sandbox",
@@ -41,7 +42,9 @@ CHROMIUM_ARGS = [
     "--disable-sync",
 ]
 SERVER_START_S = 60  # JupyterLab answering /api/status
-RUN_ALL_S = 120  # every cell run in the smoke profile (about 10 s on 2 cores)
+# Every cell run in the smoke profile: notebook 01 takes about 10 s on 2 cores; 04 and 07 train
+# their smoke networks and run their sweeps (a minute or two).
+RUN_ALL_S = {"01_mdp": 120, "04_correction": 600, "07_scaling": 420}
 UI_MS = 30_000  # any single page action or wait
 
 # JupyterLab user settings: every cell in the DOM (no virtual scrolling, so that the checks see
@@ -118,13 +121,18 @@ def sync_playwright():
 
 @pytest.fixture
 def lab(tmp_path, request):
-    """A JupyterLab server on 127.0.0.1 serving a copy of notebook 01 from ``tmp_path``.
+    """A JupyterLab server on 127.0.0.1 serving a copy of one notebook from ``tmp_path``
+    (``request.param``, a file stem; notebook 01 without one).
 
-    The copy sits at ``tmp_path/notebooks/01_mdp.ipynb``, so that its default
+    The copy sits at ``tmp_path/notebooks/<name>.ipynb``, so that its default
     ``out_dir = "../build/smoke"`` lands in ``tmp_path/build/smoke``. Returns the notebook's URL.
     """
+    notebook = REPO_ROOT / "notebooks" / f"{getattr(request, 'param', '01_mdp')}.ipynb"
     (tmp_path / "notebooks").mkdir()
-    shutil.copyfile(NOTEBOOK, tmp_path / "notebooks" / NOTEBOOK.name)
+    shutil.copyfile(notebook, tmp_path / "notebooks" / notebook.name)
+    # The committed networks, as a clone has them beside notebooks/ (notebook 04 reads its 10x10
+    # base networks from there); a copy, so that no run can touch the repository's files.
+    shutil.copytree(REPO_ROOT / "models", tmp_path / "models")
     config = tmp_path / "config"
     env = {
         **os.environ,
@@ -206,7 +214,7 @@ def lab(tmp_path, request):
             if time.monotonic() > deadline:
                 pytest.fail(f"jupyter lab not up in {SERVER_START_S} s:\n{server_log(tmp_path)}")
             time.sleep(0.5)
-    return f"{base}/lab/tree/notebooks/{NOTEBOOK.name}?token={token}"
+    return f"{base}/lab/tree/notebooks/{notebook.name}?token={token}"
 
 
 def server_log(tmp_path: Path) -> str:
@@ -237,23 +245,38 @@ def page(chromium, sync_playwright, tmp_path, request):
     return page
 
 
-def test_notebook_01_widgets_in_jupyterlab(lab, page, tmp_path):
-    failed_shot = SCREENSHOT.with_name("01_mdp-failed.png")
+def in_browser(name: str, check, lab, page, tmp_path):
+    """Run ``check(lab, page, tmp_path)``; on failure keep a screenshot of what the page showed
+    (``build/browser/<name>-failed.png``) and print the server's log. Then no uncaught page
+    errors and no traceback in the server's log (the server or a kernel outside any cell)."""
+    failed_shot = SCREENSHOTS / f"{name}-failed.png"
     failed_shot.unlink(missing_ok=True)  # from an earlier run
     page_errors = []
     page.on("pageerror", lambda err: page_errors.append(str(err)))
     try:
-        check_notebook_01(lab, page, tmp_path)
+        check(lab, page, tmp_path)
     except BaseException:
-        # What the page showed when it failed, beside the screenshot of a passing run.
-        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+        SCREENSHOTS.mkdir(parents=True, exist_ok=True)
         with contextlib.suppress(Exception):  # a dead browser must not hide the real error
             page.screenshot(path=failed_shot, timeout=10_000)
         print(f"jupyter lab log (tail):\n{server_log(tmp_path)}")
         raise
     assert page_errors == [], f"uncaught errors in the page: {page_errors}"
-    # What the server or the kernel process raised outside any cell lands in the server's log.
     assert "Traceback" not in server_log(tmp_path), server_log(tmp_path)
+
+
+def test_notebook_01_widgets_in_jupyterlab(lab, page, tmp_path):
+    in_browser("01_mdp", check_notebook_01, lab, page, tmp_path)
+
+
+@pytest.mark.parametrize("lab", ["04_correction"], indirect=True)
+def test_notebook_04_correction_explorer_in_jupyterlab(lab, page, tmp_path):
+    in_browser("04_correction", check_notebook_04, lab, page, tmp_path)
+
+
+@pytest.mark.parametrize("lab", ["07_scaling"], indirect=True)
+def test_notebook_07_dispatch_explorer_in_jupyterlab(lab, page, tmp_path):
+    in_browser("07_scaling", check_notebook_07, lab, page, tmp_path)
 
 
 def log_console_text(page) -> str:
@@ -265,21 +288,29 @@ def log_console_text(page) -> str:
     return console.inner_text()
 
 
-def check_notebook_01(lab, page, tmp_path):
-    from playwright.sync_api import TimeoutError as PlaywrightTimeout
-
-    start = time.monotonic()
+def run_all_cells(lab, page, tmp_path, name: str):
+    """Open the notebook, Run All as a person would (Run > Run All Cells), wait for every cell,
+    and check that none failed, every one ran, every widget rendered and the last cell wrote
+    ``results/<name>.json``. Returns the notebook's locator."""
     page.goto(lab)
     page.locator(".jp-NotebookPanel .jp-Notebook .jp-Cell").first.wait_for()
     page.wait_for_function(KERNEL_IDLE_JS, polling=200)
-
-    # Run > Run All Cells, as a person would; then wait for every cell to have run.
     page.locator("#jp-menu-panel").get_by_role("menuitem", name="Run", exact=True).click()
     page.get_by_role("menuitem", name="Run All Cells", exact=True).click()
     page.wait_for_function(EXECUTION_STARTED_JS, polling=200)
-    page.wait_for_function(RUN_ALL_DONE_JS, timeout=RUN_ALL_S * 1000, polling=500)
+    page.wait_for_function(RUN_ALL_DONE_JS, timeout=RUN_ALL_S[name] * 1000, polling=500)
 
     notebook = page.locator(".jp-NotebookPanel:not(.lm-mod-hidden) .jp-Notebook")
+    assert_no_errors(notebook)
+    unrun = notebook.locator(".jp-CodeCell .jp-InputArea-prompt", has_text="[ ]")
+    assert unrun.count() == 0, f"{unrun.count()} code cells did not run"
+    assert notebook.get_by_text("Error displaying widget").count() == 0
+    results = tmp_path / "build" / "smoke" / "results" / f"{name}.json"
+    assert results.is_file(), f"the last cell wrote no {results}"
+    return notebook
+
+
+def assert_no_errors(notebook):
     errors = notebook.locator(
         '.jp-OutputArea-output[data-mime-type="application/vnd.jupyter.error"],'
         ' .jp-RenderedText[data-mime-type="application/vnd.jupyter.error"]'
@@ -290,11 +321,44 @@ def check_notebook_01(lab, page, tmp_path):
     )
     assert errors.count() == 0, "error output:\n" + "\n".join(errors.all_inner_texts())
     assert stderr.count() == 0, "traceback on stderr:\n" + "\n".join(stderr.all_inner_texts())
-    unrun = notebook.locator(".jp-CodeCell .jp-InputArea-prompt", has_text="[ ]")
-    assert unrun.count() == 0, f"{unrun.count()} code cells did not run"
-    assert notebook.get_by_text("Error displaying widget").count() == 0
-    results = tmp_path / "build" / "smoke" / "results" / "01_mdp.json"
-    assert results.is_file(), f"the last cell wrote no {results}"
+
+
+def png_digest(image) -> str:
+    return hashlib.sha256(bytes(image.evaluate(IMAGE_BYTES_JS))).hexdigest()
+
+
+def wait_for_redraw(page, image, before_src: str, what: str, status):
+    """Wait for the widget image to get a new, decoded URL; fail with the kernel's log if not."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        page.wait_for_function(
+            "([img, old]) => img.src !== old && img.complete && img.naturalWidth > 0",
+            arg=[image.element_handle(), before_src],
+            polling=200,
+        )
+    except PlaywrightTimeout:
+        pytest.fail(
+            f"no redraw {UI_MS // 1000} s after {what} (status {status.inner_text()!r}); "
+            f"the kernel's log:\n{log_console_text(page)}"
+        )
+    page.wait_for_function(RUN_ALL_DONE_JS, polling=500)  # the callback has finished
+
+
+def finish(page, explorer, name: str, start: float):
+    explorer.scroll_into_view_if_needed()
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    shot = SCREENSHOTS / f"{name}.png"
+    page.screenshot(path=shot)
+    # Widget callbacks run outside any cell: what they print or raise goes to the log console.
+    log = log_console_text(page)
+    assert "Traceback" not in log, f"a widget callback raised:\n{log}"
+    print(f"screenshot: {shot} ({time.monotonic() - start:.0f} s in the browser)")
+
+
+def check_notebook_01(lab, page, tmp_path):
+    start = time.monotonic()
+    notebook = run_all_cells(lab, page, tmp_path, "01_mdp")
 
     # Both explorers (grid world, delivery) rendered as live widgets, each with a decoded PNG.
     images = notebook.locator("img.widget-image")
@@ -312,36 +376,91 @@ def check_notebook_01(lab, page, tmp_path):
     status = explorer.locator(".widget-html")
     assert seed.input_value() == "0"
     assert "exact optimal value" in status.inner_text()
-    before_src = image.get_attribute("src")
-    before_png = hashlib.sha256(bytes(image.evaluate(IMAGE_BYTES_JS))).hexdigest()
+    before_src, before_png = image.get_attribute("src"), png_digest(image)
 
     # "new episode": the next seed, a new episode, a redrawn picture.
     explorer.get_by_role("button", name="new episode").click()
-    try:
-        page.wait_for_function(
-            "([img, old]) => img.src !== old && img.complete && img.naturalWidth > 0",
-            arg=[image.element_handle(), before_src],
-            polling=200,
-        )
-        redrawn = True
-    except PlaywrightTimeout:
-        redrawn = False
-    if not redrawn:
-        pytest.fail(
-            f"no redraw {UI_MS // 1000} s after 'new episode' (seed {seed.input_value()}, "
-            f"status {status.inner_text()!r}); the kernel's log:\n{log_console_text(page)}"
-        )
-    page.wait_for_function(RUN_ALL_DONE_JS, polling=500)  # the click's callback has finished
-    after_png = hashlib.sha256(bytes(image.evaluate(IMAGE_BYTES_JS))).hexdigest()
+    wait_for_redraw(page, image, before_src, "'new episode'", status)
     assert seed.input_value() == "1"
-    assert after_png != before_png, "the image URL changed but the picture did not"
+    assert png_digest(image) != before_png, "the image URL changed but the picture did not"
     assert "step 0/" in status.inner_text()
-    assert errors.count() == 0, "error output:\n" + "\n".join(errors.all_inner_texts())
+    assert_no_errors(notebook)
+    finish(page, explorer, "01_mdp", start)
 
-    explorer.scroll_into_view_if_needed()
-    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=SCREENSHOT)
-    # Widget callbacks run outside any cell: what they print or raise goes to the log console.
-    log = log_console_text(page)
-    assert "Traceback" not in log, f"a widget callback raised:\n{log}"
-    print(f"screenshot: {SCREENSHOT} ({time.monotonic() - start:.0f} s in the browser)")
+
+def check_notebook_07(lab, page, tmp_path):
+    start = time.monotonic()
+    notebook = run_all_cells(lab, page, tmp_path, "07_scaling")
+
+    # The continuous-operation explorer: one live image, its controls, the queue in the status.
+    explorer = notebook.locator(".widget-vbox").filter(has=page.locator(".widget-play"))
+    assert explorer.count() == 1, "no dispatch explorer (the box with a play control)"
+    for label in ("dispatch", "rate", "seed", "step"):
+        assert explorer.get_by_text(label, exact=True).count() == 1, f"no {label!r} control"
+    image = explorer.locator("img.widget-image")
+    assert image.evaluate("img => img.complete && img.naturalWidth > 0")
+    status = explorer.locator(".widget-html")
+    assert "step 0/100" in status.inner_text() and "waiting" in status.inner_text()
+
+    # Play: the step advances on its own (jslink in the page), each step redrawn by the kernel.
+    before_src, before_png = image.get_attribute("src"), png_digest(image)
+    explorer.locator(".widget-play button").first.click()
+    page.wait_for_function(
+        "el => /step ([3-9]|[1-9][0-9])\\//.test(el.textContent)",
+        arg=status.element_handle(),
+        polling=200,
+    )
+    # The kernel sets the picture before the status: this one is of step 3 or later.
+    wait_for_redraw(page, image, before_src, "play", status)
+    assert png_digest(image) != before_png, "the image URL changed but the picture did not"
+    explorer.locator(".widget-play button:has(.fa-pause)").click()
+    page.wait_for_function(RUN_ALL_DONE_JS, polling=500)
+    paused = status.inner_text()
+    page.wait_for_timeout(1000)  # 300 ms a step: three more steps, were it still playing
+    assert status.inner_text() == paused, "the explorer kept playing after pause"
+
+    # Another seed: a new run from step 0 (the arrivals redrawn), a new picture.
+    before_src = image.get_attribute("src")
+    seed = explorer.locator(".widget-text").filter(has_text="seed").locator("input")
+    seed.fill("5")
+    seed.press("Enter")
+    page.wait_for_function(
+        "el => /step 0\\//.test(el.textContent)", arg=status.element_handle(), polling=200
+    )
+    wait_for_redraw(page, image, before_src, "seed 5", status)
+    # Another dispatcher on the same arrivals: a new run, redrawn from step 0.
+    before_src = image.get_attribute("src")
+    explorer.locator("select").first.select_option("hungarian_exact")
+    wait_for_redraw(page, image, before_src, "dispatcher hungarian_exact", status)
+    assert "step 0/100" in status.inner_text()
+    assert_no_errors(notebook)
+    finish(page, explorer, "07_scaling", start)
+
+
+def check_notebook_04(lab, page, tmp_path):
+    start = time.monotonic()
+    notebook = run_all_cells(lab, page, tmp_path, "04_correction")
+
+    # The correction explorer: the decomposition and the corrected network side by side in one
+    # image, each one's return and the exact optimum in the status.
+    explorer = notebook.locator(".widget-vbox").filter(
+        has=page.get_by_role("button", name="new episode")
+    )
+    assert explorer.count() == 1, "no correction explorer (the box with a 'new episode' button)"
+    for label in ("seed", "step"):
+        assert explorer.get_by_text(label, exact=True).count() == 1, f"no {label!r} control"
+    image = explorer.locator("img.widget-image")
+    assert image.evaluate("img => img.complete && img.naturalWidth > 0")
+    status = explorer.locator(".widget-html")
+    assert status.inner_text().count("return") >= 2 and "exact optimum" in status.inner_text()
+    seed = explorer.locator(".widget-text").filter(has_text="seed").locator("input")
+    first_seed, first_status = seed.input_value(), status.inner_text()
+    before_src, before_png = image.get_attribute("src"), png_digest(image)
+
+    explorer.get_by_role("button", name="new episode").click()
+    wait_for_redraw(page, image, before_src, "'new episode'", status)
+    assert int(seed.input_value()) == int(first_seed) + 1
+    assert png_digest(image) != before_png, "the image URL changed but the picture did not"
+    assert status.inner_text() != first_status, "a new episode, but the same returns and optimum"
+    assert_no_errors(notebook)
+    finish(page, explorer, "04_correction", start)
