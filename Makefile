@@ -42,7 +42,7 @@ smoke: $(STAMP)  ## run every notebook with the small smoke profile into build/s
 test: $(STAMP) lint  ## ruff, then pytest (includes every notebook in the smoke profile)
 	$(PY) -m pytest -n 2 -q
 
-test-browser: $(STAMP)  ## opt-in: the widgets of notebooks 01, 04 and 07 in JupyterLab, driven in headless Chromium (about 4 min)
+test-browser: $(STAMP)  ## opt-in: the widgets of notebooks 01, 04 and 07 in JupyterLab, driven in headless Chromium (about 3.5 min)
 	$(PY) -m pytest -m browser -q
 
 lint: $(STAMP)  ## ruff check and ruff format --check
