@@ -70,7 +70,8 @@ CASES = [
     # The env's reset and step
     ("reset start off the map", lambda: reset_with(starts=[[10, 0]]), "starts"),
     ("reset packet blocked", lambda: reset_with(packets=[[2, 2]]), "packets"),
-    ("reset same cells", lambda: reset_with(destinations=[[1, 0]]), "different cells"),
+    ("reset packet on its delivery point", lambda: reset_with(destinations=[[1, 0]]), "packets"),
+    ("reset start on its packet", lambda: reset_with(packets=[[0, 0]]), "different cells"),
     ("step noop while active", lambda: step_with(np.zeros((1, 1), np.int64)), "actions[0, 0]"),
     ("step shape", lambda: step_with(np.ones((2, 1), np.int64)), "actions"),
     ("step floats", lambda: step_with(np.ones((1, 1))), "actions"),
