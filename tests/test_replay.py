@@ -131,6 +131,39 @@ def test_same_seed_same_samples(make):
     )
 
 
+@pytest.mark.parametrize("make", [uniform, per])
+def test_draw_then_gather_is_sample_and_adopted_storage_is_used(make):
+    # Two buffers of one seed: one samples, the other draws and is gathered from a store it
+    # adopted halfway (a slice of a stacked (2, 20, ...) store, as the stacked trainer does).
+    a, b = make(16, seed=5), make(16, seed=5)
+    stacked = {k: np.zeros((2, 20, *v.shape[1:]), v.dtype) for k, v in b.storage.items()}
+    for i in range(6):
+        for buf in (a, b):
+            buf.add_batch(**transitions(3 * i, 3))
+        if i == 2:
+            b.adopt_storage({k: v[1, :16] for k, v in stacked.items()})
+            assert all(np.shares_memory(b.storage[k], stacked[k]) for k in stacked)
+        s, d = a.sample(8), b.draw(8)
+        assert set(s) == set(d) | set(b.storage)
+        for key in d:
+            np.testing.assert_array_equal(s[key], d[key])
+        for key, store in b.storage.items() if i < 2 else stacked.items():
+            gathered = store[d["indices"]] if i < 2 else store[1, d["indices"]]
+            np.testing.assert_array_equal(s[key], gathered)
+        a.update_priorities(s["indices"], np.arange(8.0))
+        b.update_priorities(d["indices"], np.arange(8.0))
+    assert not stacked["obs"][0].any()  # the other slice is untouched
+    good = {k: v[0, :16] for k, v in stacked.items()}
+    with pytest.raises(ValueError, match="keys"):
+        b.adopt_storage({"obs": good["obs"]})
+    with pytest.raises(ValueError, match=r"arrays\['reward'\] must be a numpy array of shape"):
+        b.adopt_storage(good | {"reward": stacked["reward"][0]})
+    frozen = good["action"].copy()
+    frozen.flags.writeable = False
+    with pytest.raises(ValueError, match="writable"):
+        b.adopt_storage(good | {"action": frozen})
+
+
 def test_per_weights_and_probabilities_equal_brute_force():
     alpha, beta0, eps = 0.7, 0.3, 1e-3
     buf = per(40, alpha=alpha, beta0=beta0, beta_steps=10, eps=eps)

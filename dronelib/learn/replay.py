@@ -222,11 +222,44 @@ class ReplayBuffer:
         Keys: the stored fields (obs, action, reward, next_obs, terminated, next_mask and,
         if stored, discount), ``indices`` (int64 slots) and ``weights`` (float32 ones).
         """
+        drawn = self.draw(batch_size)
+        return self._gather(drawn.pop("indices")) | drawn
+
+    def draw(self, batch_size: int) -> dict:
+        """What ``sample`` draws, without the transitions: ``indices`` and ``weights`` (and
+        whatever else ``sample`` adds), from the same generator, so ``sample`` is ``draw`` then
+        a gather of ``indices``. For a caller that gathers many buffers' batches at once from a
+        store of its own (``adopt_storage``)."""
         batch_size = self._check_sample(batch_size)
         indices = self._rng.integers(0, self._size, size=batch_size, dtype=np.int64)
-        out = self._gather(indices)
-        out["weights"] = np.ones(batch_size, dtype=np.float32)
-        return out
+        return {"indices": indices, "weights": np.ones(batch_size, dtype=np.float32)}
+
+    @property
+    def storage(self) -> dict[str, np.ndarray]:
+        """The arrays that hold the transitions, one per field (slot ``i`` of each is
+        transition ``i``); read-only use."""
+        return dict(self._data)
+
+    def adopt_storage(self, arrays: dict[str, np.ndarray]) -> None:
+        """Keep the transitions in ``arrays`` from now on: one writable array per field of
+        ``storage``, each of its shape and dtype (e.g. views into one stacked store of many
+        buffers, which ``dronelib.learn.stacked`` gathers in one go). What is stored is copied
+        over; nothing else changes."""
+        if not isinstance(arrays, dict) or set(arrays) != set(self._data):
+            raise ValueError(f"arrays must be a dict with the keys {sorted(self._data)}")
+        for key, old in self._data.items():
+            new = arrays[key]
+            if not isinstance(new, np.ndarray) or new.shape != old.shape or new.dtype != old.dtype:
+                raise ValueError(
+                    f"arrays[{key!r}] must be a numpy array of shape {old.shape} and dtype "
+                    f"{old.dtype}, got {getattr(new, 'shape', type(new))} "
+                    f"{getattr(new, 'dtype', '')}"
+                )
+            if not new.flags.writeable:
+                raise ValueError(f"arrays[{key!r}] must be writable")
+        for key, old in self._data.items():
+            arrays[key][...] = old
+            self._data[key] = arrays[key]
 
     def update_priorities(self, indices, td_errors) -> None:
         """No-op for uniform replay (checked like PER's), so one learner drives either buffer."""
@@ -400,6 +433,12 @@ class PrioritizedReplayBuffer(ReplayBuffer):
 
         Also returns ``probabilities`` (float64 ``P_i``) and advances the beta schedule.
         """
+        drawn = self.draw(batch_size)
+        return self._gather(drawn.pop("indices")) | drawn
+
+    def draw(self, batch_size: int) -> dict:
+        """``sample`` without the transitions (see ``ReplayBuffer.draw``): ``indices``,
+        ``weights`` and ``probabilities``; it advances the beta schedule as ``sample`` does."""
         batch_size = self._check_sample(batch_size)
         beta = self.beta
         indices = self._tree.stratified_sample(batch_size, self._rng)
@@ -407,11 +446,12 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         # (N P_i)^-beta / max_j (N P_j)^-beta = (p_i / p_min)^-beta: N and the total cancel,
         # which keeps tiny priorities from underflowing.
         weights = (p / p.min()) ** -beta
-        out = self._gather(indices)
-        out["weights"] = weights.astype(np.float32)
-        out["probabilities"] = p / self._tree.total
         self._n_samples += 1
-        return out
+        return {
+            "indices": indices,
+            "weights": weights.astype(np.float32),
+            "probabilities": p / self._tree.total,
+        }
 
     def update_priorities(self, indices, td_errors) -> None:
         """Set ``(|td| + eps) ** alpha`` at ``indices``; with repeats the last one wins."""

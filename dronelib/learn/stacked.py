@@ -44,7 +44,11 @@ batch 32, 36 runs): ``baddbmm`` 1.5 ms, ``torch.func.vmap(functional_call)`` 2.8
 0.7 ms of fixed overhead: at R = 1 it takes 1.0 ms against baddbmm's 0.35 ms), 36 separate
 ``QNetwork`` steps 13 ms. Adam for 36 runs: the fused kernel on the runs' slices 0.34 ms, on the
 whole stacked tensors 0.21 ms (not bit-exact, above), a hand-written stacked Adam with per-run
-bias corrections 1.6 ms (not bit-exact either). Whole training runs (``benchmarks/
+bias corrections 1.6 ms (not bit-exact either). Replay: each group's buffers keep their
+transitions in one stacked store (``ReplayBuffer.adopt_storage``) and a round gathers the group's
+batches with one fancy index per field, from each run's own draws (``ReplayBuffer.draw``): 3-23%
+more run-gradient-steps per second than a gather per run and a stack (A/B, 36 runs, 2026-12-18).
+Whole training runs (``benchmarks/
 stacked_dqn.py``, notebook 02's grid, 36 runs): about 7x the run-gradient-steps per second of
 the runs one at a time for hidden (16, 16), about 3.7x for (64, 64).
 """
@@ -205,6 +209,23 @@ class _Stack:
         for r, m in enumerate(self.members):
             cfg = m.config
             self.groups.setdefault((cfg.batch_size, cfg.double_dqn, cfg.huber_delta), []).append(r)
+        # One replay store per group, (G, largest capacity, ...) per field, each run's buffer
+        # keeping its transitions in its own slice: a round gathers the group's batches with
+        # one fancy index per field instead of one per run and field plus a stack. Runs that
+        # relabel sampled batches (a task of their own per batch) sample run by run.
+        self.stores: dict[tuple, tuple[dict, dict]] = {}
+        for key, rows in self.groups.items():
+            if any(self.members[r].relabels for r in rows):
+                continue
+            buffers = [self.members[r].replay for r in rows]
+            depth = max(b.capacity for b in buffers)
+            store = {
+                field: np.zeros((len(rows), depth, *a.shape[1:]), a.dtype)
+                for field, a in buffers[0].storage.items()
+            }
+            for g, buffer in enumerate(buffers):
+                buffer.adopt_storage({f: a[g, : buffer.capacity] for f, a in store.items()})
+            self.stores[key] = (store, {r: g for g, r in enumerate(rows)})
 
     # --------------------------------------------------------------------- acting
     def act(self) -> None:
@@ -236,11 +257,19 @@ class _Stack:
             rows = [r for r in rows if r in active_set]
             if not rows:
                 continue
-            samples = [self.members[r].sample() for r in rows]
-            b = {
-                k: torch.from_numpy(np.stack([s[k] for s in samples])).to(self.device)
-                for k in (*_BATCH_KEYS, "weights")
-            }
+            key = (batch_size, double_dqn, delta)
+            if key in self.stores:
+                # The same draws as each run's own sample(), then one gather per field.
+                store, slot = self.stores[key]
+                samples = [self.members[r].replay.draw(batch_size) for r in rows]
+                where = np.array([slot[r] for r in rows])[:, None]
+                indices = np.stack([s["indices"] for s in samples])
+                arrays = {k: store[k][where, indices] for k in _BATCH_KEYS}
+                arrays["weights"] = np.stack([s["weights"] for s in samples])
+            else:
+                samples = [self.members[r].sample() for r in rows]
+                arrays = {k: np.stack([s[k] for s in samples]) for k in (*_BATCH_KEYS, "weights")}
+            b = {k: torch.from_numpy(v).to(self.device) for k, v in arrays.items()}
             online, target = self._rows(self.online, rows), self._rows(self.target, rows)
             q = stacked_forward(online, b["obs"]).gather(2, b["action"].unsqueeze(2))[..., 0]
             with torch.no_grad():
