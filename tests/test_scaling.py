@@ -245,16 +245,10 @@ def test_shared_cell_assignments_fly_as_the_exact_model_values_them():
     starts, packets, dests = scaling.draw_fleet(cfg, 3)
     values = scaling.exact_matrix(cfg, starts, packets, dests)
     perm = hungarian_on_values(values)
-    # Hand drone 0 a packet on its own cell (swapping with the drone that had it).
-    on_start = np.flatnonzero(packets == starts[0])
-    if on_start.size == 0:  # make one: move packet perm[0] onto drone 0's start
-        packets[perm[0]] = starts[0] if dests[perm[0]] != starts[0] else packets[perm[0]]
-        on_start = np.flatnonzero(packets == starts[0])
-        values = scaling.exact_matrix(cfg, starts, packets, dests)
-    j = int(on_start[0])
-    k = int(np.flatnonzero(perm == j)[0])
-    perm[[0, k]] = perm[[k, 0]]
-    assert packets[perm[0]] == starts[0]
+    # Hand drone 0 a packet on its own cell: move its packet onto its start.
+    assert dests[perm[0]] != starts[0]
+    packets[perm[0]] = starts[0]
+    values = scaling.exact_matrix(cfg, starts, packets, dests)
     xy = [np.stack(np.divmod(a, cfg.grid.width)[::-1], axis=1) for a in (starts, packets, dests)]
     scenario = Scenario(*xy, shared_cells=True)
     with pytest.raises(ValueError, match="Scenario.shared_cells"):

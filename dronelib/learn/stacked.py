@@ -253,11 +253,11 @@ class _Stack:
         for each)."""
         active_set = set(active)
         total, done = 0.0, []  # the sum of the runs' losses; (row, loss, td, indices) per run
-        for (batch_size, double_dqn, delta), rows in self.groups.items():
+        for key, rows in self.groups.items():
+            batch_size, double_dqn, delta = key
             rows = [r for r in rows if r in active_set]
             if not rows:
                 continue
-            key = (batch_size, double_dqn, delta)
             if key in self.stores:
                 # The same draws as each run's own sample(), then one gather per field.
                 store, slot = self.stores[key]
