@@ -22,6 +22,7 @@ from dronelib.study.rendezvous import (
     rendezvous_reference,
     rendezvous_stacks,
     run_rendezvous_dqn,
+    stack_cost,
     sweep_rendezvous,
     value_mse,
 )
@@ -136,6 +137,31 @@ def test_the_stacked_sweep_gives_the_rows_of_the_one_at_a_time_sweep():
     stacks, pairs = rendezvous_stacks(configs, seeds, max_stack=3)
     assert [len(p) for p in pairs] == [2, 2, 2]  # 4 runs split evenly, and the other hidden size
     assert sorted(p for chunk in pairs for p in chunk) == [(i, s) for i in range(3) for s in seeds]
+
+
+def test_the_costliest_stack_starts_first():
+    """More gradient steps or a bigger network cost more; the sweep submits by cost, and its
+    rows do not depend on the order."""
+    light = TINY.with_(dqn={"gradient_steps": 1})
+    heavy = TINY.with_(dqn={"gradient_steps": 4})
+    wide = heavy.with_(dqn={"hidden": (32, 32)})
+    cost = lambda config: stack_cost(RendezvousStack((config,), (0,)))  # noqa: E731
+    assert cost(light) < cost(heavy) < cost(wide)
+
+    class Recording(_Inline):
+        started = []
+
+        def submit(self, fn, run_fn, stack, seed, pid):
+            self.started.append(stack.configs[0].dqn.hidden)
+            return super().submit(fn, run_fn, stack, seed, pid)
+
+    executor = Recording()
+    rows = sweep_rendezvous([light, wide], [0], executor=executor, progress=False)
+    assert executor.started == [(32, 32), light.dqn.hidden]
+    assert [(r["config_index"], r["dqn.hidden"]) for r in rows] == [
+        (0, light.dqn.hidden),
+        (1, (32, 32)),
+    ]
 
 
 def test_the_exact_return_column_is_the_greedy_policy_s_exact_value():

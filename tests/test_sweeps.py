@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from concurrent.futures import Future
 
 import pytest
 
@@ -72,6 +73,37 @@ def test_dataclass_configs_go_to_worker_processes_and_flatten_into_columns():
         **{f"dqn.{k}": v for k, v in config_fields(DQNConfig(hidden=(8,))).items()},
     }
     assert config_fields({"p": 1}) == {"p": 1} and config_fields(7) == {"config": 7}
+
+
+class _Recording:
+    """An in-process Executor that runs each submission at once and records the order."""
+
+    def __init__(self):
+        self.started = []
+
+    def submit(self, fn, run_fn, config, seed, pid):
+        self.started.append((config["p"], seed))
+        future = Future()
+        future.set_result(fn(run_fn, config, seed, pid))
+        return future
+
+    def shutdown(self, wait=True, cancel_futures=False):
+        pass
+
+
+def test_a_cost_starts_the_costliest_runs_first_and_keeps_the_rows_in_input_order():
+    configs = [{"p": 1}, {"p": 3}, {"p": 2}, {"p": 3}]
+    plain = run_sweep(configs, [0, 2], power_or_crash, executor=_Recording(), progress=False)
+    executor = _Recording()
+    rows = run_sweep(
+        configs, [0, 2], power_or_crash, executor=executor, progress=False, cost=lambda c: c["p"]
+    )
+    # Costliest first; equal costs (the two p=3 configs, and a config's seeds) in input order.
+    assert executor.started == [(3, 0), (3, 2), (3, 0), (3, 2), (2, 0), (2, 2), (1, 0), (1, 2)]
+    assert rows == plain
+    assert [(r["config_index"], r["seed"]) for r in rows] == [
+        (i, s) for i in range(4) for s in (0, 2)
+    ]
 
 
 def test_dask_executor_runs_dqn_configs():

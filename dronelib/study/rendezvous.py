@@ -278,15 +278,43 @@ def rendezvous_stacks(configs, seeds, max_stack: int = 36) -> tuple[list, list]:
     return stacks, pairs
 
 
+# Per run-step time of a stack ~ overhead + parameters: 127/171/243 us at hidden 16/32/64
+# (1513/3513/9049 parameters; benchmarks/stacked_dqn.py, 36 runs, 2026-12-16) fit 0.0154 us
+# per parameter plus 104 us, i.e. an overhead worth about 6750 parameters.
+_STEP_OVERHEAD_PARAMETERS = 6750
+
+
+def stack_cost(stack: RendezvousStack) -> float:
+    """Estimated run time of ``stack`` (arbitrary units): each run's gradient steps and acting
+    steps times its network's parameters plus a fixed per-step overhead. Only orders the
+    stacks of a sweep (``sweep_rendezvous`` starts the costliest first)."""
+    total = 0.0
+    for config in stack.configs:
+        dqn = config.dqn
+        problem = Rendezvous(config.n_agents)
+        size = q_network_parameters(
+            problem.n_agents * problem.n_cells, problem.n_joint_actions, dqn.hidden
+        )
+        learning = max(dqn.total_env_steps - dqn.learning_starts, 0)
+        steps = (
+            learning // dqn.train_every * dqn.gradient_steps + dqn.total_env_steps // dqn.num_envs
+        )
+        total += steps * (size + _STEP_OVERHEAD_PARAMETERS)
+    return total
+
+
 def sweep_rendezvous(
     configs, seeds, max_stack: int = 36, executor=None, progress: bool = True
 ) -> list[dict]:
     """``run_sweep(configs, seeds, run_rendezvous_dqn)``'s rows, in its order, trained as
     stacks (``rendezvous_stacks``) on ``executor`` (default: a process pool, one stack per
-    worker). A stack that fails marks each of its runs ``status="error"`` with its traceback."""
+    worker), the costliest first (``stack_cost``). A stack that fails marks each of its runs
+    ``status="error"`` with its traceback."""
     configs = list(configs)
     stacks, pairs = rendezvous_stacks(configs, seeds, max_stack)
-    done = run_sweep(stacks, [0], run_rendezvous_stack, executor=executor, progress=progress)
+    done = run_sweep(
+        stacks, [0], run_rendezvous_stack, executor=executor, progress=progress, cost=stack_cost
+    )
     by_pair = {}
     for row, chunk in zip(done, pairs, strict=True):
         if row["status"] == "ok":

@@ -12,7 +12,7 @@ import multiprocessing
 import os
 import sys
 import traceback
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 
 from tqdm.auto import tqdm
@@ -59,7 +59,12 @@ def config_fields(config) -> dict:
 
 
 def run_sweep(
-    configs: list, seeds: list[int], run_fn, executor: Executor | None = None, progress=True
+    configs: list,
+    seeds: list[int],
+    run_fn,
+    executor: Executor | None = None,
+    progress=True,
+    cost: Callable | None = None,
 ) -> list[dict]:
     """Run ``run_fn(config, seed)`` for every pair; one row per pair, in input order.
 
@@ -71,8 +76,16 @@ def run_sweep(
     result's fields, ``status`` ("ok" / "error") and ``error`` (the traceback text, or None).
     Without ``executor``, a process pool of ``os.cpu_count()`` spawned workers runs the sweep,
     each torch run on one thread.
+
+    ``cost`` (optional) estimates a config's run time, in any unit: the pairs are then submitted
+    costliest first (ties in input order), so that no worker starts a long run while the others
+    are about to idle. It changes only when each run starts, never a row.
     """
     pairs = [(i, c, s) for i, c in enumerate(configs) for s in seeds]
+    order = list(range(len(pairs)))
+    if cost is not None:
+        costs = [float(cost(c)) for c in configs]
+        order.sort(key=lambda k: -costs[pairs[k][0]])  # sort is stable: ties keep input order
     own = executor is None
     if own:
         # spawn, not fork: a forked child of a process that already ran torch's OpenMP pool
@@ -85,8 +98,8 @@ def run_sweep(
     outcomes: dict[int, dict] = {}
     try:
         futures = {
-            executor.submit(_run_one, run_fn, config, seed, os.getpid()): k
-            for k, (_, config, seed) in enumerate(pairs)
+            executor.submit(_run_one, run_fn, pairs[k][1], pairs[k][2], os.getpid()): k
+            for k in order
         }
         for future in tqdm(
             as_completed(futures), total=len(futures), disable=not progress, desc="sweep"
