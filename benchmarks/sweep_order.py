@@ -1,5 +1,8 @@
-"""Notebook 02's grid search as ``sweep_rendezvous`` runs it, costliest stack first
-(``stack_cost``), against the same stacks in input order, on the default process pool.
+"""Two sweeps of the study as they run now, costliest run first (``run_sweep``'s ``cost``),
+against the same runs in input order, on the default process pool.
+
+``--sweep grid`` (the default) is notebook 02's grid search as ``sweep_rendezvous`` runs it
+(``stack_cost``); ``--sweep bench`` is notebook 05's upper-bound bench (``bench_cost``).
 
 Setup: the 36 configs of notebook 02's grid (batch {16, 32} x buffer {128, 512, 4096} x hidden
 {16, 32, 64} x epochs {1, 16}) with ``--seeds`` seeds, ``--steps`` env steps each and a log row
@@ -8,18 +11,26 @@ six stacks, one per (hidden, schedule); two worker processes (``os.cpu_count()``
 them in submission order. Prints each stack's wall time and the sweep's, in both orders, and
 whether the rows agree (they must: the order only decides when a stack starts).
 
-Run: ``python benchmarks/sweep_order.py [--steps N] [--seeds N]`` (the defaults took 9.9 minutes
-for both orders on 2026-12-18, a day this 2-core machine ran about 4x slower than on 2026-12-16:
-334 s in input order, 253 s costliest first).
+Bench: the five fits of ``profiles.bench_configs("full")`` (four of 10,000 gradient steps, one
+of 40,000) with their gradient steps and log intervals times ``--scale``, one seed.
+
+Run: ``python benchmarks/sweep_order.py [--sweep grid|bench] [--steps N] [--seeds N]
+[--scale X]``. The grid's defaults took 9.9 minutes for both orders on 2026-12-18, a day this
+2-core machine ran about 4x slower than on 2026-12-16 (334 s in input order, 253 s costliest
+first); the bench's, 10.9 minutes (346 s and 304 s: at this scale each fit's setup, the exact
+targets of its tasks, outweighs the fitting).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import os
 import time
 
+from dronelib.study.drone_policy import bench_cost, run_bench
+from dronelib.study.profiles import bench_configs
 from dronelib.study.rendezvous import (
     RendezvousConfig,
     rendezvous_stacks,
@@ -52,31 +63,65 @@ def grid_configs(steps: int) -> list[RendezvousConfig]:
     ]
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=800, help="env steps of every run")
-    parser.add_argument("--seeds", type=int, default=5, help="seeds per config")
-    args = parser.parse_args()
-    stacks, _ = rendezvous_stacks(grid_configs(args.steps), range(args.seeds))
-    names = [
-        f"h{s.configs[0].dqn.hidden[0]} epochs {s.configs[0].dqn.gradient_steps} "
-        f"({len(s.configs)} runs)"
-        for s in stacks
-    ]
-    print(f"{len(stacks)} stacks, {args.steps} env steps per run, {os.cpu_count()} workers")
+def compare(configs, run_fn, cost, names, wall_of) -> None:
+    """Run the sweep in input order, then costliest first; print the wall times."""
     finals = {}
-    for label, cost in (("input order", None), ("costliest first", stack_cost)):
+    for label, order_by in (("input order", None), ("costliest first", cost)):
         start = time.perf_counter()
-        rows = run_sweep(stacks, [0], run_rendezvous_stack, progress=False, cost=cost)
+        rows = run_sweep(configs, [0], run_fn, progress=False, cost=order_by)
         wall = time.perf_counter() - start
         failed = [r["error"] for r in rows if r["status"] != "ok"]
         assert not failed, failed[0]
-        finals[label] = [[run["final_mse"] for run in r["runs"]] for r in rows]
-        order = sorted(range(len(stacks)), key=lambda k: -stack_cost(stacks[k])) if cost else None
+        finals[label] = [wall_of(r)[1] for r in rows]
+        order = range(len(configs))
+        if order_by is not None:
+            order = sorted(order, key=lambda k: -cost(configs[k]))
         print(f"{label}: sweep {wall:.0f} s")
-        for k in order or range(len(stacks)):
-            print(f"  {names[k]:<24} {rows[k]['runs'][0]['wall_s']:7.0f} s")
+        for k in order:
+            print(f"  {names[k]:<36} {wall_of(rows[k])[0]:7.0f} s")
     print("rows agree:", finals["input order"] == finals["costliest first"])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sweep", choices=("grid", "bench"), default="grid")
+    parser.add_argument("--steps", type=int, default=800, help="grid: env steps of every run")
+    parser.add_argument("--seeds", type=int, default=5, help="grid: seeds per config")
+    parser.add_argument("--scale", type=float, default=0.1, help="bench: gradient-step factor")
+    args = parser.parse_args()
+    print(f"{os.cpu_count()} workers")
+    if args.sweep == "grid":
+        stacks, _ = rendezvous_stacks(grid_configs(args.steps), range(args.seeds))
+        names = [
+            f"h{s.configs[0].dqn.hidden[0]} epochs {s.configs[0].dqn.gradient_steps} "
+            f"({len(s.configs)} runs)"
+            for s in stacks
+        ]
+        print(f"{len(stacks)} stacks, {args.steps} env steps per run")
+        compare(
+            stacks,
+            run_rendezvous_stack,
+            stack_cost,
+            names,
+            lambda row: (row["runs"][0]["wall_s"], [run["final_mse"] for run in row["runs"]]),
+        )
+    else:
+        configs = [
+            dataclasses.replace(
+                c,
+                gradient_steps=max(1, round(c.gradient_steps * args.scale)),
+                eval_every=max(1, round(c.eval_every * args.scale)),
+            )
+            for c in bench_configs("full")
+        ]
+        names = [f"{c.loss}, {c.states}, {c.gradient_steps} steps" for c in configs]
+        compare(
+            configs,
+            run_bench,
+            bench_cost,
+            names,
+            lambda row: (row["wall_s"], row["final"]["ratio_to_optimum"]),
+        )
 
 
 if __name__ == "__main__":

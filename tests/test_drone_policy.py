@@ -19,6 +19,7 @@ from dronelib.learn.dqn import QNetwork
 from dronelib.solve.exact import task_values
 from dronelib.solve.single_drone import SingleDroneModel
 from dronelib.study.drone_policy import (
+    bench_cost,
     bench_table,
     final_scores,
     load_or_train_ppo,
@@ -115,6 +116,8 @@ def test_bench_configs_of_each_profile_include_the_long_classification_fit():
         configs = bench_configs(profile)
         longest = max(configs, key=lambda c: c.gradient_steps)
         assert longest.loss == "classification"
+        # The sweep starts it first (run_sweep's cost), so it runs beside the short fits.
+        assert max(configs, key=bench_cost) is longest
         assert {c.loss for c in configs} == {"regression", "advantage", "classification"}
 
 

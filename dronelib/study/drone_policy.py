@@ -152,6 +152,13 @@ def run_bench(config: BenchConfig, seed: int) -> dict:
     return {"log": result.log, "wall_s": result.wall_s, "final": result.log[-1]}
 
 
+def bench_cost(config: BenchConfig) -> float:
+    """Estimated fitting time of ``config`` (arbitrary units: gradient steps x batch size), for
+    ``run_sweep(..., cost=bench_cost)``: the bench's long fit then starts first and runs beside
+    the short ones instead of alone after them."""
+    return float(config.gradient_steps * config.batch_size)
+
+
 def bench_table(rows: list[dict]) -> list[dict]:
     """One line per bench config of ``run_sweep(configs, seeds, run_bench)`` rows: the loss,
     the states, gradient steps, and over seeds the final exact ratio and regret (mean and 95%
