@@ -15,13 +15,14 @@ and ``stacked_dqn_setup`` in ``results/benchmarks.json`` (or ``--out``), keeping
 
 Run: ``python benchmarks/stacked_dqn.py [--steps N] [--hidden 16 32 64] [--runs 1 12 36]
 [--threads N] [--out FILE]`` (the defaults take about 10 minutes on one busy core, most of it
-the runs one at a time).
+the runs one at a time; 36 minutes on 2026-12-18, a day this machine ran about 4x slower).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
 import functools
 import itertools
 import os
@@ -127,6 +128,7 @@ def main() -> None:
             "nproc": os.cpu_count(),
             "torch": torch.__version__,
             "bit_identical": identical,
+            "date": datetime.date.today().isoformat(),
         },
     }
     if str(SPEEDUP_AT) in rates:

@@ -352,11 +352,18 @@ def test_render_models_reads_each_network_s_training_time(tmp_path):
 def test_render_benchmarks_shows_the_stacked_speedups(tmp_path):
     from dronelib.study.pipeline import render_benchmarks
 
-    data = {"env_agent_steps_per_s": 1e6, "stacked_dqn_speedup": {"h16": 6.56, "h64": 4.0}}
+    data = {
+        "env_agent_steps_per_s": 1e6,
+        "stacked_dqn_speedup": {"h16": 6.56, "h64": 4.0},
+        "stacked_dqn_setup": {"date": "2026-12-18"},
+        "machine": {"nproc": 2},
+        "date": "2026-12-16",
+    }
     (tmp_path / "benchmarks.json").write_text(json.dumps(data))
     text = render_benchmarks(tmp_path)
     assert "| 36 rendezvous DQNs in lockstep vs one at a time, hidden 16 | 6.56 | x |" in text
     assert "| delivery env, best batch size | 1,000,000 | agent-steps/s |" in text
+    assert "2026-12-16 (the lockstep DQN rows 2026-12-18)." in text
 
 
 def test_render_scaling_tables(tmp_path):

@@ -49,8 +49,11 @@ transitions in one stacked store (``ReplayBuffer.adopt_storage``) and a round ga
 batches with one fancy index per field, from each run's own draws (``ReplayBuffer.draw``): 3-23%
 more run-gradient-steps per second than a gather per run and a stack (A/B, 36 runs, 2026-12-18).
 Whole training runs (``benchmarks/
-stacked_dqn.py``, notebook 02's grid, 36 runs): about 7x the run-gradient-steps per second of
-the runs one at a time for hidden (16, 16), about 3.7x for (64, 64).
+stacked_dqn.py``, notebook 02's grid, 36 runs, 2026-12-18): 6.97x the run-gradient-steps per
+second of the runs one at a time for hidden (16, 16), 5.81x for (32, 32), 4.33x for (64, 64).
+What bounds (64, 64) is MKL's batched small gemms, not Python: a hand-written backward (no
+autograd) and a sparse first layer (the input is one-hot) were both tried, and neither was
+faster.
 """
 
 from __future__ import annotations

@@ -413,7 +413,18 @@ def render_benchmarks(results_dir) -> str:
                 lines.append(f"| {label} | {value:.3g} | x |")
     machine = data.get("machine")
     if machine:
-        lines += ["", f"Measured on: {format_value(machine)}; {data.get('date', '')}."]
+        # The scripts run at different times (bench-stacked is not part of make all): give the
+        # date of each that records its own.
+        later = [
+            f"{name} {part['date']}"
+            for name, part in (
+                ("the scaling rows", data.get("scaling")),
+                ("the lockstep DQN rows", data.get("stacked_dqn_setup")),
+            )
+            if isinstance(part, dict) and part.get("date") and part["date"] != data.get("date")
+        ]
+        dates = data.get("date", "") + (f" ({', '.join(later)})" if later else "")
+        lines += ["", f"Measured on: {format_value(machine)}; {dates}."]
     return "\n".join(lines)
 
 
