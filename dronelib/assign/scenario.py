@@ -37,13 +37,15 @@ class Scenario:
         self.starts, self.packets, self.destinations = (a.astype(np.int64) for a in arrays)
         if not isinstance(self.shared_cells, bool):
             raise ValueError(f"shared_cells must be a bool, got {self.shared_cells!r}")
-        # Any drone may get any packet, so a start must differ from every packet and delivery
-        # point (DeliveryEnv.reset only checks the drone's own three cells).
-        s, p, d = (a[:, None, :] for a in (self.starts, self.packets, self.destinations))
-        clash = (s == p.transpose(1, 0, 2)).all(-1) | (s == d.transpose(1, 0, 2)).all(-1)
-        if self.shared_cells:
-            clash[:] = False
-        if clash.any() or (self.packets == self.destinations).all(-1).any():
+        # Any drone may get any packet, so without shared cells a start must differ from every
+        # packet and delivery point (DeliveryEnv.reset only checks the drone's own three cells).
+        clash = False
+        if not self.shared_cells:
+            s, p, d = (a[:, None, :] for a in (self.starts, self.packets, self.destinations))
+            clash = (
+                (s == p.transpose(1, 0, 2)).all(-1) | (s == d.transpose(1, 0, 2)).all(-1)
+            ).any()
+        if clash or (self.packets == self.destinations).all(-1).any():
             raise ValueError(
                 "a start coincides with a packet or delivery point, or a packet with its "
                 "delivery point"

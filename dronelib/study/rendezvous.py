@@ -288,19 +288,17 @@ def stack_cost(stack: RendezvousStack) -> float:
     """Estimated run time of ``stack`` (arbitrary units): each run's gradient steps and acting
     steps times its network's parameters plus a fixed per-step overhead. Only orders the
     stacks of a sweep (``sweep_rendezvous`` starts the costliest first)."""
-    total = 0.0
-    for config in stack.configs:
-        dqn = config.dqn
-        problem = Rendezvous(config.n_agents)
-        size = q_network_parameters(
-            problem.n_agents * problem.n_cells, problem.n_joint_actions, dqn.hidden
-        )
+    first = stack.configs[0]  # a stack shares n_agents and hidden, so one network size
+    problem = Rendezvous(first.n_agents)
+    size = q_network_parameters(
+        problem.n_agents * problem.n_cells, problem.n_joint_actions, first.dqn.hidden
+    )
+    steps = 0
+    for dqn in (config.dqn for config in stack.configs):
         learning = max(dqn.total_env_steps - dqn.learning_starts, 0)
-        steps = (
-            learning // dqn.train_every * dqn.gradient_steps + dqn.total_env_steps // dqn.num_envs
-        )
-        total += steps * (size + _STEP_OVERHEAD_PARAMETERS)
-    return total
+        steps += learning // dqn.train_every * dqn.gradient_steps
+        steps += dqn.total_env_steps // dqn.num_envs
+    return float(steps * (size + _STEP_OVERHEAD_PARAMETERS))
 
 
 def sweep_rendezvous(
