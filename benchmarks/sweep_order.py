@@ -25,42 +25,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import os
 import time
 
 from dronelib.study.drone_policy import bench_cost, run_bench
 from dronelib.study.profiles import bench_configs
 from dronelib.study.rendezvous import (
-    RendezvousConfig,
+    grid_search_configs,
     rendezvous_stacks,
     run_rendezvous_stack,
     stack_cost,
 )
 from dronelib.study.sweeps import run_sweep
-
-GRID = list(itertools.product((16, 32), (128, 512, 4096), (16, 32, 64), (1, 16)))
-
-
-def grid_configs(steps: int) -> list[RendezvousConfig]:
-    """Notebook 02's grid-search configs with ``steps`` env steps each."""
-    return [
-        RendezvousConfig().with_(
-            dqn=dict(
-                batch_size=b,
-                buffer_size=buf,
-                hidden=(h, h),
-                gradient_steps=e,
-                num_envs=4,
-                eps_decay_fraction=0.3,
-                total_env_steps=steps,
-                eval_every=max(steps // 20, 1),
-                eval_episodes=0,
-                learning_starts=min(200, steps // 3),
-            )
-        )
-        for b, buf, h, e in GRID
-    ]
 
 
 def compare(configs, run_fn, cost, names, wall_of) -> None:
@@ -73,12 +49,9 @@ def compare(configs, run_fn, cost, names, wall_of) -> None:
         failed = [r["error"] for r in rows if r["status"] != "ok"]
         assert not failed, failed[0]
         finals[label] = [wall_of(r)[1] for r in rows]
-        order = range(len(configs))
-        if order_by is not None:
-            order = sorted(order, key=lambda k: -cost(configs[k]))
         print(f"{label}: sweep {wall:.0f} s")
-        for k in order:
-            print(f"  {names[k]:<36} {wall_of(rows[k])[0]:7.0f} s")
+        for name, row in zip(names, rows, strict=True):
+            print(f"  {name:<36} {wall_of(row)[0]:7.0f} s")
     print("rows agree:", finals["input order"] == finals["costliest first"])
 
 
@@ -91,9 +64,11 @@ def main() -> None:
     args = parser.parse_args()
     print(f"{os.cpu_count()} workers")
     if args.sweep == "grid":
-        stacks, _ = rendezvous_stacks(grid_configs(args.steps), range(args.seeds))
+        configs = grid_search_configs(args.steps, max(args.steps // 20, 1))
+        stacks, _ = rendezvous_stacks(configs, range(args.seeds))
         names = [
-            f"h{s.configs[0].dqn.hidden[0]} epochs {s.configs[0].dqn.gradient_steps} "
+            f"h{s.configs[0].dqn.hidden[0]} epochs "
+            f"{'/'.join(map(str, sorted({c.dqn.gradient_steps for c in s.configs})))} "
             f"({len(s.configs)} runs)"
             for s in stacks
         ]

@@ -13,10 +13,12 @@ from dronelib.env.tabular import Rendezvous
 from dronelib.learn.dqn import QNetwork
 from dronelib.learn.policy import rendezvous_greedy_values
 from dronelib.study.rendezvous import (
+    GRID_SEARCH,
     RENDEZVOUS_DQN,
     RendezvousConfig,
     RendezvousStack,
     fixed_starts,
+    grid_search_configs,
     log_scores,
     q_network_parameters,
     rendezvous_reference,
@@ -137,6 +139,19 @@ def test_the_stacked_sweep_gives_the_rows_of_the_one_at_a_time_sweep():
     stacks, pairs = rendezvous_stacks(configs, seeds, max_stack=3)
     assert [len(p) for p in pairs] == [2, 2, 2]  # 4 runs split evenly, and the other hidden size
     assert sorted(p for chunk in pairs for p in chunk) == [(i, s) for i in range(3) for s in seeds]
+
+
+def test_the_grid_search_configs_are_table_2_s_36_cells():
+    configs = grid_search_configs(5000, 250)
+    cells = [
+        (c.dqn.batch_size, c.dqn.buffer_size, c.dqn.hidden[0], c.dqn.gradient_steps)
+        for c in configs
+    ]
+    assert cells == list(GRID_SEARCH) and len(set(cells)) == 36
+    assert (32, 128, 64, 16) in cells  # the paper's best
+    assert {(c.dqn.total_env_steps, c.dqn.eval_every, c.dqn.learning_starts) for c in configs} == {
+        (5000, 250, 200)
+    }
 
 
 def test_the_costliest_stack_starts_first():

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -276,6 +277,32 @@ def rendezvous_stacks(configs, seeds, max_stack: int = 36) -> tuple[list, list]:
             )
             pairs.append(chunk)
     return stacks, pairs
+
+
+GRID_SEARCH = tuple(itertools.product((16, 32), (128, 512, 4096), (16, 32, 64), (1, 16)))
+"""Notebook 02's grid search (Table 2): every (batch, buffer, hidden, epochs)."""
+
+
+def grid_search_configs(total_env_steps: int, eval_every: int) -> list[RendezvousConfig]:
+    """One config per ``GRID_SEARCH`` cell, in its order: hidden (h, h), ``total_env_steps``
+    env steps on 4 envs, a log row every ``eval_every``, scored exactly (no rollouts)."""
+    return [
+        RendezvousConfig().with_(
+            dqn=dict(
+                batch_size=b,
+                buffer_size=buf,
+                hidden=(h, h),
+                gradient_steps=e,
+                num_envs=4,
+                eps_decay_fraction=0.3,
+                total_env_steps=total_env_steps,
+                eval_every=eval_every,
+                eval_episodes=0,  # scored exactly instead (exact_return)
+                learning_starts=min(200, total_env_steps // 3),
+            )
+        )
+        for b, buf, h, e in GRID_SEARCH
+    ]
 
 
 # Per run-step time of a stack ~ overhead + parameters: 127/171/243 us at hidden 16/32/64
