@@ -210,6 +210,39 @@ def test_seeded_runs_are_identical():
     assert without_wall(c.log) != without_wall(a.log)
 
 
+SUBNORMAL = 1.1754944e-38  # float32's smallest normal magnitude
+
+
+def subnormal_moments(result) -> int:
+    moments = [
+        s[k] for s in result.optimizer_state["state"].values() for k in ("exp_avg", "exp_avg_sq")
+    ]
+    return sum(int(((m != 0) & (m.abs() < SUBNORMAL)).sum()) for m in moments)
+
+
+def test_training_flushes_subnormals_and_that_changes_no_weight(monkeypatch):
+    # Thousands of gradient steps of a small network: some of Adam's moments decay into
+    # subnormals (dead units' weights get zero gradients), which x86 computes ~25x slower.
+    config = DQNConfig(
+        total_env_steps=300,
+        num_envs=4,
+        hidden=(16, 16),
+        batch_size=32,
+        buffer_size=128,
+        learning_starts=60,
+        gradient_steps=16,
+        eval_every=100,
+        eval_episodes=4,
+    )
+    flushed = train(config, make_rendezvous, progress=False)
+    assert subnormal_moments(flushed) == 0
+    assert torch.tensor([SUBNORMAL / 4]).mul(1.0).item() != 0  # and off again afterwards
+    monkeypatch.setattr(torch, "set_flush_denormal", lambda mode: False)
+    kept = train(config, make_rendezvous, progress=False)
+    assert subnormal_moments(kept) > 0  # the case arose
+    assert_same_run(flushed, kept)
+
+
 def test_resume_equals_uninterrupted_run(tmp_path):
     def eval_fn(q_network):  # extra log columns
         return {"q_sum": float(sum(p.sum() for p in q_network.parameters()))}

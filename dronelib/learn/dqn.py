@@ -616,15 +616,26 @@ def _write_log(log_dir: Path, log: list[dict]) -> None:
 
 @contextlib.contextmanager
 def deterministic(device: torch.device):
-    """Deterministic torch algorithms while training on CPU (both DQN trainers use it)."""
+    """While training on CPU (both DQN trainers use it): deterministic torch algorithms, and
+    subnormal floats flushed to zero on the calling thread (``torch.set_flush_denormal``; off
+    again on exit, torch's default, as torch has no way to read the previous setting)."""
     # On CPU this costs nothing measurable. On CUDA cuBLAS would also need
     # CUBLAS_WORKSPACE_CONFIG set before start-up, so GPU runs are left to the defaults.
     previous = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(previous or device.type == "cpu")
+    # Adam's moments of a weight whose gradient stays zero (an input weight of a one-hot
+    # feature absent from the batches) decay geometrically into subnormals, which x86 cores
+    # compute about 25x slower: fused Adam on 172k moments took 7.1 ms subnormal, 0.29 ms
+    # normal (2026-12-18). A subnormal moment moves no weight (its update is below a float's
+    # resolution), so flushing it leaves the runs' weights and logs unchanged; checked bit for
+    # bit in tests/test_dqn.py and benchmarks/flush_denormal.py.
+    flush = device.type == "cpu" and torch.set_flush_denormal(True)
     try:
         yield
     finally:
         torch.use_deterministic_algorithms(previous)
+        if flush:
+            torch.set_flush_denormal(False)
 
 
 def train(
