@@ -133,12 +133,30 @@ def test_runs_that_differ_in_seed_only_are_the_single_runs():
         assert_same_run(stacked, train(config, make_rendezvous, progress=False))
 
 
+def test_runs_of_different_batch_sizes_share_a_padded_forward_and_are_the_single_runs():
+    # One forward group (one double_dqn and huber_delta) of batch sizes 16, 32, 24 and 32, all
+    # padded to 32. Rows sort by schedule, then batch size: rounds 0 and 1 take all four runs
+    # (four loss spans), round 2 the two 3-epoch runs (batch 24 padded, and 32).
+    base = dataclasses.replace(BASE, total_env_steps=200, eval_every=100)
+    configs = [
+        base,
+        dataclasses.replace(base, seed=1, batch_size=32),
+        dataclasses.replace(base, seed=2, batch_size=24, prioritized=False, gradient_steps=3),
+        dataclasses.replace(base, seed=3, batch_size=32, gradient_steps=3),
+    ]
+    stack = train_stacked(configs, make_rendezvous, progress=False)
+    for config, stacked in zip(configs, stack, strict=True):
+        assert_same_run(stacked, train(config, make_rendezvous, progress=False))
+
+
 def test_a_stack_of_relabeling_delivery_runs_is_the_single_runs():
     # A task that keeps raw states in the replay and relabels each sampled batch. One forward
-    # group of both runs (the stacked tensors themselves), then run 1's 3rd epoch alone.
+    # group of both runs (the stacked tensors themselves; run 0's batch of 16 padded to run 1's
+    # 24), then run 1's 3rd epoch alone.
     make_task = functools.partial(DeliveryTask, DeliveryConfig("delivery_5x5"), relabel=0.5)
     base = dataclasses.replace(BASE, hidden=(16,), n_step=1, total_env_steps=160, eval_every=80)
-    configs = [base, dataclasses.replace(base, seed=5, gradient_steps=3, prioritized=False)]
+    run_1 = dataclasses.replace(base, seed=5, batch_size=24, gradient_steps=3, prioritized=False)
+    configs = [base, run_1]
     stack = train_stacked(configs, make_task, progress=False)
     for config, stacked in zip(configs, stack, strict=True):
         assert_same_run(stacked, train(config, make_task, progress=False))

@@ -10,7 +10,8 @@ replay, n-step, exploration: exactly ``dqn._Run``'s), the stack (parameters, tar
 loop. One loop iteration is one batched env step of every run (one forward for all R), then
 *rounds* of gradient steps: in round k every run with more than k gradient steps due takes one,
 all of them in one backward and one fused Adam call (a forward per group of runs that share
-batch size, double_dqn and huber_delta; an Adam call per learning rate).
+double_dqn and huber_delta, batches padded to the group's largest; an Adam call per learning
+rate).
 
 Per run, as its own ``DQNConfig`` says: seed (network init, task, replay, exploration,
 evaluation), batch_size, buffer_size, learning_starts, train_every, gradient_steps ("epochs"),
@@ -28,32 +29,42 @@ Exactness: on CPU a stack reproduces ``dqn.train`` of each of its configs bit fo
 final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``), because
 
 - the products are ``torch.baddbmm`` over the run axis: MKL runs each run's gemm with the very
-  shapes ``F.linear`` gives it alone; runs are grouped by batch size, not padded (padding would
-  change the summation order of the weight gradient, and so its last bits);
+  shapes ``F.linear`` gives it alone;
+- a run whose batch is smaller than its group's is padded with real transitions of its own,
+  and its loss is the mean over its own columns only. The padding then gets exactly zero
+  gradient, and the weight gradient's sum over the batch (MKL's gemm accumulates the batch in
+  order) only adds zeros after the run's own terms;
 - per-run losses are row means of (G, B) and gradient norms row norms of each run's slice:
   the same reductions, in the same order, as on one run's own tensors;
-- Adam is torch's fused kernel (the call ``torch.optim.Adam(fused=True)`` makes) on each active
-  run's own slices, with a step counter per run. One ``Adam`` over the stacked tensors would
-  not do: its step counter (the bias correction) is per tensor, so shared by the runs, and a run
-  with no gradient step due in a round would still move with its momentum. Nor would one
-  kernel call on the whole stacked tensors of runs in step: its last bits depend on where an
-  element sits in the tensor it is given (rows after the first drift from their single runs).
+- Adam is torch's fused kernel (the call ``torch.optim.Adam(fused=True)`` makes), with a step
+  counter per run. One ``Adam`` over the stacked tensors would not do: its step counter (the
+  bias correction) is per tensor, so shared by the runs, and a run with no gradient step due in
+  a round would still move with its momentum. The kernel's last bits depend on where an
+  element sits in the tensor it is given (a vector loop, then a scalar loop over the last
+  numel % vector-width elements), so the runs in step share a call on their rows of a tensor
+  only where a run's slice is a whole number of vectors (``ALIGN``); the others (the output
+  bias) are run by run. ``tests/test_stacked.py`` fails if every tensor is shared.
 
 Measured choices (single thread, busy 2-core machine, one gradient step of a (64, 64) MLP on
 batch 32, 36 runs): ``baddbmm`` 1.5 ms, ``torch.func.vmap(functional_call)`` 2.8 ms (about
 0.7 ms of fixed overhead: at R = 1 it takes 1.0 ms against baddbmm's 0.35 ms), 36 separate
 ``QNetwork`` steps 13 ms. Adam for 36 runs: the fused kernel on the runs' slices 0.34 ms, on the
-whole stacked tensors 0.21 ms (not bit-exact, above), a hand-written stacked Adam with per-run
-bias corrections 1.6 ms (not bit-exact either). Replay: each group's buffers keep their
-transitions in one stacked store (``ReplayBuffer.adopt_storage``) and a round gathers the group's
-batches with one fancy index per field, from each run's own draws (``ReplayBuffer.draw``): 3-23%
-more run-gradient-steps per second than a gather per run and a stack (A/B, 36 runs, 2026-12-18).
-Whole training runs (``benchmarks/
-stacked_dqn.py``, notebook 02's grid, 36 runs, 2026-12-18): 6.97x the run-gradient-steps per
-second of the runs one at a time for hidden (16, 16), 5.81x for (32, 32), 4.33x for (64, 64).
-What bounds (64, 64) is MKL's batched small gemms, not Python: a hand-written backward (no
-autograd) and a sparse first layer (the input is one-hot) were both tried, and neither was
-faster.
+whole stacked tensors 0.21 ms, a hand-written stacked Adam with per-run bias corrections 1.6 ms
+(not bit-exact). Replay: each group's buffers keep their transitions in one stacked store
+(``ReplayBuffer.adopt_storage``) and a round gathers the group's batches with one fancy index
+per field, from each run's own draws (``ReplayBuffer.draw``): 3-23% more run-gradient-steps per
+second than a gather per run and a stack (A/B, 36 runs, 2026-12-18).
+
+Three later levers (2026-12-18, A/B on notebook 02's grid, 36 runs, the same weights bit for
+bit): one forward group for every batch size (padded), not one per batch size; Adam's aligned
+tensors in one call per range of runs in step; and leaves per round. Autograd on slices of the
+whole stacked tensors ran a slice backward (zeros of the whole stack, then a copy) and clipped
+the inactive rows' zero gradients: 17% of a round. With ``dqn.deterministic`` flushing
+subnormals (late in training fused Adam took 2.3 ms a round at hidden (64, 64) from subnormal
+moments; ``benchmarks/flush_denormal.py``), run-gradient-steps per second rose 20% at hidden
+(16, 16) and 45% at (64, 64). What bounds (64, 64) is then MKL's batched small gemms
+(``baddbmm`` and the backward's ``bmm``), not Python: a hand-written backward (no autograd)
+and a sparse first layer (the input is one-hot) were both tried, and neither was faster.
 """
 
 from __future__ import annotations
@@ -81,6 +92,7 @@ SHARED = ("hidden", "num_envs", "total_env_steps", "device")
 """The ``DQNConfig`` fields every run of a stack must share (the module docstring says why)."""
 
 ADAM_BETAS, ADAM_EPS = (0.9, 0.999), 1e-8  # torch.optim.Adam's defaults, which dqn.train uses
+ALIGN = 16  # floats: a multiple of every CPU vector width torch's fused Adam loop uses
 _BATCH_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "next_mask", "discount")
 
 
@@ -168,50 +180,87 @@ def _ranges(rows: list[int]) -> list[tuple[int, int]]:
     return [(a, b) for a, b in ranges]
 
 
+def _pad(a: np.ndarray, width: int) -> np.ndarray:
+    """``a`` (batch, ...) with copies of its first row appended up to ``width`` rows: real
+    transitions (no NaN from an all-False action mask), which no loss or gradient uses (for
+    sampled batches; batches gathered from a stack's store pad with slot 0)."""
+    if len(a) == width:
+        return a
+    return np.concatenate([a, np.repeat(a[:1], width - len(a), axis=0)])
+
+
+def _spans(sizes: list[int]) -> list[tuple[int, int, int]]:
+    """``(start, stop, size)`` for each maximal run of equal consecutive ``sizes``."""
+    spans: list[list[int]] = []
+    for g, size in enumerate(sizes):
+        if spans and spans[-1][2] == size:
+            spans[-1][1] = g + 1
+        else:
+            spans.append([g, g + 1, size])
+    return [(a, b, size) for a, b, size in spans]
+
+
 class _Stack:
     """The R runs' networks, targets and Adam state as stacked tensors, and the two batched
     computations of the loop: acting for every run, and one gradient round.
 
-    Row order: the runs sorted by (batch_size, double_dqn, huber_delta), which make a forward
-    group, then by (learning_starts, train_every, gradient_steps), which make runs learn in the
-    same rounds: the active runs of a group are then mostly neighbouring rows, a slice of the
-    stacked tensors rather than a gather."""
+    Row order: the runs sorted by (double_dqn, huber_delta), which make a forward group, then
+    by (learning_starts, train_every, gradient_steps), which make runs learn in the same
+    rounds, then by batch_size: the active runs of a group are then mostly neighbouring rows,
+    a slice of the stacked tensors rather than a gather, and runs of one batch size within
+    them neighbours too (one loss slice each)."""
 
     def __init__(self, members: list[_Member]):
         def key(i):
             cfg = members[i].config
-            group = (cfg.batch_size, cfg.double_dqn, cfg.huber_delta)
-            return (*group, cfg.learning_starts, cfg.train_every, cfg.gradient_steps)
+            group = (cfg.double_dqn, cfg.huber_delta)
+            return (
+                *group,
+                cfg.learning_starts,
+                cfg.train_every,
+                cfg.gradient_steps,
+                cfg.batch_size,
+            )
 
         self.order = sorted(range(len(members)), key=key)  # row r holds members[order[r]]
         self.members = [members[i] for i in self.order]
         self.device = device = members[0].device
-        self.online = [p.requires_grad_() for p in stack_networks([m.net for m in self.members])]
-        self.target = [p.detach().clone() for p in self.online]
+        # Plain tensors: a round differentiates with respect to leaves of its active rows
+        # (``_leaves``), so autograd never builds gradients of the whole stack.
+        self.online = stack_networks([m.net for m in self.members])
+        self.target = [p.clone() for p in self.online]
         # Adam's state as torch keeps it (exp_avg and exp_avg_sq like the parameter, a step
         # count per run), and persistent buffers for the clipped gradients.
         self.exp_avg = [torch.zeros_like(p) for p in self.online]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.online]
         self.grad = [torch.zeros_like(p) for p in self.online]
         self.step = [torch.zeros((), device=device) for _ in members]  # float32, as torch's
-        # Each run's own slices (views: made once), in _fused_adam_'s argument order. The
-        # kernel's result depends on where an element sits in the tensor it is given, so one
-        # call on the stacked tensors themselves would not be bit-identical to the single runs.
-        state = (self.online, self.grad, self.exp_avg, self.exp_avg_sq)
-        self.views = [
-            (*([t.detach()[r] for t in tensors] for tensors in state), [step] * len(state[0]))
-            for r, step in enumerate(self.step)
+        self.steps_taken = [0] * len(members)  # self.step as ints, to group runs in step
+        # Adam's tensors in _fused_adam_'s argument order. The kernel runs a vector loop over
+        # a tensor's elements and a scalar loop over the last numel % vector-width ones, and
+        # the two round differently: a run's slice of a stacked tensor goes through the same
+        # loops as the run's own tensor only if its numel is a multiple of the vector width
+        # (ALIGN covers AVX-512's 16 floats and every narrower width). Runs in step (one lr,
+        # one step count) in neighbouring rows share a call on their rows of those tensors;
+        # the other tensors (the output bias: n_actions values) go per run.
+        self.state = [
+            [t.detach() for t in tensors]
+            for tensors in (self.online, self.grad, self.exp_avg, self.exp_avg_sq)
         ]
+        self.aligned = [p[0].numel() % ALIGN == 0 for p in self.online]
+        self.adam_args: dict[tuple[int, int], tuple[list, ...]] = {}  # (start, stop) -> lists
         self.lr = [m.config.lr for m in self.members]
         self.max_grad_norm = torch.tensor(
             [m.config.max_grad_norm for m in self.members], dtype=torch.float32, device=device
         )
-        # Runs with one batch size, double_dqn and huber_delta share a forward: no padding
-        # (which would change the last bits of the weight gradient), no per-run branches.
+        # Runs with one double_dqn and huber_delta share a forward (no per-run branches); a
+        # run's batch is padded to the round's largest (the module docstring says why that is
+        # exact).
+        self.batch_size = [m.config.batch_size for m in self.members]
         self.groups: dict[tuple, list[int]] = {}
         for r, m in enumerate(self.members):
             cfg = m.config
-            self.groups.setdefault((cfg.batch_size, cfg.double_dqn, cfg.huber_delta), []).append(r)
+            self.groups.setdefault((cfg.double_dqn, cfg.huber_delta), []).append(r)
         # One replay store per group, (G, largest capacity, ...) per field, each run's buffer
         # keeping its transitions in its own slice: a round gathers the group's batches with
         # one fancy index per field instead of one per run and field plus a stack. Runs that
@@ -240,40 +289,53 @@ class _Stack:
             m.collect(q_run)
 
     # --------------------------------------------------------------------- learning
-    def _rows(self, tensors, rows: list[int]) -> list[torch.Tensor]:
-        """The ``rows`` of each stacked tensor: the tensor itself, a slice, or a gather."""
+    def _rows(self, tensors, rows: list[int]) -> tuple[slice | torch.Tensor, list[torch.Tensor]]:
+        """Where ``rows`` are (a slice, or an index when they are not one range) and the
+        rows of each stacked tensor (views of a slice, copies of a gather)."""
         ranges = _ranges(rows)
-        if ranges == [(0, len(self.members))]:
-            return list(tensors)
         if len(ranges) == 1:
-            a, b = ranges[0]
-            return [t[a:b] for t in tensors]
-        index = torch.tensor(rows, device=self.device)
-        return [t.index_select(0, index) for t in tensors]
+            where: slice | torch.Tensor = slice(*ranges[0])
+            return where, [t[where] for t in tensors]
+        where = torch.tensor(rows, device=self.device)
+        return where, [t.index_select(0, where) for t in tensors]
 
     def gradient_round(self, active: list[int]) -> None:
         """One gradient step of every run in rows ``active`` (sorted; ``dqn._Run.gradient_step``
         for each)."""
         active_set = set(active)
         total, done = 0.0, []  # the sum of the runs' losses; (row, loss, td, indices) per run
+        parts = []  # (where, leaves) per group: the rows its gradients belong to
         for key, rows in self.groups.items():
-            batch_size, double_dqn, delta = key
+            double_dqn, delta = key
             rows = [r for r in rows if r in active_set]
             if not rows:
                 continue
+            sizes = [self.batch_size[r] for r in rows]
+            width = max(sizes)
             if key in self.stores:
                 # The same draws as each run's own sample(), then one gather per field.
                 store, slot = self.stores[key]
-                samples = [self.members[r].replay.draw(batch_size) for r in rows]
+                samples = [self.members[r].replay.draw(self.batch_size[r]) for r in rows]
                 where = np.array([slot[r] for r in rows])[:, None]
-                indices = np.stack([s["indices"] for s in samples])
+                # Padding: slot 0 of the run's own buffer (a real transition), weight 0.
+                indices = np.zeros((len(rows), width), np.int64)
+                weights = np.zeros((len(rows), width), np.float32)
+                for g, sample in enumerate(samples):
+                    indices[g, : sizes[g]] = sample["indices"]
+                    weights[g, : sizes[g]] = sample["weights"]
                 arrays = {k: store[k][where, indices] for k in _BATCH_KEYS}
-                arrays["weights"] = np.stack([s["weights"] for s in samples])
+                arrays["weights"] = weights
             else:
                 samples = [self.members[r].sample() for r in rows]
-                arrays = {k: np.stack([s[k] for s in samples]) for k in (*_BATCH_KEYS, "weights")}
+                arrays = {
+                    k: np.stack([_pad(s[k], width) for s in samples])
+                    for k in (*_BATCH_KEYS, "weights")
+                }
             b = {k: torch.from_numpy(v).to(self.device) for k, v in arrays.items()}
-            online, target = self._rows(self.online, rows), self._rows(self.target, rows)
+            where, online = self._rows(self.online, rows)
+            online = [p.requires_grad_() for p in online]  # leaves: gradients of these rows only
+            target = self._rows(self.target, rows)[1]
+            parts.append((where, online))
             q = stacked_forward(online, b["obs"]).gather(2, b["action"].unsqueeze(2))[..., 0]
             with torch.no_grad():
                 # td_target works on (batch, actions): put the groups' batches end to end.
@@ -285,14 +347,19 @@ class _Stack:
                     b["next_mask"].flatten(0, 1),
                     stacked_forward(target, b["next_obs"]).flatten(0, 1),
                     None if online_next is None else online_next.flatten(0, 1),
-                ).reshape(len(rows), batch_size)
-            # Row g is run g's loss, the mean over its own batch as in the single run.
-            huber = F.huber_loss(q, y, reduction="none", delta=delta)
-            loss = (b["weights"] * huber).mean(dim=1)
+                ).reshape(len(rows), width)
+            # Row g is run g's loss, the mean over its own batch (its first batch_size columns:
+            # the padding gets no gradient) as in the single run.
+            weighted = b["weights"] * F.huber_loss(q, y, reduction="none", delta=delta)
+            spans = _spans(sizes)
+            if len(spans) == 1:
+                loss = weighted.mean(dim=1)
+            else:
+                loss = torch.cat([weighted[a:z, :size].mean(dim=1) for a, z, size in spans])
             total = total + loss.sum()  # d total / d loss_r = 1: each run gets its own gradient
             td = (y - q).detach().abs().cpu().numpy()
             for g, (r, value) in enumerate(zip(rows, loss.tolist(), strict=True)):
-                done.append((r, value, td[g], samples[g]["indices"]))
+                done.append((r, value, td[g, : sizes[g]], samples[g]["indices"]))
         for r, value, _, _ in done:
             if not math.isfinite(value):
                 c = self.members[r].counters
@@ -301,8 +368,10 @@ class _Stack:
                     f"{c['gradient_steps'] + 1} (env step {c['env_steps']}); lower lr or check "
                     "the rewards"
                 )
-        grads = torch.autograd.grad(total, self.online)  # rows of inactive runs are zero
-        self._clip(grads)
+        grads = torch.autograd.grad(total, [p for _, leaves in parts for p in leaves])
+        n = len(self.online)
+        for i, (where, _) in enumerate(parts):
+            self._clip(where, grads[i * n : (i + 1) * n])
         self._adam(active)
         for r, value, td, indices in done:
             m = self.members[r]
@@ -315,34 +384,58 @@ class _Stack:
             if c["gradient_steps"] % cfg.target_update_every == 0:
                 with torch.no_grad():
                     for t, p in zip(self.target, self.online, strict=True):
-                        t[r].lerp_(p.detach()[r], cfg.tau)
+                        t[r].lerp_(p[r], cfg.tau)
 
-    def _clip(self, grads) -> None:
-        """Per-run ``clip_grad_norm_``: each run's global L2 norm over its own rows, and the
-        clipped gradients into the persistent buffers."""
-        R = len(self.members)
+    def _clip(self, where: slice | torch.Tensor, grads) -> None:
+        """Per-run ``clip_grad_norm_`` of the rows ``where`` (``_rows``): each run's global L2
+        norm over its own rows, and the clipped gradients into those rows of the buffers."""
+        G = len(grads[0])
         with torch.no_grad():
-            # As torch: the norm of each tensor, then the norm of those norms; row r is run r.
-            norms = [torch.linalg.vector_norm(g.reshape(R, -1), 2.0, dim=1) for g in grads]
+            # As torch: the norm of each tensor, then the norm of those norms; row g is a run.
+            norms = [torch.linalg.vector_norm(g.reshape(G, -1), 2.0, dim=1) for g in grads]
             total = torch.linalg.vector_norm(torch.stack(norms, dim=1), 2.0, dim=1)
             # torch writes max_norm / (total + 1e-6), which Python evaluates as this.
-            coef = torch.clamp((total + 1e-6).reciprocal() * self.max_grad_norm, max=1.0)
+            max_norm = self.max_grad_norm[where]
+            coef = torch.clamp((total + 1e-6).reciprocal() * max_norm, max=1.0)
             for buf, g in zip(self.grad, grads, strict=True):
-                torch.mul(g, coef.view(R, *[1] * (g.dim() - 1)), out=buf)
+                coef_g = coef.view(G, *[1] * (g.dim() - 1))
+                if isinstance(where, slice):
+                    torch.mul(g, coef_g, out=buf[where])
+                else:
+                    buf.index_copy_(0, where, g * coef_g)
+
+    def _adam_args(self, start: int, stop: int) -> tuple[list, ...]:
+        """Rows [start, stop)'s (params, grads, exp_avgs, exp_avg_sqs, steps) for one
+        _fused_adam_ call: each aligned tensor's rows as one slice (the runs are in step,
+        so row ``start``'s step count is theirs), each other tensor per run."""
+        if (start, stop) not in self.adam_args:
+            lists: tuple[list, ...] = ([], [], [], [], [])
+            for i, aligned in enumerate(self.aligned):
+                runs = [slice(start, stop)] if aligned else list(range(start, stop))
+                for run in runs:
+                    for out, tensors in zip(lists[:4], self.state, strict=True):
+                        out.append(tensors[i][run])
+                    lists[4].append(self.step[start if aligned else run])
+            self.adam_args[(start, stop)] = lists
+        return self.adam_args[(start, stop)]
 
     def _adam(self, active: list[int]) -> None:
-        """Adam on the active rows only: torch's fused kernel on each run's own slices, with
-        the run's own step count; one call per learning rate."""
+        """Adam on the active rows only, each with its own step count: torch's fused kernel,
+        one call per learning rate (``_adam_args`` says on which tensors)."""
         by_lr: dict[float, list[int]] = {}
         for r in active:
             by_lr.setdefault(self.lr[r], []).append(r)
+            self.steps_taken[r] += 1
         with torch.no_grad():
+            torch._foreach_add_([self.step[r] for r in active], 1)
             for lr, rows in by_lr.items():
-                torch._foreach_add_([self.step[r] for r in rows], 1)
                 lists: tuple[list, ...] = ([], [], [], [], [])
-                for r in rows:
-                    for out, views in zip(lists, self.views[r], strict=True):
-                        out += views
+                start = rows[0]  # rows in step and neighbours: one range
+                for prev, r in zip(rows, [*rows[1:], None], strict=True):
+                    if r is None or r != prev + 1 or self.steps_taken[r] != self.steps_taken[prev]:
+                        for out, args in zip(lists, self._adam_args(start, prev + 1), strict=True):
+                            out += args
+                        start = r
                 # What torch.optim.Adam(fused=True).step() calls, with the same arguments.
                 torch._fused_adam_(
                     *lists[:4],
