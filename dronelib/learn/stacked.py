@@ -62,9 +62,14 @@ whole stacked tensors ran a slice backward (zeros of the whole stack, then a cop
 the inactive rows' zero gradients: 17% of a round. With ``dqn.deterministic`` flushing
 subnormals (late in training fused Adam took 2.3 ms a round at hidden (64, 64) from subnormal
 moments; ``benchmarks/flush_denormal.py``), run-gradient-steps per second rose 20% at hidden
-(16, 16) and 45% at (64, 64). What bounds (64, 64) is then MKL's batched small gemms
-(``baddbmm`` and the backward's ``bmm``), not Python: a hand-written backward (no autograd)
-and a sparse first layer (the input is one-hot) were both tried, and neither was faster.
+(16, 16) and 45% at (64, 64). Whole training runs (``benchmarks/stacked_dqn.py``, notebook
+02's grid, 36 runs, 2026-12-18): 8.14x the run-gradient-steps per second of the runs one at a
+time for hidden (16, 16), 9.16x for (32, 32), 6.62x for (64, 64) (before these levers: 6.97x,
+5.81x, 4.33x). What remains at (64, 64): MKL's batched small gemms (``baddbmm`` and the
+backward's ``bmm``, the two largest items of a round's torch.profiler table, 27% of its self
+time) and the many small ops of a round (copies, fills, norms, the TD target). A hand-written
+backward (no autograd) and a sparse first layer (the input is one-hot) were both tried, and
+neither was faster.
 """
 
 from __future__ import annotations
