@@ -210,7 +210,7 @@ def test_seeded_runs_are_identical():
     assert without_wall(c.log) != without_wall(a.log)
 
 
-SUBNORMAL = 1.1754944e-38  # float32's smallest normal magnitude
+SUBNORMAL = torch.finfo(torch.float32).tiny  # the smallest normal magnitude
 
 
 def subnormal_moments(result) -> int:

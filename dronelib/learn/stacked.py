@@ -74,6 +74,7 @@ neither was faster.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -196,13 +197,12 @@ def _pad(a: np.ndarray, width: int) -> np.ndarray:
 
 def _spans(sizes: list[int]) -> list[tuple[int, int, int]]:
     """``(start, stop, size)`` for each maximal run of equal consecutive ``sizes``."""
-    spans: list[list[int]] = []
-    for g, size in enumerate(sizes):
-        if spans and spans[-1][2] == size:
-            spans[-1][1] = g + 1
-        else:
-            spans.append([g, g + 1, size])
-    return [(a, b, size) for a, b, size in spans]
+    spans, start = [], 0
+    for size, run in itertools.groupby(sizes):
+        stop = start + len(list(run))
+        spans.append((start, stop, size))
+        start = stop
+    return spans
 
 
 class _Stack:
@@ -231,7 +231,7 @@ class _Stack:
         self.members = [members[i] for i in self.order]
         self.device = device = members[0].device
         # Plain tensors: a round differentiates with respect to leaves of its active rows
-        # (``_leaves``), so autograd never builds gradients of the whole stack.
+        # (``gradient_round``), so autograd never builds gradients of the whole stack.
         self.online = stack_networks([m.net for m in self.members])
         self.target = [p.clone() for p in self.online]
         # Adam's state as torch keeps it (exp_avg and exp_avg_sq like the parameter, a step
@@ -240,7 +240,6 @@ class _Stack:
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.online]
         self.grad = [torch.zeros_like(p) for p in self.online]
         self.step = [torch.zeros((), device=device) for _ in members]  # float32, as torch's
-        self.steps_taken = [0] * len(members)  # self.step as ints, to group runs in step
         # Adam's tensors in _fused_adam_'s argument order. The kernel runs a vector loop over
         # a tensor's elements and a scalar loop over the last numel % vector-width ones, and
         # the two round differently: a run's slice of a stacked tensor goes through the same
@@ -248,10 +247,7 @@ class _Stack:
         # (ALIGN covers AVX-512's 16 floats and every narrower width). Runs in step (one lr,
         # one step count) in neighbouring rows share a call on their rows of those tensors;
         # the other tensors (the output bias: n_actions values) go per run.
-        self.state = [
-            [t.detach() for t in tensors]
-            for tensors in (self.online, self.grad, self.exp_avg, self.exp_avg_sq)
-        ]
+        self.state = (self.online, self.grad, self.exp_avg, self.exp_avg_sq)
         self.aligned = [p[0].numel() % ALIGN == 0 for p in self.online]
         self.adam_args: dict[tuple[int, int], tuple[list, ...]] = {}  # (start, stop) -> lists
         self.lr = [m.config.lr for m in self.members]
@@ -294,15 +290,19 @@ class _Stack:
             m.collect(q_run)
 
     # --------------------------------------------------------------------- learning
-    def _rows(self, tensors, rows: list[int]) -> tuple[slice | torch.Tensor, list[torch.Tensor]]:
-        """Where ``rows`` are (a slice, or an index when they are not one range) and the
-        rows of each stacked tensor (views of a slice, copies of a gather)."""
+    def _where(self, rows: list[int]) -> slice | torch.Tensor:
+        """Where ``rows`` are: a slice, or an index when they are not one range."""
         ranges = _ranges(rows)
         if len(ranges) == 1:
-            where: slice | torch.Tensor = slice(*ranges[0])
-            return where, [t[where] for t in tensors]
-        where = torch.tensor(rows, device=self.device)
-        return where, [t.index_select(0, where) for t in tensors]
+            return slice(*ranges[0])
+        return torch.tensor(rows, device=self.device)
+
+    @staticmethod
+    def _take(tensors, where: slice | torch.Tensor) -> list[torch.Tensor]:
+        """The rows ``where`` of each stacked tensor (views of a slice, copies of a gather)."""
+        if isinstance(where, slice):
+            return [t[where] for t in tensors]
+        return [t.index_select(0, where) for t in tensors]
 
     def gradient_round(self, active: list[int]) -> None:
         """One gradient step of every run in rows ``active`` (sorted; ``dqn._Run.gradient_step``
@@ -337,9 +337,10 @@ class _Stack:
                     for k in (*_BATCH_KEYS, "weights")
                 }
             b = {k: torch.from_numpy(v).to(self.device) for k, v in arrays.items()}
-            where, online = self._rows(self.online, rows)
-            online = [p.requires_grad_() for p in online]  # leaves: gradients of these rows only
-            target = self._rows(self.target, rows)[1]
+            where = self._where(rows)
+            # Leaves: gradients of these rows only.
+            online = [p.requires_grad_() for p in self._take(self.online, where)]
+            target = self._take(self.target, where)
             parts.append((where, online))
             q = stacked_forward(online, b["obs"]).gather(2, b["action"].unsqueeze(2))[..., 0]
             with torch.no_grad():
@@ -392,7 +393,7 @@ class _Stack:
                         t[r].lerp_(p[r], cfg.tau)
 
     def _clip(self, where: slice | torch.Tensor, grads) -> None:
-        """Per-run ``clip_grad_norm_`` of the rows ``where`` (``_rows``): each run's global L2
+        """Per-run ``clip_grad_norm_`` of the rows ``where`` (``_where``): each run's global L2
         norm over its own rows, and the clipped gradients into those rows of the buffers."""
         G = len(grads[0])
         with torch.no_grad():
@@ -430,14 +431,15 @@ class _Stack:
         by_lr: dict[float, list[int]] = {}
         for r in active:
             by_lr.setdefault(self.lr[r], []).append(r)
-            self.steps_taken[r] += 1
+        # Adam steps taken so far, one per gradient step (counted after the round).
+        taken = [m.counters["gradient_steps"] for m in self.members]
         with torch.no_grad():
             torch._foreach_add_([self.step[r] for r in active], 1)
             for lr, rows in by_lr.items():
                 lists: tuple[list, ...] = ([], [], [], [], [])
                 start = rows[0]  # rows in step and neighbours: one range
                 for prev, r in zip(rows, [*rows[1:], None], strict=True):
-                    if r is None or r != prev + 1 or self.steps_taken[r] != self.steps_taken[prev]:
+                    if r is None or r != prev + 1 or taken[r] != taken[prev]:
                         for out, args in zip(lists, self._adam_args(start, prev + 1), strict=True):
                             out += args
                         start = r
