@@ -12,6 +12,7 @@ import torch
 
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.tabular import Rendezvous
+from dronelib.learn import dqn
 from dronelib.learn.dqn import (
     CHECKPOINT,
     DQNConfig,
@@ -241,6 +242,23 @@ def test_training_flushes_subnormals_and_that_changes_no_weight(monkeypatch):
     kept = train(config, make_rendezvous, progress=False)
     assert subnormal_moments(kept) > 0  # the case arose
     assert_same_run(flushed, kept)
+
+
+def test_training_leaves_new_tensors_unfilled_and_that_changes_no_weight(monkeypatch):
+    seen = []
+
+    def eval_fn(q_network):
+        seen.append(torch.utils.deterministic.fill_uninitialized_memory)
+        return {}
+
+    config = dataclasses.replace(SMALL, eval_every=400)
+    unfilled = train(config, make_delivery, eval_fn=eval_fn, progress=False)
+    assert seen and not any(seen)
+    assert torch.utils.deterministic.fill_uninitialized_memory  # torch's default again
+    monkeypatch.setattr(dqn, "FILL_NEW_TENSORS", True)
+    filled = train(config, make_delivery, eval_fn=eval_fn, progress=False)
+    assert all(seen[len(seen) // 2 :])
+    assert_same_run(unfilled, filled)
 
 
 def test_resume_equals_uninterrupted_run(tmp_path):

@@ -614,15 +614,26 @@ def _write_log(log_dir: Path, log: list[dict]) -> None:
     atomic_write(log_dir / "log.csv", write_csv, binary=True)
 
 
+FILL_NEW_TENSORS = False
+"""``torch.utils.deterministic.fill_uninitialized_memory`` while training (``deterministic``)."""
+
+
 @contextlib.contextmanager
 def deterministic(device: torch.device):
-    """While training on CPU (both DQN trainers use it): deterministic torch algorithms, and
-    subnormal floats flushed to zero on the calling thread (``torch.set_flush_denormal``; off
-    again on exit, torch's default, as torch has no way to read the previous setting)."""
-    # On CPU this costs nothing measurable. On CUDA cuBLAS would also need
-    # CUBLAS_WORKSPACE_CONFIG set before start-up, so GPU runs are left to the defaults.
+    """While training on CPU (both DQN trainers use it): deterministic torch algorithms
+    without their filling of new tensors, and subnormal floats flushed to zero on the calling
+    thread (``torch.set_flush_denormal``; off again on exit, torch's default, as torch has no
+    way to read the previous setting)."""
+    # On CUDA cuBLAS would also need CUBLAS_WORKSPACE_CONFIG set before start-up, so GPU runs
+    # are left to the defaults.
     previous = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(previous or device.type == "cpu")
+    # Deterministic mode also writes NaN into every new tensor (torch.empty and what it
+    # allocates for an op's output), so that a read of memory no op wrote shows. No op here
+    # reads such memory (the weights and logs are the same bit for bit either way,
+    # tests/test_dqn.py), and the fill was 3-13% of a small network's gradient step.
+    fill = torch.utils.deterministic.fill_uninitialized_memory
+    torch.utils.deterministic.fill_uninitialized_memory = FILL_NEW_TENSORS
     # Adam's moments of a weight whose gradient stays zero (an input weight of a one-hot
     # feature absent from the batches) decay geometrically into subnormals, which x86 cores
     # compute about 25x slower: fused Adam on 172k moments took 7.1 ms subnormal, 0.29 ms
@@ -634,6 +645,7 @@ def deterministic(device: torch.device):
         yield
     finally:
         torch.use_deterministic_algorithms(previous)
+        torch.utils.deterministic.fill_uninitialized_memory = fill
         if flush:
             torch.set_flush_denormal(False)
 

@@ -239,7 +239,10 @@ class _Stack:
         self.exp_avg = [torch.zeros_like(p) for p in self.online]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.online]
         self.grad = [torch.zeros_like(p) for p in self.online]
-        self.step = [torch.zeros((), device=device) for _ in members]  # float32, as torch's
+        # float32, as torch's; one tensor so that a round counts its steps in one op, and
+        # row r's view is the step tensor run r's kernel calls read.
+        self.steps = torch.zeros(len(members), device=device)
+        self.step = list(self.steps)
         # Adam's tensors in _fused_adam_'s argument order. The kernel runs a vector loop over
         # a tensor's elements and a scalar loop over the last numel % vector-width ones, and
         # the two round differently: a run's slice of a stacked tensor goes through the same
@@ -278,7 +281,10 @@ class _Stack:
             }
             for g, buffer in enumerate(buffers):
                 buffer.adopt_storage({f: a[g, : buffer.capacity] for f, a in store.items()})
-            self.stores[key] = (store, {r: g for g, r in enumerate(rows)})
+            # Flat views (G * depth, ...) and each run's first slot in them: a 1-d take per
+            # field gathers 2-3x faster than a 2-d fancy index.
+            flat = {f: a.reshape(len(rows) * depth, *a.shape[2:]) for f, a in store.items()}
+            self.stores[key] = (flat, {r: g * depth for g, r in enumerate(rows)})
 
     # --------------------------------------------------------------------- acting
     def act(self) -> None:
@@ -319,16 +325,16 @@ class _Stack:
             width = max(sizes)
             if key in self.stores:
                 # The same draws as each run's own sample(), then one gather per field.
-                store, slot = self.stores[key]
+                store, first_slot = self.stores[key]
                 samples = [self.members[r].replay.draw(self.batch_size[r]) for r in rows]
-                where = np.array([slot[r] for r in rows])[:, None]
                 # Padding: slot 0 of the run's own buffer (a real transition), weight 0.
                 indices = np.zeros((len(rows), width), np.int64)
+                indices += np.array([first_slot[r] for r in rows])[:, None]
                 weights = np.zeros((len(rows), width), np.float32)
                 for g, sample in enumerate(samples):
-                    indices[g, : sizes[g]] = sample["indices"]
+                    indices[g, : sizes[g]] += sample["indices"]
                     weights[g, : sizes[g]] = sample["weights"]
-                arrays = {k: store[k][where, indices] for k in _BATCH_KEYS}
+                arrays = {k: store[k].take(indices, axis=0) for k in _BATCH_KEYS}
                 arrays["weights"] = weights
             else:
                 samples = [self.members[r].sample() for r in rows]
@@ -363,9 +369,12 @@ class _Stack:
             else:
                 loss = torch.cat([weighted[a:z, :size].mean(dim=1) for a, z, size in spans])
             total = total + loss.sum()  # d total / d loss_r = 1: each run gets its own gradient
-            td = (y - q).detach().abs().cpu().numpy()
+            # |TD errors| for the runs' priorities (uniform replay has none to update).
+            prioritized = any(self.members[r].config.prioritized for r in rows)
+            td = (y - q).detach().abs().cpu().numpy() if prioritized else None
             for g, (r, value) in enumerate(zip(rows, loss.tolist(), strict=True)):
-                done.append((r, value, td[g, : sizes[g]], samples[g]["indices"]))
+                run_td = None if td is None else td[g, : sizes[g]]
+                done.append((r, value, run_td, samples[g]["indices"]))
         for r, value, _, _ in done:
             if not math.isfinite(value):
                 c = self.members[r].counters
@@ -397,18 +406,25 @@ class _Stack:
         norm over its own rows, and the clipped gradients into those rows of the buffers."""
         G = len(grads[0])
         with torch.no_grad():
+            # The gradients laid out as the run's own (a weight's comes from the backward's
+            # bmm transposed): the rows of the buffers for a slice, contiguous copies for a
+            # gather. One copy, then norms and clipping on contiguous rows.
+            if isinstance(where, slice):
+                rows = [buf[where] for buf in self.grad]
+                for row, g in zip(rows, grads, strict=True):
+                    row.copy_(g)
+            else:
+                rows = [g.contiguous() for g in grads]
             # As torch: the norm of each tensor, then the norm of those norms; row g is a run.
-            norms = [torch.linalg.vector_norm(g.reshape(G, -1), 2.0, dim=1) for g in grads]
+            norms = [torch.linalg.vector_norm(row.view(G, -1), 2.0, dim=1) for row in rows]
             total = torch.linalg.vector_norm(torch.stack(norms, dim=1), 2.0, dim=1)
             # torch writes max_norm / (total + 1e-6), which Python evaluates as this.
             max_norm = self.max_grad_norm[where]
             coef = torch.clamp((total + 1e-6).reciprocal() * max_norm, max=1.0)
-            for buf, g in zip(self.grad, grads, strict=True):
-                coef_g = coef.view(G, *[1] * (g.dim() - 1))
-                if isinstance(where, slice):
-                    torch.mul(g, coef_g, out=buf[where])
-                else:
-                    buf.index_copy_(0, where, g * coef_g)
+            for buf, row in zip(self.grad, rows, strict=True):
+                row.mul_(coef.view(G, *[1] * (row.dim() - 1)))  # torch's in-place mul_
+                if not isinstance(where, slice):
+                    buf.index_copy_(0, where, row)
 
     def _adam_args(self, start: int, stop: int) -> tuple[list, ...]:
         """Rows [start, stop)'s (params, grads, exp_avgs, exp_avg_sqs, steps) for one
@@ -434,7 +450,11 @@ class _Stack:
         # Adam steps taken so far, one per gradient step (counted after the round).
         taken = [m.counters["gradient_steps"] for m in self.members]
         with torch.no_grad():
-            torch._foreach_add_([self.step[r] for r in active], 1)
+            where = self._where(active)
+            if isinstance(where, slice):
+                self.steps[where] += 1
+            else:
+                self.steps.index_add_(0, where, torch.ones(len(active), device=self.device))
             for lr, rows in by_lr.items():
                 lists: tuple[list, ...] = ([], [], [], [], [])
                 start = rows[0]  # rows in step and neighbours: one range
