@@ -93,6 +93,7 @@ from dronelib.learn.dqn import (
     deterministic,
     td_target,
 )
+from dronelib.learn.replay import LockstepIntegers, ReplayBuffer
 
 SHARED = ("hidden", "num_envs", "total_env_steps", "device")
 """The ``DQNConfig`` fields every run of a stack must share (the module docstring says why)."""
@@ -284,7 +285,10 @@ class _Stack:
             # Flat views (G * depth, ...) and each run's first slot in them: a 1-d take per
             # field gathers 2-3x faster than a 2-d fancy index.
             flat = {f: a.reshape(len(rows) * depth, *a.shape[2:]) for f, a in store.items()}
-            self.stores[key] = (flat, {r: g * depth for g, r in enumerate(rows)})
+            # Uniform buffers draw their indices all at once (the same draws, bit for bit).
+            uniform = all(type(b) is ReplayBuffer for b in buffers)
+            lockstep = LockstepIntegers([b.generator for b in buffers]) if uniform else None
+            self.stores[key] = (flat, {r: g for g, r in enumerate(rows)}, depth, lockstep)
 
     # --------------------------------------------------------------------- acting
     def act(self) -> None:
@@ -325,15 +329,22 @@ class _Stack:
             width = max(sizes)
             if key in self.stores:
                 # The same draws as each run's own sample(), then one gather per field.
-                store, first_slot = self.stores[key]
-                samples = [self.members[r].replay.draw(self.batch_size[r]) for r in rows]
+                store, position, depth, lockstep = self.stores[key]
+                at = np.array([position[r] for r in rows])
                 # Padding: slot 0 of the run's own buffer (a real transition), weight 0.
-                indices = np.zeros((len(rows), width), np.int64)
-                indices += np.array([first_slot[r] for r in rows])[:, None]
-                weights = np.zeros((len(rows), width), np.float32)
-                for g, sample in enumerate(samples):
-                    indices[g, : sizes[g]] += sample["indices"]
-                    weights[g, : sizes[g]] = sample["weights"]
+                if lockstep is not None:
+                    bounds = [len(self.members[r].replay) for r in rows]
+                    indices = lockstep.draw(at, sizes, bounds)
+                    weights = (np.arange(width) < np.array(sizes)[:, None]).astype(np.float32)
+                    samples = [{"indices": None}] * len(rows)  # no priorities to update
+                else:
+                    samples = [self.members[r].replay.draw(self.batch_size[r]) for r in rows]
+                    indices = np.zeros((len(rows), width), np.int64)
+                    weights = np.zeros((len(rows), width), np.float32)
+                    for g, sample in enumerate(samples):
+                        indices[g, : sizes[g]] = sample["indices"]
+                        weights[g, : sizes[g]] = sample["weights"]
+                indices += at[:, None] * depth  # slots of the flat store
                 arrays = {k: store[k].take(indices, axis=0) for k in _BATCH_KEYS}
                 arrays["weights"] = weights
             else:
