@@ -503,7 +503,6 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         self._n_samples = checked["n_samples"]
 
 
-
 class LockstepIntegers:
     """``generators[i].integers(0, n, size, dtype=np.int64)`` for many PCG64 generators at
     once, in a few array operations: what ``ReplayBuffer.draw`` of many uniform buffers needs
