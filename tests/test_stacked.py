@@ -149,6 +149,25 @@ def test_runs_of_different_batch_sizes_share_a_padded_forward_and_are_the_single
         assert_same_run(stacked, train(config, make_rendezvous, progress=False))
 
 
+def test_uniform_runs_with_weights_of_both_layouts_are_the_single_runs():
+    # Uniform replay only: the group draws all its batches at once (LockstepIntegers). Hidden
+    # (16, 10): W0 and W1 are kept as W^T (whole vectors per run), W2 (25 x 10 floats: Adam's
+    # scalar tail, 10 or 2 of them, would take other elements of a W^T) as nn.Linear lays it
+    # out; the stack's two layouts and both clipping paths.
+    base = dataclasses.replace(
+        BASE, hidden=(16, 10), prioritized=False, double_dqn=False, n_step=1, max_grad_norm=0.5
+    )
+    base = dataclasses.replace(base, total_env_steps=200, eval_every=100)
+    configs = [
+        base,
+        dataclasses.replace(base, seed=1, batch_size=32, buffer_size=64),
+        dataclasses.replace(base, seed=2, gradient_steps=3),
+    ]
+    stack = train_stacked(configs, make_rendezvous, value_probe, progress=False)
+    for config, stacked in zip(configs, stack, strict=True):
+        assert_same_run(stacked, train(config, make_rendezvous, value_probe, progress=False))
+
+
 def test_a_stack_of_relabeling_delivery_runs_is_the_single_runs():
     # A task that keeps raw states in the replay and relabels each sampled batch. One forward
     # group of both runs (the stacked tensors themselves; run 0's batch of 16 padded to run 1's

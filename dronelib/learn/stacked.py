@@ -74,10 +74,11 @@ neither was faster.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 
 import numpy as np
 import torch
@@ -124,34 +125,44 @@ def check_stack(configs) -> list[DQNConfig]:
 
 
 # --------------------------------------------------------------------------- stacked MLP
-def stack_networks(nets: Sequence[QNetwork]) -> list[torch.Tensor]:
+def stack_networks(
+    nets: Sequence[QNetwork], transposed: Collection[int] = ()
+) -> list[torch.Tensor]:
     """``[W0, b0, W1, b1, ...]``: each layer's weight (R, out, in) and bias (R, out), slice r a
     copy of ``nets[r]``'s. The layout is nn.Linear's, so slice r is laid out like run r's own
-    tensor (which the reductions and the fused Adam kernel rely on for bit-equality)."""
+    tensor, but for the weights that ``transposed`` marks (indices into the list), which are
+    kept as W^T, (R, in, out) contiguous: the forward's gemm reads a contiguous W^T about twice
+    as fast as a transposed view of W (the products are the same bit for bit)."""
     params = []
     for layers in zip(*(net.net[::2] for net in nets), strict=True):  # the Linear layers
         params.append(torch.stack([layer.weight.detach() for layer in layers]))
         params.append(torch.stack([layer.bias.detach() for layer in layers]))
-    return params
+    return [p.mT.contiguous() if i in transposed else p for i, p in enumerate(params)]
 
 
-def stacked_forward(params: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
-    """(G, B, obs_dim) -> (G, B, n_actions): network g of ``params`` on batch g."""
+def stacked_forward(
+    params: Sequence[torch.Tensor], x: torch.Tensor, transposed: Collection[int] = ()
+) -> torch.Tensor:
+    """(G, B, obs_dim) -> (G, B, n_actions): network g of ``params`` (``stack_networks``,
+    with the same ``transposed``) on batch g."""
     n_layers = len(params) // 2
     for i in range(n_layers):
         weight, bias = params[2 * i], params[2 * i + 1]
         # bias + x @ W^T per run, which is what F.linear computes for one run.
-        x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+        x = torch.baddbmm(bias.unsqueeze(1), x, weight if 2 * i in transposed else weight.mT)
         if i < n_layers - 1:
             x = torch.relu(x)
     return x
 
 
-def copy_into(params: Sequence[torch.Tensor], run: int, net: QNetwork) -> QNetwork:
-    """Write run ``run``'s slice of stacked ``params`` into the ordinary ``net``."""
+def copy_into(
+    params: Sequence[torch.Tensor], run: int, net: QNetwork, transposed: Collection[int] = ()
+) -> QNetwork:
+    """Write run ``run``'s slice of stacked ``params`` (``stack_networks``, with the same
+    ``transposed``) into the ordinary ``net``."""
     with torch.no_grad():
-        for p, q in zip(net.parameters(), params, strict=True):  # W0, b0, W1, ... in order
-            p.copy_(q[run])
+        for i, (p, q) in enumerate(zip(net.parameters(), params, strict=True)):  # W0, b0, ...
+            p.copy_(q[run].mT if i in transposed else q[run])
     return net
 
 
@@ -233,7 +244,15 @@ class _Stack:
         self.device = device = members[0].device
         # Plain tensors: a round differentiates with respect to leaves of its active rows
         # (``gradient_round``), so autograd never builds gradients of the whole stack.
-        self.online = stack_networks([m.net for m in self.members])
+        # Weights kept as W^T (``stack_networks``): those whose per-run slice Adam treats as
+        # the run's own tensor wherever the slice sits (ALIGN, below), as the element order
+        # differs; their clipping norms are taken over a copy in nn.Linear's order.
+        first = list(self.members[0].net.parameters())
+        self.transposed = frozenset(
+            i for i, p in enumerate(first) if p.dim() == 2 and p.numel() % ALIGN == 0
+        )
+        self.online = stack_networks([m.net for m in self.members], self.transposed)
+        self.ordered = {i: self.online[i].mT.contiguous() for i in self.transposed}  # scratch
         self.target = [p.clone() for p in self.online]
         # Adam's state as torch keeps it (exp_avg and exp_avg_sq like the parameter, a step
         # count per run), and persistent buffers for the clipped gradients.
@@ -295,7 +314,7 @@ class _Stack:
         """One env step of every run: one forward over (R, num_envs, obs_dim)."""
         obs = torch.from_numpy(np.stack([m.obs for m in self.members])).to(self.device)
         with torch.inference_mode():
-            q = stacked_forward(self.online, obs).cpu().numpy()
+            q = stacked_forward(self.online, obs, self.transposed).cpu().numpy()
         for m, q_run in zip(self.members, q, strict=True):
             m.collect(q_run)
 
@@ -359,16 +378,17 @@ class _Stack:
             online = [p.requires_grad_() for p in self._take(self.online, where)]
             target = self._take(self.target, where)
             parts.append((where, online))
-            q = stacked_forward(online, b["obs"]).gather(2, b["action"].unsqueeze(2))[..., 0]
+            forward = functools.partial(stacked_forward, transposed=self.transposed)
+            q = forward(online, b["obs"]).gather(2, b["action"].unsqueeze(2))[..., 0]
             with torch.no_grad():
                 # td_target works on (batch, actions): put the groups' batches end to end.
-                online_next = stacked_forward(online, b["next_obs"]) if double_dqn else None
+                online_next = forward(online, b["next_obs"]) if double_dqn else None
                 y = td_target(
                     b["reward"].flatten(0, 1),
                     b["discount"].flatten(0, 1),
                     b["terminated"].flatten(0, 1),
                     b["next_mask"].flatten(0, 1),
-                    stacked_forward(target, b["next_obs"]).flatten(0, 1),
+                    forward(target, b["next_obs"]).flatten(0, 1),
                     None if online_next is None else online_next.flatten(0, 1),
                 ).reshape(len(rows), width)
             # Row g is run g's loss, the mean over its own batch (its first batch_size columns:
@@ -416,26 +436,29 @@ class _Stack:
         """Per-run ``clip_grad_norm_`` of the rows ``where`` (``_where``): each run's global L2
         norm over its own rows, and the clipped gradients into those rows of the buffers."""
         G = len(grads[0])
+        rows = isinstance(where, slice)
         with torch.no_grad():
-            # The gradients laid out as the run's own (a weight's comes from the backward's
-            # bmm transposed): the rows of the buffers for a slice, contiguous copies for a
-            # gather. One copy, then norms and clipping on contiguous rows.
-            if isinstance(where, slice):
-                rows = [buf[where] for buf in self.grad]
-                for row, g in zip(rows, grads, strict=True):
-                    row.copy_(g)
-            else:
-                rows = [g.contiguous() for g in grads]
+            # Each gradient in nn.Linear's element order and contiguous, as the run's own, for
+            # the norms (a sum's rounding depends on its order): a W^T's transposed into its
+            # buffer, a W's (from the backward's bmm, transposed) copied, a bias's as it is.
+            ordered = []
+            for i, g in enumerate(grads):
+                if i in self.transposed and rows:
+                    ordered.append(self.ordered[i][where].copy_(g.mT))
+                else:
+                    ordered.append((g.mT if i in self.transposed else g).contiguous())
             # As torch: the norm of each tensor, then the norm of those norms; row g is a run.
-            norms = [torch.linalg.vector_norm(row.view(G, -1), 2.0, dim=1) for row in rows]
+            norms = [torch.linalg.vector_norm(o.view(G, -1), 2.0, dim=1) for o in ordered]
             total = torch.linalg.vector_norm(torch.stack(norms, dim=1), 2.0, dim=1)
             # torch writes max_norm / (total + 1e-6), which Python evaluates as this.
             max_norm = self.max_grad_norm[where]
             coef = torch.clamp((total + 1e-6).reciprocal() * max_norm, max=1.0)
-            for buf, row in zip(self.grad, rows, strict=True):
-                row.mul_(coef.view(G, *[1] * (row.dim() - 1)))  # torch's in-place mul_
-                if not isinstance(where, slice):
-                    buf.index_copy_(0, where, row)
+            for buf, g in zip(self.grad, grads, strict=True):
+                coef_g = coef.view(G, *[1] * (g.dim() - 1))
+                if rows:
+                    torch.mul(g, coef_g, out=buf[where])  # torch's g.mul_(coef), elementwise
+                else:
+                    buf.index_copy_(0, where, g * coef_g)
 
     def _adam_args(self, start: int, stop: int) -> tuple[list, ...]:
         """Rows [start, stop)'s (params, grads, exp_avgs, exp_avg_sqs, steps) for one
@@ -493,7 +516,7 @@ class _Stack:
     # --------------------------------------------------------------------- results
     def network(self, r: int) -> QNetwork:
         """Row r's ordinary QNetwork (its member's ``net``), holding the run's current weights."""
-        return copy_into(self.online, r, self.members[r].net)
+        return copy_into(self.online, r, self.members[r].net, self.transposed)
 
     def optimizer_state(self, r: int) -> dict:
         """Row r's Adam state as ``torch.optim.Adam(fused=True).state_dict()`` has it (what
@@ -502,10 +525,11 @@ class _Stack:
         optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
         if self.step[r].item():  # torch keeps no state for a parameter never stepped
             for i, p in enumerate(net.parameters()):
+                order = (lambda t: t.mT) if i in self.transposed else (lambda t: t)
                 optimizer.state[p] = {
                     "step": self.step[r].clone(),
-                    "exp_avg": self.exp_avg[i][r].clone(),
-                    "exp_avg_sq": self.exp_avg_sq[i][r].clone(),
+                    "exp_avg": order(self.exp_avg[i][r]).contiguous().clone(),
+                    "exp_avg_sq": order(self.exp_avg_sq[i][r]).contiguous().clone(),
                 }
         return optimizer.state_dict()
 
