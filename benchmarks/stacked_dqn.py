@@ -15,7 +15,7 @@ and ``stacked_dqn_setup`` in ``results/benchmarks.json`` (or ``--out``), keeping
 
 Run: ``python benchmarks/stacked_dqn.py [--steps N] [--hidden 16 32 64] [--runs 1 12 36]
 [--threads N] [--out FILE]`` (the defaults take about 10 minutes on one busy core, most of it
-the runs one at a time; 29-36 minutes on 2026-12-18, a day this machine ran 3-4x slower).
+the runs one at a time; 27-36 minutes on 2026-12-18, a day this machine ran 3-4x slower).
 """
 
 from __future__ import annotations

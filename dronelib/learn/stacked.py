@@ -29,7 +29,13 @@ Exactness: on CPU a stack reproduces ``dqn.train`` of each of its configs bit fo
 final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``), because
 
 - the products are ``torch.baddbmm`` over the run axis: MKL runs each run's gemm with the very
-  shapes ``F.linear`` gives it alone;
+  shapes ``F.linear`` gives it alone. A weight whose per-run slice is a whole number of
+  vectors (``ALIGN``, below) is kept as W^T, (R, in, out) contiguous, which the gemm reads
+  about twice as fast as a transposed view of W, with the same products; its clipping norm is
+  taken over a copy in nn.Linear's element order (a sum's rounding depends on its order);
+- the runs' draws from uniform replay are each buffer's own (``replay.LockstepIntegers``:
+  numpy's method for ``Generator.integers`` on each buffer's stream of random words, for the
+  whole group in a few array operations instead of a ~17 us numpy call per run);
 - a run whose batch is smaller than its group's is padded with real transitions of its own,
   and its loss is the mean over its own columns only. The padding then gets exactly zero
   gradient, and the weight gradient's sum over the batch (MKL's gemm accumulates the batch in
@@ -43,7 +49,9 @@ final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``
   element sits in the tensor it is given (a vector loop, then a scalar loop over the last
   numel % vector-width elements), so the runs in step share a call on their rows of a tensor
   only where a run's slice is a whole number of vectors (``ALIGN``); the others (the output
-  bias) are run by run. ``tests/test_stacked.py`` fails if every tensor is shared.
+  bias) are run by run, and such a weight keeps nn.Linear's layout (the scalar loop would
+  take other elements of a W^T). ``tests/test_stacked.py`` fails if every tensor is shared,
+  and if every weight is kept as W^T.
 
 Measured choices (single thread, busy 2-core machine, one gradient step of a (64, 64) MLP on
 batch 32, 36 runs): ``baddbmm`` 1.5 ms, ``torch.func.vmap(functional_call)`` 2.8 ms (about
@@ -51,7 +59,7 @@ batch 32, 36 runs): ``baddbmm`` 1.5 ms, ``torch.func.vmap(functional_call)`` 2.8
 ``QNetwork`` steps 13 ms. Adam for 36 runs: the fused kernel on the runs' slices 0.34 ms, on the
 whole stacked tensors 0.21 ms, a hand-written stacked Adam with per-run bias corrections 1.6 ms
 (not bit-exact). Replay: each group's buffers keep their transitions in one stacked store
-(``ReplayBuffer.adopt_storage``) and a round gathers the group's batches with one fancy index
+(``ReplayBuffer.adopt_storage``) and a round gathers the group's batches with one 1-d take
 per field, from each run's own draws (``ReplayBuffer.draw``): 3-23% more run-gradient-steps per
 second than a gather per run and a stack (A/B, 36 runs, 2026-12-18).
 
@@ -62,14 +70,18 @@ whole stacked tensors ran a slice backward (zeros of the whole stack, then a cop
 the inactive rows' zero gradients: 17% of a round. With ``dqn.deterministic`` flushing
 subnormals (late in training fused Adam took 2.3 ms a round at hidden (64, 64) from subnormal
 moments; ``benchmarks/flush_denormal.py``), run-gradient-steps per second rose 20% at hidden
-(16, 16) and 45% at (64, 64). Whole training runs (``benchmarks/stacked_dqn.py``, notebook
-02's grid, 36 runs, 2026-12-18): 8.14x the run-gradient-steps per second of the runs one at a
-time for hidden (16, 16), 9.16x for (32, 32), 6.62x for (64, 64) (before these levers: 6.97x,
-5.81x, 4.33x). What remains at (64, 64): MKL's batched small gemms (``baddbmm`` and the
-backward's ``bmm``, the two largest items of a round's torch.profiler table, 27% of its self
-time) and the many small ops of a round (copies, fills, norms, the TD target). A hand-written
-backward (no autograd) and a sparse first layer (the input is one-hot) were both tried, and
-neither was faster.
+(16, 16) and 45% at (64, 64). Four more (2026-12-18, later): torch's deterministic mode left
+without its NaN fill of new tensors (``dqn.deterministic``), the lockstep replay draws, the
+W^T layout (A/B at hidden (64, 64): +6% and +11%) and one clipping copy instead of a reshape copy and
+a strided mul. Whole training runs (``benchmarks/stacked_dqn.py``, notebook 02's grid, 36
+runs, 2026-12-18): 12.1x the run-gradient-steps per second of the runs one at a time for
+hidden (16, 16), 10.05x for (32, 32), 6.70x for (64, 64) (earlier that day 8.14x, 9.16x,
+6.62x; before the three levers 6.97x, 5.81x, 4.33x). What remains at (64, 64): MKL's batched
+small gemms (``baddbmm`` and the backward's ``bmm``, about a third of a round) and the many
+small ops of a round (copies, norms, the TD target), each 20-150 us on this machine. A
+hand-written backward (no autograd) and a sparse first layer (the input is one-hot) were both
+tried, and neither was faster. At R = 1 the stack is 0.88-1.05x a single run (the lockstep
+draw's array operations cost more than one numpy call).
 """
 
 from __future__ import annotations
