@@ -72,8 +72,8 @@ subnormals (late in training fused Adam took 2.3 ms a round at hidden (64, 64) f
 moments; ``benchmarks/flush_denormal.py``), run-gradient-steps per second rose 20% at hidden
 (16, 16) and 45% at (64, 64). Four more (2026-12-18, later): torch's deterministic mode left
 without its NaN fill of new tensors (``dqn.deterministic``), the lockstep replay draws, the
-W^T layout (A/B at hidden (64, 64): +6% and +11%) and one clipping copy instead of a reshape copy and
-a strided mul. Whole training runs (``benchmarks/stacked_dqn.py``, notebook 02's grid, 36
+W^T layout (A/B at hidden (64, 64): +6% and +11%) and one clipping copy instead of a reshape
+copy and a strided mul. Whole training runs (``benchmarks/stacked_dqn.py``, notebook 02's grid, 36
 runs, 2026-12-18): 12.1x the run-gradient-steps per second of the runs one at a time for
 hidden (16, 16), 10.05x for (32, 32), 6.70x for (64, 64) (earlier that day 8.14x, 9.16x,
 6.62x; before the three levers 6.97x, 5.81x, 4.33x). What remains at (64, 64): MKL's batched
