@@ -571,10 +571,11 @@ class LockstepIntegers:
             self._refill(int(i), width)
         used = np.arange(width) < sizes[:, None]
         m = self.words[rows[:, None], self.start[rows, None] + np.arange(width)] * n[:, None]
+        # n = 1: every word gives 0 and none is skipped (the threshold is 0); it reads none.
         skipped = ((m & 0xFFFFFFFF) < ((2**32 - n) % n)[:, None]) & used
-        out = np.where(used & (n > 1)[:, None], m >> 32, 0).astype(np.int64)
+        out = np.where(used, m >> 32, 0).astype(np.int64)
         read = np.where(n > 1, sizes, 0)
-        for g in np.flatnonzero(skipped.any(axis=1) & (n > 1)):
+        for g in np.flatnonzero(skipped.any(axis=1)):
             out[g], read[g] = self._word_by_word(int(rows[g]), int(sizes[g]), int(n[g]), width)
         self.start[rows] += read
         return out

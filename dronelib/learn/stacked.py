@@ -167,6 +167,12 @@ def stacked_forward(
     return x
 
 
+def in_linear_order(tensor: torch.Tensor, i: int, transposed: Collection[int]) -> torch.Tensor:
+    """Parameter i's ``tensor`` (a run's slice, or rows of them) as nn.Linear lays it out: a
+    view, transposed back where ``transposed`` marks it."""
+    return tensor.mT if i in transposed else tensor
+
+
 def copy_into(
     params: Sequence[torch.Tensor], run: int, net: QNetwork, transposed: Collection[int] = ()
 ) -> QNetwork:
@@ -174,7 +180,7 @@ def copy_into(
     ``transposed``) into the ordinary ``net``."""
     with torch.no_grad():
         for i, (p, q) in enumerate(zip(net.parameters(), params, strict=True)):  # W0, b0, ...
-            p.copy_(q[run].mT if i in transposed else q[run])
+            p.copy_(in_linear_order(q[run], i, transposed))
     return net
 
 
@@ -265,12 +271,14 @@ class _Stack:
         )
         self.online = stack_networks([m.net for m in self.members], self.transposed)
         self.ordered = {i: self.online[i].mT.contiguous() for i in self.transposed}  # scratch
+        self.forward = functools.partial(stacked_forward, transposed=self.transposed)
         self.target = [p.clone() for p in self.online]
         # Adam's state as torch keeps it (exp_avg and exp_avg_sq like the parameter, a step
         # count per run), and persistent buffers for the clipped gradients.
         self.exp_avg = [torch.zeros_like(p) for p in self.online]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.online]
         self.grad = [torch.zeros_like(p) for p in self.online]
+        self.moments = (self.exp_avg, self.exp_avg_sq)
         # float32, as torch's; one tensor so that a round counts its steps in one op, and
         # row r's view is the step tensor run r's kernel calls read.
         self.steps = torch.zeros(len(members), device=device)
@@ -326,7 +334,7 @@ class _Stack:
         """One env step of every run: one forward over (R, num_envs, obs_dim)."""
         obs = torch.from_numpy(np.stack([m.obs for m in self.members])).to(self.device)
         with torch.inference_mode():
-            q = stacked_forward(self.online, obs, self.transposed).cpu().numpy()
+            q = self.forward(self.online, obs).cpu().numpy()
         for m, q_run in zip(self.members, q, strict=True):
             m.collect(q_run)
 
@@ -367,7 +375,7 @@ class _Stack:
                     bounds = [len(self.members[r].replay) for r in rows]
                     indices = lockstep.draw(at, sizes, bounds)
                     weights = (np.arange(width) < np.array(sizes)[:, None]).astype(np.float32)
-                    samples = [{"indices": None}] * len(rows)  # no priorities to update
+                    samples = None  # uniform: no priorities to update
                 else:
                     samples = [self.members[r].replay.draw(self.batch_size[r]) for r in rows]
                     indices = np.zeros((len(rows), width), np.int64)
@@ -390,17 +398,16 @@ class _Stack:
             online = [p.requires_grad_() for p in self._take(self.online, where)]
             target = self._take(self.target, where)
             parts.append((where, online))
-            forward = functools.partial(stacked_forward, transposed=self.transposed)
-            q = forward(online, b["obs"]).gather(2, b["action"].unsqueeze(2))[..., 0]
+            q = self.forward(online, b["obs"]).gather(2, b["action"].unsqueeze(2))[..., 0]
             with torch.no_grad():
                 # td_target works on (batch, actions): put the groups' batches end to end.
-                online_next = forward(online, b["next_obs"]) if double_dqn else None
+                online_next = self.forward(online, b["next_obs"]) if double_dqn else None
                 y = td_target(
                     b["reward"].flatten(0, 1),
                     b["discount"].flatten(0, 1),
                     b["terminated"].flatten(0, 1),
                     b["next_mask"].flatten(0, 1),
-                    forward(target, b["next_obs"]).flatten(0, 1),
+                    self.forward(target, b["next_obs"]).flatten(0, 1),
                     None if online_next is None else online_next.flatten(0, 1),
                 ).reshape(len(rows), width)
             # Row g is run g's loss, the mean over its own batch (its first batch_size columns:
@@ -416,8 +423,10 @@ class _Stack:
             prioritized = any(self.members[r].config.prioritized for r in rows)
             td = (y - q).detach().abs().cpu().numpy() if prioritized else None
             for g, (r, value) in enumerate(zip(rows, loss.tolist(), strict=True)):
-                run_td = None if td is None else td[g, : sizes[g]]
-                done.append((r, value, run_td, samples[g]["indices"]))
+                if td is None:
+                    done.append((r, value, None, None))
+                else:
+                    done.append((r, value, td[g, : sizes[g]], samples[g]["indices"]))
         for r, value, _, _ in done:
             if not math.isfinite(value):
                 c = self.members[r].counters
@@ -455,10 +464,11 @@ class _Stack:
             # buffer, a W's (from the backward's bmm, transposed) copied, a bias's as it is.
             ordered = []
             for i, g in enumerate(grads):
+                g = in_linear_order(g, i, self.transposed)
                 if i in self.transposed and rows:
-                    ordered.append(self.ordered[i][where].copy_(g.mT))
+                    ordered.append(self.ordered[i][where].copy_(g))
                 else:
-                    ordered.append((g.mT if i in self.transposed else g).contiguous())
+                    ordered.append(g.contiguous())
             # As torch: the norm of each tensor, then the norm of those norms; row g is a run.
             norms = [torch.linalg.vector_norm(o.view(G, -1), 2.0, dim=1) for o in ordered]
             total = torch.linalg.vector_norm(torch.stack(norms, dim=1), 2.0, dim=1)
@@ -537,11 +547,14 @@ class _Stack:
         optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
         if self.step[r].item():  # torch keeps no state for a parameter never stepped
             for i, p in enumerate(net.parameters()):
-                order = (lambda t: t.mT) if i in self.transposed else (lambda t: t)
+                moments = (in_linear_order(m[i][r], i, self.transposed) for m in self.moments)
+                exp_avg, exp_avg_sq = (
+                    m.clone(memory_format=torch.contiguous_format) for m in moments
+                )
                 optimizer.state[p] = {
                     "step": self.step[r].clone(),
-                    "exp_avg": order(self.exp_avg[i][r]).contiguous().clone(),
-                    "exp_avg_sq": order(self.exp_avg_sq[i][r]).contiguous().clone(),
+                    "exp_avg": exp_avg,
+                    "exp_avg_sq": exp_avg_sq,
                 }
         return optimizer.state_dict()
 
