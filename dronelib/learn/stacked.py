@@ -80,8 +80,13 @@ hidden (16, 16), 10.05x for (32, 32), 6.70x for (64, 64) (earlier that day 8.14x
 small gemms (``baddbmm`` and the backward's ``bmm``, about a third of a round) and the many
 small ops of a round (copies, norms, the TD target), each 20-150 us on this machine. A
 hand-written backward (no autograd) and a sparse first layer (the input is one-hot) were both
-tried, and neither was faster. At R = 1 the stack is 0.88-1.05x a single run (the lockstep
-draw's array operations cost more than one numpy call).
+tried, and neither was faster. Nor is giving up bit-identity the lever it looked like
+(``benchmarks/stacked_inexact.py``, 2026-12-18, alternated A/B, hidden (64, 64), 36 runs):
+norms over the W^T memory, without the copies, gave +2%, +4% and +4%; every tensor in one Adam
+call (the output bias too) -6%, +12% and -2%, within this machine's noise; ``torch.compile`` of
+a round's forward, TD target and loss (inductor, gcc) ran it in 4.5 and 2.7 ms against 3.7-4.5
+and 2.6-3.2 ms eager, as the gemms stay library calls. At R = 1 the stack is 0.88-1.05x a
+single run (the lockstep draw's array operations cost more than one numpy call).
 """
 
 from __future__ import annotations
