@@ -8,9 +8,10 @@ only neighbouring runs compare), on ``stacked_dqn.py``'s 36 runs of notebook 02'
   without the copies into nn.Linear's order;
 - ``adam``: every tensor in the shared Adam calls (``ALIGN = 1``), the output bias too.
 
-Then ``--compile`` times one gradient round on synthetic tensors of the same sizes (36 runs'
-busiest rounds: 18 runs, batch 32), eager against ``torch.compile`` (inductor) of its forward,
-TD target and loss, whose backward AOTAutograd compiles too.
+Then ``--compile`` times one gradient round on synthetic tensors of the same sizes (15 of
+every 16 rounds of the 36 runs: the 18 with 16 epochs, batch 32), eager against
+``torch.compile`` (inductor) of its forward, TD target and loss (the library's
+``stacked_forward`` and ``dqn.td_target``), whose backward AOTAutograd compiles too.
 
 Prints run-gradient-steps per second per variant, writes nothing. Run:
 ``python benchmarks/stacked_inexact.py [--hidden 64] [--steps 600] [--pairs 2] [--compile]``
@@ -21,7 +22,6 @@ step needs a C++ compiler).
 from __future__ import annotations
 
 import argparse
-import math
 import time
 
 import torch
@@ -29,6 +29,8 @@ import torch.nn.functional as F
 from stacked_dqn import MAKE_TASK, configs
 
 from dronelib.learn import stacked
+from dronelib.learn.dqn import td_target
+from dronelib.learn.stacked import stacked_forward
 
 
 def _clip_as_they_lie(self, where, grads) -> None:
@@ -63,36 +65,35 @@ def compiled_round(hidden: int, repeats: int = 300) -> dict:
     G, B, D, A = 18, 32, 50, 25  # runs, batch, obs (2 agents one-hot on 5x5), joint actions
     gen = torch.Generator().manual_seed(0)
     sizes = [(D, hidden), (hidden, hidden), (hidden, A)]
-    weights = [torch.randn(G, i, o, generator=gen) * 0.1 for i, o in sizes]
-    biases = [torch.randn(G, o, generator=gen) * 0.1 for _, o in sizes]
-    target = [p.clone() for p in weights + biases]
+    transposed = {0, 2, 4}  # every weight as W^T, as the stack keeps these
+    online = []
+    for i, o in sizes:
+        online += [
+            torch.randn(G, i, o, generator=gen) * 0.1,
+            torch.randn(G, o, generator=gen) * 0.1,
+        ]
+    target = [p.clone() for p in online]
     batch = {
         "obs": (torch.rand(G, B, D, generator=gen) < 0.04).float(),
         "next_obs": (torch.rand(G, B, D, generator=gen) < 0.04).float(),
         "action": torch.randint(0, A, (G, B), generator=gen),
         "reward": torch.randn(G, B, generator=gen),
+        "discount": torch.full((G, B), 0.99),
         "terminated": torch.rand(G, B, generator=gen) < 0.1,
         "next_mask": torch.rand(G, B, A, generator=gen) < 0.8,
     }
 
-    def forward(ws, bs, x):
-        for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
-            x = torch.baddbmm(b.unsqueeze(1), x, w)
-            x = torch.relu(x) if i < len(ws) - 1 else x
-        return x
-
-    def losses(params, target, batch):
-        q = forward(params[:3], params[3:], batch["obs"])
-        q = q.gather(2, batch["action"].unsqueeze(2))[..., 0]
+    def losses(params, target, b):
+        """What ``_Stack.gradient_round`` computes before its backward, for one group."""
+        q = stacked_forward(params, b["obs"], transposed).gather(2, b["action"].unsqueeze(2))
         with torch.no_grad():
-            next_q = forward(target[:3], target[3:], batch["next_obs"])
-            next_v = torch.where(batch["next_mask"], next_q, -math.inf).amax(dim=2)
-            bootstrap = ~batch["terminated"] & batch["next_mask"].any(dim=2)
-            y = batch["reward"] + 0.99 * torch.where(bootstrap, next_v, 0.0)
-        return F.huber_loss(q, y, reduction="none").mean(dim=1)
+            next_q = stacked_forward(target, b["next_obs"], transposed)
+            flat = [b[k].flatten(0, 1) for k in ("reward", "discount", "terminated", "next_mask")]
+            y = td_target(*flat, next_q.flatten(0, 1)).reshape(G, B)
+        return F.huber_loss(q[..., 0], y, reduction="none").mean(dim=1)
 
     def step(fn):
-        leaves = [p.detach().requires_grad_() for p in weights + biases]
+        leaves = [p.detach().requires_grad_() for p in online]
         return torch.autograd.grad(fn(leaves, target, batch).sum(), leaves)
 
     def ms(fn):

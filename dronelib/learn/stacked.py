@@ -84,9 +84,10 @@ tried, and neither was faster. Nor is giving up bit-identity the lever it looked
 (``benchmarks/stacked_inexact.py``, 2026-12-18, alternated A/B, hidden (64, 64), 36 runs):
 norms over the W^T memory, without the copies, gave +2%, +4% and +4%; every tensor in one Adam
 call (the output bias too) -6%, +12% and -2%, within this machine's noise; ``torch.compile`` of
-a round's forward, TD target and loss (inductor, gcc) ran it in 4.5 and 2.7 ms against 3.7-4.5
-and 2.6-3.2 ms eager, as the gemms stay library calls. At R = 1 the stack is 0.88-1.05x a
-single run (the lockstep draw's array operations cost more than one numpy call).
+a round's forward, TD target and loss (inductor, gcc; with their backward) took 2.2-2.7 ms
+against 2.2-2.8 ms eager in three runs, as the gemms stay library calls. At R = 1 the stack
+is 0.88-1.05x a single run (the lockstep draw's array operations cost more than one numpy
+call).
 """
 
 from __future__ import annotations
