@@ -32,9 +32,14 @@ from dronelib.learn import stacked
 from dronelib.learn.dqn import td_target
 from dronelib.learn.stacked import stacked_forward
 
+EXACT_CLIP = stacked._Stack._clip
+
 
 def _clip_as_they_lie(self, where, grads) -> None:
-    """``_Stack._clip`` with each norm over the gradient's own memory order."""
+    """``_Stack._clip`` with each norm over the gradient's own memory order (for active rows
+    that are one range; others go through the exact clip, whose index_copy this leaves out)."""
+    if not isinstance(where, slice):
+        return EXACT_CLIP(self, where, grads)
     G = len(grads[0])
     with torch.no_grad():
         norms = [torch.linalg.vector_norm(g.reshape(G, -1), 2.0, dim=1) for g in grads]
@@ -46,7 +51,7 @@ def _clip_as_they_lie(self, where, grads) -> None:
 
 def rate(variant: str, hidden: int, steps: int) -> float:
     """Run-gradient-steps per second of the 36 runs under ``variant``."""
-    exact_clip, exact_align = stacked._Stack._clip, stacked.ALIGN
+    exact_align = stacked.ALIGN
     try:
         if variant == "clip":
             stacked._Stack._clip = _clip_as_they_lie
@@ -56,7 +61,7 @@ def rate(variant: str, hidden: int, steps: int) -> float:
         results = stacked.train_stacked(configs(36, hidden, steps), MAKE_TASK, progress=False)
         seconds = time.perf_counter() - start
     finally:
-        stacked._Stack._clip, stacked.ALIGN = exact_clip, exact_align
+        stacked._Stack._clip, stacked.ALIGN = EXACT_CLIP, exact_align
     return sum(r.log[-1]["gradient_steps"] for r in results) / seconds
 
 
