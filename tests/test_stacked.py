@@ -18,7 +18,7 @@ import torch
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.tabular import Rendezvous
 from dronelib.learn.dqn import DQNConfig, QNetwork, train
-from dronelib.learn.stacked import SHARED, check_stack, train_stacked
+from dronelib.learn.stacked import SHARED, _Stack, check_stack, train_stacked
 from dronelib.learn.tasks import DeliveryTask, RendezvousTask
 
 RENDEZVOUS = Rendezvous(2)
@@ -104,7 +104,7 @@ def test_a_stack_of_five_is_five_single_runs():
             tau=1.0,
             target_update_every=7,
             lr=3e-4,
-            max_grad_norm=0.5,
+            max_grad_norm=0.1,  # some rounds clip, the others take the unclipped path
             train_every=2,
             learning_starts=100,
             eps_decay_fraction=0.2,
@@ -149,13 +149,14 @@ def test_runs_of_different_batch_sizes_share_a_padded_forward_and_are_the_single
         assert_same_run(stacked, train(config, make_rendezvous, progress=False))
 
 
-def test_uniform_runs_with_weights_of_both_layouts_are_the_single_runs():
+def test_uniform_runs_with_weights_of_both_layouts_are_the_single_runs(monkeypatch):
     # Uniform replay only: the group draws all its batches at once (LockstepIntegers). Hidden
     # (16, 10): W0 and W1 are kept as W^T (whole vectors per run), W2 (25 x 10 floats: Adam's
     # scalar tail, 10 or 2 of them, would take other elements of a W^T) as nn.Linear lays it
-    # out; the stack's two layouts and both clipping paths.
+    # out; the stack's two layouts, each through both paths of a round: the clip (gradient
+    # norms of about 0.01-0.2 against max_grad_norm 0.05) and the unclipped one.
     base = dataclasses.replace(
-        BASE, hidden=(16, 10), prioritized=False, double_dqn=False, n_step=1, max_grad_norm=0.5
+        BASE, hidden=(16, 10), prioritized=False, double_dqn=False, n_step=1, max_grad_norm=0.05
     )
     base = dataclasses.replace(base, total_env_steps=200, eval_every=100)
     configs = [
@@ -163,7 +164,17 @@ def test_uniform_runs_with_weights_of_both_layouts_are_the_single_runs():
         dataclasses.replace(base, seed=1, batch_size=32, buffer_size=64),
         dataclasses.replace(base, seed=2, gradient_steps=3),
     ]
+    calls = {"_clip": 0, "_as_they_are": 0}
+    for name in calls:
+        method = getattr(_Stack, name)
+
+        def counted(self, *args, _method=method, _name=name):
+            calls[_name] += 1
+            return _method(self, *args)
+
+        monkeypatch.setattr(_Stack, name, counted)
     stack = train_stacked(configs, make_rendezvous, value_probe, progress=False)
+    assert calls["_clip"] > 0 and calls["_as_they_are"] > 0, calls
     for config, stacked in zip(configs, stack, strict=True):
         assert_same_run(stacked, train(config, make_rendezvous, value_probe, progress=False))
 

@@ -41,7 +41,10 @@ final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``
   gradient, and the weight gradient's sum over the batch (MKL's gemm accumulates the batch in
   order) only adds zeros after the run's own terms;
 - per-run losses are row means of (G, B) and gradient norms row norms of each run's slice:
-  the same reductions, in the same order, as on one run's own tensors;
+  the same reductions, in the same order, as on one run's own tensors. A round whose
+  gradients together have a norm under half the smallest max_grad_norm skips them
+  (``_Stack._clips_nothing``): each run's clip would multiply by exactly 1.0, so Adam reads
+  the backward's gradients as they are;
 - Adam is torch's fused kernel (the call ``torch.optim.Adam(fused=True)`` makes), with a step
   counter per run. One ``Adam`` over the stacked tensors would not do: its step counter (the
   bias correction) is per tensor, so shared by the runs, and a run with no gradient step due in
@@ -311,6 +314,12 @@ class _Stack:
         for r, m in enumerate(self.members):
             cfg = m.config
             self.groups.setdefault((cfg.double_dqn, cfg.huber_delta), []).append(r)
+        keys = list(self.groups)
+        self.group_of = [
+            keys.index((m.config.double_dqn, m.config.huber_delta)) for m in self.members
+        ]
+        # Below this norm no run's gradients are clipped (``_clips_nothing``).
+        self.unclipped_below = 0.5 * min(m.config.max_grad_norm for m in self.members)
         # One replay store per group, (G, largest capacity, ...) per field, each run's buffer
         # keeping its transitions in its own slice: a round gathers the group's batches with
         # one fancy index per field instead of one per run and field plus a stack. Runs that
@@ -443,9 +452,14 @@ class _Stack:
                 )
         grads = torch.autograd.grad(total, [p for _, leaves in parts for p in leaves])
         n = len(self.online)
-        for i, (where, _) in enumerate(parts):
-            self._clip(where, grads[i * n : (i + 1) * n])
-        self._adam(active)
+        per_part = [(where, grads[i * n : (i + 1) * n]) for i, (where, _) in enumerate(parts)]
+        if self._clips_nothing(grads):
+            sources = self._as_they_are(per_part)
+        else:
+            for where, part_grads in per_part:
+                self._clip(where, part_grads)
+            sources = {}
+        self._adam(active, sources)
         for r, value, td, indices in done:
             m = self.members[r]
             cfg, c = m.config, m.counters
@@ -458,6 +472,40 @@ class _Stack:
                 with torch.no_grad():
                     for t, p in zip(self.target, self.online, strict=True):
                         t[r].lerp_(p[r], cfg.tau)
+
+    def _clips_nothing(self, grads) -> bool:
+        """Whether every run's ``clip_grad_norm_`` would multiply its gradients by exactly 1:
+        the norm of all of ``grads`` together (any order: a bound on each run's norm) is
+        well below the smallest max_grad_norm. The factor 2 (``unclipped_below``) covers the
+        rounding of a sum of squares in another order (at most about numel * 2**-24 of it),
+        so then each run's own norm, as torch sums it, is below its max_grad_norm and torch's
+        clamped coefficient is 1.0. NaN or inf gradients fail the test (the exact clip)."""
+        with torch.no_grad():
+            bound = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads))).item()
+        return bound + 1e-6 <= self.unclipped_below
+
+    def _as_they_are(self, per_part) -> dict[int, tuple[int, list]]:
+        """The round's gradients where nothing is clipped (``_clips_nothing``), for Adam:
+        {group: (first row, per tensor the group's gradient, or None)} for groups whose rows
+        are one range, a tensor's gradient given where Adam takes it as one slice (aligned)
+        and it is laid out like the parameter; the others copied into the buffers, unscaled."""
+        sources = {}
+        with torch.no_grad():
+            for where, grads in per_part:
+                if not isinstance(where, slice):
+                    for buf, g in zip(self.grad, grads, strict=True):
+                        buf.index_copy_(0, where, g)
+                    continue
+                given = []
+                for i, (buf, g) in enumerate(zip(self.grad, grads, strict=True)):
+                    rows = buf[where]
+                    if self.aligned[i] and g.stride() == rows.stride():
+                        given.append(g)
+                    else:
+                        rows.copy_(g)
+                        given.append(None)
+                sources[self.group_of[where.start]] = (where.start, given)
+        return sources
 
     def _clip(self, where: slice | torch.Tensor, grads) -> None:
         """Per-run ``clip_grad_norm_`` of the rows ``where`` (``_where``): each run's global L2
@@ -488,24 +536,30 @@ class _Stack:
                 else:
                     buf.index_copy_(0, where, g * coef_g)
 
-    def _adam_args(self, start: int, stop: int) -> tuple[list, ...]:
+    def _adam_args(self, start: int, stop: int) -> tuple[tuple[list, ...], list]:
         """Rows [start, stop)'s (params, grads, exp_avgs, exp_avg_sqs, steps) for one
         _fused_adam_ call: each aligned tensor's rows as one slice (the runs are in step,
-        so row ``start``'s step count is theirs), each other tensor per run."""
+        so row ``start``'s step count is theirs), each other tensor per run; and the aligned
+        tensors' (position in the lists, tensor index)."""
         if (start, stop) not in self.adam_args:
             lists: tuple[list, ...] = ([], [], [], [], [])
+            slots = []
             for i, aligned in enumerate(self.aligned):
                 runs = [slice(start, stop)] if aligned else list(range(start, stop))
                 for run in runs:
+                    if aligned:
+                        slots.append((len(lists[0]), i))
                     for out, tensors in zip(lists[:4], self.state, strict=True):
                         out.append(tensors[i][run])
                     lists[4].append(self.step[start if aligned else run])
-            self.adam_args[(start, stop)] = lists
+            self.adam_args[(start, stop)] = (lists, slots)
         return self.adam_args[(start, stop)]
 
-    def _adam(self, active: list[int]) -> None:
+    def _adam(self, active: list[int], sources: dict[int, tuple[int, list]]) -> None:
         """Adam on the active rows only, each with its own step count: torch's fused kernel,
-        one call per learning rate (``_adam_args`` says on which tensors)."""
+        one call per learning rate (``_adam_args`` says on which tensors), reading the
+        gradients from the buffers or, for a group in ``sources`` (``_as_they_are``), from
+        the round's own gradients."""
         by_lr: dict[float, list[int]] = {}
         for r in active:
             by_lr.setdefault(self.lr[r], []).append(r)
@@ -521,9 +575,23 @@ class _Stack:
                 lists: tuple[list, ...] = ([], [], [], [], [])
                 start = rows[0]  # rows in step and neighbours: one range
                 for prev, r in zip(rows, [*rows[1:], None], strict=True):
-                    if r is None or r != prev + 1 or taken[r] != taken[prev]:
-                        for out, args in zip(lists, self._adam_args(start, prev + 1), strict=True):
-                            out += args
+                    if (
+                        r is None
+                        or r != prev + 1
+                        or taken[r] != taken[prev]
+                        or self.group_of[r] != self.group_of[prev]
+                    ):
+                        args, slots = self._adam_args(start, prev + 1)
+                        source = sources.get(self.group_of[start])
+                        if source is not None:
+                            first, given = source
+                            grads = list(args[1])
+                            for pos, i in slots:
+                                if given[i] is not None:
+                                    grads[pos] = given[i][start - first : prev + 1 - first]
+                            args = (args[0], grads, *args[2:])
+                        for out, arg in zip(lists, args, strict=True):
+                            out += arg
                         start = r
                 # What torch.optim.Adam(fused=True).step() calls, with the same arguments.
                 torch._fused_adam_(
