@@ -167,6 +167,12 @@ def test_rendezvous_task_observations():
     assert all_obs.shape == (624, 50) and len(set(states.tolist())) == 624
     cells = RENDEZVOUS.decode(states)
     np.testing.assert_array_equal(all_obs[np.arange(624), cells[:, 1] + 25], 1.0)
+    # Every observation, listed by joint state, and each one's row in that list.
+    table = task.observation_table()
+    assert table.shape == (625, 50) and table.dtype == np.float32
+    np.testing.assert_array_equal(task.observation_index(table), np.arange(625))
+    np.testing.assert_array_equal(task.observation_index(all_obs), states)
+    np.testing.assert_array_equal(task.observation_index(obs[None]), task.joint_states()[None])
 
 
 # ------------------------------------------------------------------------------ learning

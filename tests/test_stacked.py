@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import numpy as np
 import pytest
@@ -177,6 +178,69 @@ def test_uniform_runs_with_weights_of_both_layouts_are_the_single_runs(monkeypat
     assert calls["_clip"] > 0 and calls["_as_they_are"] > 0, calls
     for config, stacked in zip(configs, stack, strict=True):
         assert_same_run(stacked, train(config, make_rendezvous, value_probe, progress=False))
+
+
+class _SomeActionsBarred(RendezvousTask):
+    """The rendezvous with one joint action barred in each state: next-state masks that are
+    not all True."""
+
+    def action_mask(self) -> np.ndarray:
+        mask = super().action_mask()
+        mask[np.arange(self.batch_size), self.joint_states() % self.n_actions] = False
+        return mask
+
+
+def _count_calls(monkeypatch, name: str) -> dict:
+    calls = {"n": 0}
+    method = getattr(_Stack, name)
+
+    def counted(self, *args):
+        calls["n"] += 1
+        return method(self, *args)
+
+    monkeypatch.setattr(_Stack, name, counted)
+    return calls
+
+
+@pytest.mark.parametrize(
+    "make_task", [make_rendezvous, functools.partial(_SomeActionsBarred, RENDEZVOUS)]
+)
+def test_runs_with_a_target_table_are_the_single_runs(monkeypatch, make_task):
+    # target_update_every * batch_size >= TABLE_WHEN * 625 observations: the stack keeps the
+    # targets' Q-values as a table, refreshed at each target update. Double DQN gathers whole
+    # rows (and td_target), the others the rows' maxima where every next action is allowed;
+    # with barred actions every run goes through td_target's masks.
+    base = dataclasses.replace(
+        BASE, total_env_steps=200, eval_every=100, gradient_steps=4, target_update_every=80
+    )
+    configs = [
+        base,
+        dataclasses.replace(base, seed=1, double_dqn=False, tau=1.0),
+        dataclasses.replace(base, seed=2, double_dqn=False, prioritized=False, batch_size=32),
+    ]
+    refreshes = _count_calls(monkeypatch, "_refresh_table")
+    stack = train_stacked(configs, make_task, progress=False)
+    assert refreshes["n"] > 0
+    for config, stacked in zip(configs, stack, strict=True):
+        assert_same_run(stacked, train(config, make_task, progress=False))
+
+
+def test_a_table_that_would_not_match_the_batches_is_not_kept(monkeypatch):
+    # The check on the initial targets: a table one ulp off is refused, and the stack runs
+    # its target networks instead (still the single runs).
+    table_of = _Stack._table_of
+    monkeypatch.setattr(
+        _Stack,
+        "_table_of",
+        lambda self, where: torch.nextafter(table_of(self, where), torch.tensor(math.inf)),
+    )
+    refreshes = _count_calls(monkeypatch, "_refresh_table")
+    config = dataclasses.replace(
+        BASE, total_env_steps=160, eval_every=80, gradient_steps=4, target_update_every=80
+    )
+    (stacked,) = train_stacked([config], make_rendezvous, progress=False)
+    assert refreshes["n"] == 0
+    assert_same_run(stacked, train(config, make_rendezvous, progress=False))
 
 
 def test_a_stack_of_relabeling_delivery_runs_is_the_single_runs():

@@ -45,6 +45,14 @@ final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``
   gradients together have a norm under half the smallest max_grad_norm skips them
   (``_Stack._clips_nothing``): each run's clip would multiply by exactly 1.0, so Adam reads
   the backward's gradients as they are;
+- the targets' Q-values of the next states: where the task lists its observations (the
+  rendezvous's 625) and every run's target changes rarely enough (``TABLE_WHEN``), the stack
+  keeps each run's target Q-values of all of them as a table, recomputed at each target
+  update, and gathers from it instead of running the target network. A row of MKL's gemm
+  comes out the same bits from a 625-row product as from a 16- or 32-row one; the stack
+  checks that on its initial targets for each batch size and otherwise runs the targets.
+  Where no run is double DQN and every next action is allowed, td_target's masked max is
+  the table's row max (the same values, the same reduction);
 - Adam is torch's fused kernel (the call ``torch.optim.Adam(fused=True)`` makes), with a step
   counter per run. One ``Adam`` over the stacked tensors would not do: its step counter (the
   bias correction) is per tensor, so shared by the runs, and a run with no gradient step due in
@@ -122,6 +130,11 @@ SHARED = ("hidden", "num_envs", "total_env_steps", "device")
 
 ADAM_BETAS, ADAM_EPS = (0.9, 0.999), 1e-8  # torch.optim.Adam's defaults, which dqn.train uses
 ALIGN = 16  # floats: a multiple of every CPU vector width torch's fused Adam loop uses
+TABLE_WHEN = 2
+"""A stack keeps its targets' Q-values as a table of the task's K observations
+(``_Stack._target_table``) only if every run's target_update_every * batch_size is at least
+TABLE_WHEN * K: recomputing the table then costs at most 1 / TABLE_WHEN of the target
+forwards it saves."""
 _BATCH_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "next_mask", "discount")
 
 
@@ -343,6 +356,62 @@ class _Stack:
             uniform = all(type(b) is ReplayBuffer for b in buffers)
             lockstep = LockstepIntegers([b.generator for b in buffers]) if uniform else None
             self.stores[key] = (flat, {r: g for g, r in enumerate(rows)}, depth, lockstep)
+        self.table = self._target_table()
+
+    # --------------------------------------------------------------------- target table
+    def _target_table(self) -> torch.Tensor | None:
+        """(R, K, n_actions): each run's target Q-values of the task's K observations, or None.
+
+        Kept where the task lists its observations (``observation_table`` and
+        ``observation_index``, as ``RendezvousTask``), every run refreshes its target rarely
+        enough (``TABLE_WHEN``), and a row's Q-values come out the same bits from the table's
+        K-row product as from a batch of each batch size the runs use (checked here on the
+        initial targets; MKL's gemm computes each row on its own, but that is not promised).
+        A round then gathers its next-state values instead of running the target network."""
+        tasks = [m.task for m in self.members]
+        if not all(hasattr(t, "observation_table") for t in tasks):
+            return None
+        observations = tasks[0].observation_table()
+        if any(not np.array_equal(t.observation_table(), observations) for t in tasks[1:]):
+            return None
+        K, R = len(observations), len(self.members)
+        for m in self.members:
+            if m.config.target_update_every * m.config.batch_size < TABLE_WHEN * K:
+                return None
+        self.observation_index = tasks[0].observation_index
+        self.table_input = (
+            torch.from_numpy(observations)
+            .to(self.device)
+            .expand(R, *observations.shape)
+            .contiguous()
+        )
+        table = self._table_of(slice(0, R))
+        self.table_max = table.amax(dim=2)  # (R, K): td_target's max where all are allowed
+        rng = np.random.default_rng(0)  # not any run's stream
+        for width in sorted({m.config.batch_size for m in self.members}):
+            rows = torch.from_numpy(rng.choice(K, size=min(width, K), replace=False))
+            batch = self.table_input[:, rows]
+            with torch.no_grad():
+                if not torch.equal(self.forward(self.target, batch), table[:, rows]):
+                    return None
+        return table
+
+    def _table_of(self, where: slice | torch.Tensor) -> torch.Tensor:
+        """The rows ``where``'s target Q-values of every listed observation, (G, K, actions)."""
+        target = self._take(self.target, where)
+        with torch.no_grad():
+            return self.forward(target, self.table_input[: len(target[0])])
+
+    def _refresh_table(self, rows: list[int]) -> None:
+        """Recompute the table rows of runs whose target network just changed."""
+        where = self._where(rows)
+        values = self._table_of(where)
+        if isinstance(where, slice):
+            self.table[where] = values
+            self.table_max[where] = values.amax(dim=2)
+        else:
+            self.table.index_copy_(0, where, values)
+            self.table_max.index_copy_(0, where, values.amax(dim=2))
 
     # --------------------------------------------------------------------- acting
     def act(self) -> None:
@@ -411,20 +480,39 @@ class _Stack:
             where = self._where(rows)
             # Leaves: gradients of these rows only.
             online = [p.requires_grad_() for p in self._take(self.online, where)]
-            target = self._take(self.target, where)
             parts.append((where, online))
             q = self.forward(online, b["obs"]).gather(2, b["action"].unsqueeze(2))[..., 0]
             with torch.no_grad():
                 # td_target works on (batch, actions): put the groups' batches end to end.
                 online_next = self.forward(online, b["next_obs"]) if double_dqn else None
-                y = td_target(
-                    b["reward"].flatten(0, 1),
-                    b["discount"].flatten(0, 1),
-                    b["terminated"].flatten(0, 1),
-                    b["next_mask"].flatten(0, 1),
-                    self.forward(target, b["next_obs"]).flatten(0, 1),
-                    None if online_next is None else online_next.flatten(0, 1),
-                ).reshape(len(rows), width)
+                if self.table is None:
+                    target = self._take(self.target, where)
+                    next_q_target = self.forward(target, b["next_obs"]).flatten(0, 1)
+                else:  # row r's values of observation k are row r * K + k of the flat table
+                    K = self.table.shape[1]
+                    slots = self.observation_index(arrays["next_obs"]) + np.array(rows)[:, None] * K
+                    slots = torch.from_numpy(slots.reshape(-1)).to(self.device)
+                if self.table is not None and not double_dqn and arrays["next_mask"].all():
+                    # td_target where every next action is allowed (its where and any are then
+                    # identities), with max_a Q_target(s', a) from the table's row maxima.
+                    next_v = self.table_max.view(-1).index_select(0, slots)
+                    y = b["reward"].flatten(0, 1) + b["discount"].flatten(0, 1) * torch.where(
+                        ~b["terminated"].flatten(0, 1), next_v, 0.0
+                    )
+                    y = y.reshape(len(rows), width)
+                else:
+                    if self.table is not None:
+                        next_q_target = self.table.view(-1, self.table.shape[2]).index_select(
+                            0, slots
+                        )
+                    y = td_target(
+                        b["reward"].flatten(0, 1),
+                        b["discount"].flatten(0, 1),
+                        b["terminated"].flatten(0, 1),
+                        b["next_mask"].flatten(0, 1),
+                        next_q_target,
+                        None if online_next is None else online_next.flatten(0, 1),
+                    ).reshape(len(rows), width)
             # Row g is run g's loss, the mean over its own batch (its first batch_size columns:
             # the padding gets no gradient) as in the single run.
             weighted = b["weights"] * F.huber_loss(q, y, reduction="none", delta=delta)
@@ -460,6 +548,7 @@ class _Stack:
                 self._clip(where, part_grads)
             sources = {}
         self._adam(active, sources)
+        refreshed = []  # rows whose target network changed
         for r, value, td, indices in done:
             m = self.members[r]
             cfg, c = m.config, m.counters
@@ -472,6 +561,9 @@ class _Stack:
                 with torch.no_grad():
                     for t, p in zip(self.target, self.online, strict=True):
                         t[r].lerp_(p[r], cfg.tau)
+                refreshed.append(r)
+        if refreshed and self.table is not None:
+            self._refresh_table(sorted(refreshed))
 
     def _clips_nothing(self, grads) -> bool:
         """Whether every run's ``clip_grad_norm_`` would multiply its gradients by exactly 1:

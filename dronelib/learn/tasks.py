@@ -98,6 +98,11 @@ class RendezvousTask(_EnvTask):
         self.n_actions = problem.n_joint_actions
         self._offsets = np.arange(problem.n_agents) * problem.n_cells
         self._mask = np.ones((self.batch_size, self.n_actions), bool)
+        # Entry i * C + c is c * C**i: an observation's dot with it is its joint state.
+        cells = np.arange(problem.n_cells)
+        self._state_code = np.concatenate(
+            [cells * problem.n_cells**i for i in range(problem.n_agents)]
+        ).astype(np.float32)
 
     def reset(self, mask=None) -> None:
         self.env.reset(mask=mask)
@@ -111,6 +116,17 @@ class RendezvousTask(_EnvTask):
 
     def observe(self) -> np.ndarray:
         return self.encode_cells(self.env.cells)
+
+    def observation_table(self) -> np.ndarray:
+        """(C^n, obs_dim) float32: every observation there is, row s that of joint state s
+        (terminal ones too). With ``observation_index``, what lets ``learn.stacked`` keep a
+        target network's Q-values as a table."""
+        return self.encode_cells(self.problem.decode(np.arange(self.problem.n_states)))
+
+    def observation_index(self, obs: np.ndarray) -> np.ndarray:
+        """(...) int64 rows of ``observation_table()`` of (..., obs_dim) observations."""
+        # One-hot blocks: a sum of at most n integers below C^n, exact in float32.
+        return (np.asarray(obs, np.float32) @ self._state_code).astype(np.int64)
 
     def action_mask(self) -> np.ndarray:
         return self._mask.copy()
