@@ -1,12 +1,12 @@
 """What giving up bit-identity would buy the lockstep DQNs (``dronelib.learn.stacked``).
 
-Two levers the stacked trainer leaves out because they change the last bits of the weights,
-each measured against the exact trainer in alternated pairs (the machine's speed drifts, so
-only neighbouring runs compare), on ``stacked_dqn.py``'s 36 runs of notebook 02's grid:
-
-- ``clip``: clipping norms over the gradients as they lie (W^T for the transposed weights),
-  without the copies into nn.Linear's order;
-- ``adam``: every tensor in the shared Adam calls (``ALIGN = 1``), the output bias too.
+A lever the stacked trainer leaves out because it changes the last bits of the weights,
+measured against the exact trainer in alternated pairs (the machine's speed drifts, so only
+neighbouring runs compare), on ``stacked_dqn.py``'s 36 runs of notebook 02's grid: ``adam``,
+every tensor in the shared Adam calls (``ALIGN = 1``), the output bias too. (A second one,
+``clip``, norms over the gradients as they lie without copies into nn.Linear's order, gave
++2-4% on 2026-12-18; it was dropped when the exact trainer learned to skip the clip in rounds
+whose gradients are far below max_grad_norm, which on this grid is every round.)
 
 Then ``--compile`` times one gradient round on synthetic tensors of the same sizes (15 of
 every 16 rounds of the 36 runs: the 18 with 16 epochs, batch 32), eager against
@@ -32,36 +32,18 @@ from dronelib.learn import stacked
 from dronelib.learn.dqn import td_target
 from dronelib.learn.stacked import stacked_forward
 
-EXACT_CLIP = stacked._Stack._clip
-
-
-def _clip_as_they_lie(self, where, grads) -> None:
-    """``_Stack._clip`` with each norm over the gradient's own memory order (for active rows
-    that are one range; others go through the exact clip, whose index_copy this leaves out)."""
-    if not isinstance(where, slice):
-        return EXACT_CLIP(self, where, grads)
-    G = len(grads[0])
-    with torch.no_grad():
-        norms = [torch.linalg.vector_norm(g.reshape(G, -1), 2.0, dim=1) for g in grads]
-        total = torch.linalg.vector_norm(torch.stack(norms, dim=1), 2.0, dim=1)
-        coef = torch.clamp((total + 1e-6).reciprocal() * self.max_grad_norm[where], max=1.0)
-        for buf, g in zip(self.grad, grads, strict=True):
-            torch.mul(g, coef.view(G, *[1] * (g.dim() - 1)), out=buf[where])
-
 
 def rate(variant: str, hidden: int, steps: int) -> float:
     """Run-gradient-steps per second of the 36 runs under ``variant``."""
     exact_align = stacked.ALIGN
     try:
-        if variant == "clip":
-            stacked._Stack._clip = _clip_as_they_lie
-        elif variant == "adam":
+        if variant == "adam":
             stacked.ALIGN = 1
         start = time.perf_counter()
         results = stacked.train_stacked(configs(36, hidden, steps), MAKE_TASK, progress=False)
         seconds = time.perf_counter() - start
     finally:
-        stacked._Stack._clip, stacked.ALIGN = EXACT_CLIP, exact_align
+        stacked.ALIGN = exact_align
     return sum(r.log[-1]["gradient_steps"] for r in results) / seconds
 
 
@@ -132,7 +114,7 @@ def main() -> None:
     torch.set_num_threads(1)
     stacked.train_stacked(configs(1, args.hidden, 300), MAKE_TASK, progress=False)  # warm-up
     for pair in range(args.pairs):
-        for variant in ("exact", "clip", "adam"):
+        for variant in ("exact", "adam"):
             value = rate(variant, args.hidden, args.steps)
             print(f"pair {pair} {variant:5s} h{args.hidden}: {value:.0f} run-gradient-steps/s")
     if args.compile:

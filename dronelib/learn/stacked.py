@@ -84,12 +84,19 @@ moments; ``benchmarks/flush_denormal.py``), run-gradient-steps per second rose 2
 (16, 16) and 45% at (64, 64). Four more (2026-12-18, later): torch's deterministic mode left
 without its NaN fill of new tensors (``dqn.deterministic``), the lockstep replay draws, the
 W^T layout (A/B at hidden (64, 64): +6% and +11%) and one clipping copy instead of a reshape
-copy and a strided mul. Whole training runs (``benchmarks/stacked_dqn.py``, notebook 02's grid, 36
-runs, 2026-12-18): 12.1x the run-gradient-steps per second of the runs one at a time for
-hidden (16, 16), 10.05x for (32, 32), 6.70x for (64, 64) (earlier that day 8.14x, 9.16x,
-6.62x; before the three levers 6.97x, 5.81x, 4.33x). What remains at (64, 64): MKL's batched
-small gemms (``baddbmm`` and the backward's ``bmm``, about a third of a round) and the many
-small ops of a round (copies, norms, the TD target), each 20-150 us on this machine. A
+copy and a strided mul. Two more (2026-12-18, evening; alternated A/B at hidden (64, 64), 36
+runs, the same weights bit for bit): skipping the clip in rounds far below max_grad_norm
+(every round of notebook 02's grid, whose norms stay under 0.32 against 10) +20% (median of
+five pairs, -7% to +30%), then the target table +15% (median of four pairs, +8% to +36%).
+Whole training runs (``benchmarks/stacked_dqn.py``, notebook 02's grid, 36 runs, 2026-12-18,
+evening): 12.17x the run-gradient-steps per second of the runs one at a time for hidden
+(16, 16), 15.03x for (32, 32), 10.41x for (64, 64) (before the two levers 12.1x, 10.05x,
+6.70x; earlier that day 8.14x, 9.16x, 6.62x; before the three levers 6.97x, 5.81x, 4.33x).
+The one-at-a-time rate drifts with this machine within a benchmark run: at (64, 64) it was 321
+at R = 36 but 343 at R = 1 and 401 at R = 12, so the 10x there is narrow. What remains at
+(64, 64): MKL's batched small gemms (the online forward's ``baddbmm`` and the backward's
+``bmm``: the backward is about a quarter of a round), fused Adam (about a tenth) and the many
+small ops of a round, each 20-150 us on this machine. A
 hand-written backward (no autograd) and a sparse first layer (the input is one-hot) were both
 tried, and neither was faster. Nor is giving up bit-identity the lever it looked like
 (``benchmarks/stacked_inexact.py``, 2026-12-18, alternated A/B, hidden (64, 64), 36 runs):
