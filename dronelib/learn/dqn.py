@@ -225,7 +225,13 @@ def td_target(
         next_v = next_q_target.gather(1, best)[:, 0]
     # Only termination cuts the bootstrap: a time-limit truncation still bootstraps from s'.
     # (A row with no valid action would give -inf; treat it as terminal, never as NaN.)
-    bootstrap = ~terminated & next_mask.any(dim=1)
+    return bootstrapped(reward, discount, ~terminated & next_mask.any(dim=1), next_v)
+
+
+def bootstrapped(
+    reward: torch.Tensor, discount: torch.Tensor, bootstrap: torch.Tensor, next_v: torch.Tensor
+) -> torch.Tensor:
+    """``r + discount * next_v`` where ``bootstrap``, else ``r``: td_target's last step."""
     return reward + discount * torch.where(bootstrap, next_v, 0.0)
 
 

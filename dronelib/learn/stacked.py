@@ -127,6 +127,7 @@ from dronelib.learn.dqn import (
     QNetwork,
     RunData,
     TrainResult,
+    bootstrapped,
     deterministic,
     td_target,
 )
@@ -502,11 +503,12 @@ class _Stack:
                 if self.table is not None and not double_dqn and arrays["next_mask"].all():
                     # td_target where every next action is allowed (its where and any are then
                     # identities), with max_a Q_target(s', a) from the table's row maxima.
-                    next_v = self.table_max.view(-1).index_select(0, slots)
-                    y = b["reward"].flatten(0, 1) + b["discount"].flatten(0, 1) * torch.where(
-                        ~b["terminated"].flatten(0, 1), next_v, 0.0
-                    )
-                    y = y.reshape(len(rows), width)
+                    y = bootstrapped(
+                        b["reward"].flatten(0, 1),
+                        b["discount"].flatten(0, 1),
+                        ~b["terminated"].flatten(0, 1),
+                        self.table_max.view(-1).index_select(0, slots),
+                    ).reshape(len(rows), width)
                 else:
                     if self.table is not None:
                         next_q_target = self.table.view(-1, self.table.shape[2]).index_select(
