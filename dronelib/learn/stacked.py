@@ -93,7 +93,9 @@ evening): 12.17x the run-gradient-steps per second of the runs one at a time for
 (16, 16), 15.03x for (32, 32), 10.41x for (64, 64) (before the two levers 12.1x, 10.05x,
 6.70x; earlier that day 8.14x, 9.16x, 6.62x; before the three levers 6.97x, 5.81x, 4.33x).
 The one-at-a-time rate drifts with this machine within a benchmark run: at (64, 64) it was 321
-at R = 36 but 343 at R = 1 and 401 at R = 12, so the 10x there is narrow. What remains at
+at R = 36 but 343 at R = 1 and 401 at R = 12, so the 10x there is narrow (two repeats of
+``--hidden 64 --runs 36`` right after: x12.66 and x10.05, one at a time 297 and 283). What
+remains at
 (64, 64): MKL's batched small gemms (the online forward's ``baddbmm`` and the backward's
 ``bmm``: the backward is about a quarter of a round), fused Adam (about a tenth) and the many
 small ops of a round, each 20-150 us on this machine. A
