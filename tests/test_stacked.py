@@ -150,6 +150,19 @@ def test_runs_of_different_batch_sizes_share_a_padded_forward_and_are_the_single
         assert_same_run(stacked, train(config, make_rendezvous, progress=False))
 
 
+def _count_calls(monkeypatch, name: str) -> dict:
+    """Count the calls of ``_Stack.<name>`` (``calls["n"]``) for the rest of the test."""
+    calls = {"n": 0}
+    method = getattr(_Stack, name)
+
+    def counted(self, *args):
+        calls["n"] += 1
+        return method(self, *args)
+
+    monkeypatch.setattr(_Stack, name, counted)
+    return calls
+
+
 def test_uniform_runs_with_weights_of_both_layouts_are_the_single_runs(monkeypatch):
     # Uniform replay only: the group draws all its batches at once (LockstepIntegers). Hidden
     # (16, 10): W0 and W1 are kept as W^T (whole vectors per run), W2 (25 x 10 floats: Adam's
@@ -165,17 +178,9 @@ def test_uniform_runs_with_weights_of_both_layouts_are_the_single_runs(monkeypat
         dataclasses.replace(base, seed=1, batch_size=32, buffer_size=64),
         dataclasses.replace(base, seed=2, gradient_steps=3),
     ]
-    calls = {"_clip": 0, "_as_they_are": 0}
-    for name in calls:
-        method = getattr(_Stack, name)
-
-        def counted(self, *args, _method=method, _name=name):
-            calls[_name] += 1
-            return _method(self, *args)
-
-        monkeypatch.setattr(_Stack, name, counted)
+    clipped, unclipped = (_count_calls(monkeypatch, name) for name in ("_clip", "_as_they_are"))
     stack = train_stacked(configs, make_rendezvous, value_probe, progress=False)
-    assert calls["_clip"] > 0 and calls["_as_they_are"] > 0, calls
+    assert clipped["n"] > 0 and unclipped["n"] > 0, (clipped, unclipped)
     for config, stacked in zip(configs, stack, strict=True):
         assert_same_run(stacked, train(config, make_rendezvous, value_probe, progress=False))
 
@@ -188,18 +193,6 @@ class _SomeActionsBarred(RendezvousTask):
         mask = super().action_mask()
         mask[np.arange(self.batch_size), self.joint_states() % self.n_actions] = False
         return mask
-
-
-def _count_calls(monkeypatch, name: str) -> dict:
-    calls = {"n": 0}
-    method = getattr(_Stack, name)
-
-    def counted(self, *args):
-        calls["n"] += 1
-        return method(self, *args)
-
-    monkeypatch.setattr(_Stack, name, counted)
-    return calls
 
 
 @pytest.mark.parametrize(

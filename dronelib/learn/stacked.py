@@ -495,35 +495,7 @@ class _Stack:
             with torch.no_grad():
                 # td_target works on (batch, actions): put the groups' batches end to end.
                 online_next = self.forward(online, b["next_obs"]) if double_dqn else None
-                if self.table is None:
-                    target = self._take(self.target, where)
-                    next_q_target = self.forward(target, b["next_obs"]).flatten(0, 1)
-                else:  # row r's values of observation k are row r * K + k of the flat table
-                    K = self.table.shape[1]
-                    slots = self.observation_index(arrays["next_obs"]) + np.array(rows)[:, None] * K
-                    slots = torch.from_numpy(slots.reshape(-1)).to(self.device)
-                if self.table is not None and not double_dqn and arrays["next_mask"].all():
-                    # td_target where every next action is allowed (its where and any are then
-                    # identities), with max_a Q_target(s', a) from the table's row maxima.
-                    y = bootstrapped(
-                        b["reward"].flatten(0, 1),
-                        b["discount"].flatten(0, 1),
-                        ~b["terminated"].flatten(0, 1),
-                        self.table_max.view(-1).index_select(0, slots),
-                    ).reshape(len(rows), width)
-                else:
-                    if self.table is not None:
-                        next_q_target = self.table.view(-1, self.table.shape[2]).index_select(
-                            0, slots
-                        )
-                    y = td_target(
-                        b["reward"].flatten(0, 1),
-                        b["discount"].flatten(0, 1),
-                        b["terminated"].flatten(0, 1),
-                        b["next_mask"].flatten(0, 1),
-                        next_q_target,
-                        None if online_next is None else online_next.flatten(0, 1),
-                    ).reshape(len(rows), width)
+                y = self._td_targets(rows, where, arrays, b, online_next).reshape(len(rows), width)
             # Row g is run g's loss, the mean over its own batch (its first batch_size columns:
             # the padding gets no gradient) as in the single run.
             weighted = b["weights"] * F.huber_loss(q, y, reduction="none", delta=delta)
@@ -575,6 +547,31 @@ class _Stack:
                 refreshed.append(r)
         if refreshed and self.table is not None:
             self._refresh_table(sorted(refreshed))
+
+    def _td_targets(self, rows, where, arrays: dict, b: dict, online_next) -> torch.Tensor:
+        """``dqn.td_target`` of a group's batches end to end, (G * width,): from the target
+        table where the stack keeps one, else from the target networks."""
+        flat = {k: b[k].flatten(0, 1) for k in ("reward", "discount", "terminated", "next_mask")}
+        if self.table is None:
+            next_q_target = self.forward(self._take(self.target, where), b["next_obs"])
+        else:  # row r's values of observation k are row r * K + k of the flat table
+            K = self.table.shape[1]
+            slots = self.observation_index(arrays["next_obs"]) + np.array(rows)[:, None] * K
+            slots = torch.from_numpy(slots.reshape(-1)).to(self.device)
+            if online_next is None and arrays["next_mask"].all():
+                # td_target where every next action is allowed (its where and any are then
+                # identities), with max_a Q_target(s', a) from the table's row maxima.
+                next_v = self.table_max.view(-1).index_select(0, slots)
+                return bootstrapped(flat["reward"], flat["discount"], ~flat["terminated"], next_v)
+            next_q_target = self.table.view(-1, self.table.shape[2]).index_select(0, slots)
+        return td_target(
+            flat["reward"],
+            flat["discount"],
+            flat["terminated"],
+            flat["next_mask"],
+            next_q_target.reshape(-1, next_q_target.shape[-1]),
+            None if online_next is None else online_next.flatten(0, 1),
+        )
 
     def _clips_nothing(self, grads) -> bool:
         """Whether every run's ``clip_grad_norm_`` would multiply its gradients by exactly 1:
