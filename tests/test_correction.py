@@ -4,6 +4,7 @@ values against a brute-force joint solver."""
 
 from __future__ import annotations
 
+import copy
 import functools
 import itertools
 
@@ -47,13 +48,12 @@ def random_states(config: DeliveryConfig, batch: int, steps: int, seed: int) -> 
 
 
 # ------------------------------------------------------------------------ joint actions
-@pytest.mark.parametrize("n", [1, 2, 3])
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
 @pytest.mark.parametrize("fusion", ["sum", "min"])
 def test_joint_q_equals_a_loop_over_joint_actions(n, fusion):
     rng = np.random.default_rng(n)
     per_drone = torch.from_numpy(rng.normal(size=(4, n, 5)))
-    digits = torch.from_numpy(joint_action_digits(n))
-    got = joint_q(per_drone, digits, fusion).numpy()
+    got = joint_q(per_drone, fusion).numpy()
     assert got.shape == (4, 5**n)
     for b in range(4):
         for a, actions in enumerate(itertools.product(range(5), repeat=n)):
@@ -64,14 +64,27 @@ def test_joint_q_equals_a_loop_over_joint_actions(n, fusion):
             assert got[b, joint] == pytest.approx(want, abs=1e-12), (b, a)
 
 
+def test_joint_q_adds_the_drones_in_order_bit_for_bit():
+    """Five drones in float32: ``((Q_0 + Q_1) + Q_2) + ...`` exactly, the documented order (a
+    reduction over a gathered table may reassociate it), and the min of the same table."""
+    rng = np.random.default_rng(5)
+    per_drone = torch.from_numpy(rng.normal(size=(16, 5, 5)).astype(np.float32))
+    digits = torch.from_numpy(joint_action_digits(5))
+    terms = [per_drone[:, i, digits[:, i]] for i in range(5)]  # (16, 3125) each
+    total, least = terms[0], terms[0]
+    for term in terms[1:]:
+        total, least = total + term, torch.minimum(least, term)
+    assert torch.equal(joint_q(per_drone, "sum"), total)
+    assert torch.equal(joint_q(per_drone, "min"), least)
+
+
 def test_joint_q_rejects_bad_shapes_and_fusions():
-    digits = torch.from_numpy(joint_action_digits(2))
     with pytest.raises(ValueError, match="fusion"):
-        joint_q(torch.zeros(1, 2, 5), digits, "max")
+        joint_q(torch.zeros(1, 2, 5), "max")
     with pytest.raises(ValueError, match="per_drone"):
-        joint_q(torch.zeros(1, 2, 4), digits)
-    with pytest.raises(ValueError, match="digits"):
-        joint_q(torch.zeros(1, 3, 5), digits)
+        joint_q(torch.zeros(1, 2, 4))
+    with pytest.raises(ValueError, match="per_drone"):
+        joint_q(torch.zeros(2, 5))
 
 
 def test_joint_action_mask_equals_a_loop():
@@ -132,6 +145,31 @@ def test_delta_is_zero_at_init_and_reproduces_the_decomposed_greedy_actions():
         assert not full.delta(x).any()
     joint = JointQPolicy(full, cfg, "relative").act(env)
     np.testing.assert_array_equal(joint, QPolicy(single, cfg, "relative").act(env))
+
+
+def test_target_copy_shares_the_frozen_part_and_reuses_its_last_table():
+    """DQN's target network (``copy.deepcopy``) shares the decomposition; a second call on the
+    same unchanged tensor reuses the table, a changed or new tensor is recomputed."""
+    cfg = DeliveryConfig("delivery_5x5", n_agents=2)
+    _, decomposed, full = corrected(cfg, "relative")
+    target = copy.deepcopy(full)
+    assert target.decomposed is full.decomposed
+    assert target.delta is not full.delta
+    calls = []
+    decomposed.single.register_forward_hook(lambda *_: calls.append(1))
+    env = random_states(cfg, 16, 5, seed=6)
+    x = torch.from_numpy(encode(env.state(), "relative", 5, 5, cfg.f_max).reshape(16, -1))
+    with torch.no_grad():
+        first = full(x)
+        assert torch.equal(target(x), first) and len(calls) == 1
+        y = x.clone()
+        assert torch.equal(full(y), first) and len(calls) == 2  # another tensor
+        y[0] = 0.0  # the same tensor, changed in place
+        assert not torch.equal(full(y), first) and len(calls) == 3
+    with torch.inference_mode():
+        z = x.clone()
+        full(z), full(z)
+    assert len(calls) == 5  # inference tensors are never cached
 
 
 def test_min_fusion_ignores_drones_that_are_done():
@@ -281,7 +319,7 @@ def test_sum_of_exact_single_drone_q_is_the_exact_joint_q(seed):
     digits = joint_action_digits(2)
     mask = np.zeros((1, 2, 5), bool)
     mask[..., 1:] = True
-    low = joint_q(torch.from_numpy(per_drone), torch.from_numpy(digits), "sum").numpy()[0]
+    low = joint_q(torch.from_numpy(per_drone), "sum").numpy()[0]
     low = np.where(joint_action_mask(mask, digits)[0], low, -np.inf)
     brute = brute_joint_q(MAP_5X5, f_max, horizon, gamma, p_act, starts, tasks)
     for (a1, a2), want in brute.items():

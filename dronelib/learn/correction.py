@@ -41,7 +41,7 @@ from dronelib.env.encoders import check_obs, obs_size, onehot_sizes
 from dronelib.env.moves import N_ACTIONS
 from dronelib.learn.dqn import DQNConfig, QNetwork, train
 from dronelib.learn.policy import JointQPolicy, QPolicy, greedy_policy_values
-from dronelib.learn.tasks import DeliveryTask, joint_action_digits
+from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
 
 FUSIONS = ("sum", "min")
@@ -54,22 +54,25 @@ EVAL_SEED = 20_241_104
 
 
 # -------------------------------------------------------------------------- pure pieces
-def joint_q(per_drone: torch.Tensor, digits: torch.Tensor, fusion: str = "sum") -> torch.Tensor:
+def joint_q(per_drone: torch.Tensor, fusion: str = "sum") -> torch.Tensor:
     """(B, 5**n) joint Q-values from (B, n, 5) per-drone ones, every joint action at once.
 
-    ``digits`` (5**n, n): drone i's action in joint action a (``joint_action_digits``). The gather
-    ``per_drone[:, i, digits[a, i]]`` builds the (B, 5**n, n) table without a loop over joint
-    actions; ``fusion`` "sum" adds over drones (eq. 24), "min" takes the smallest (eq. 25).
+    Joint action ``a = sum_i a_i 5**i`` (``learn.tasks.joint_action_digits``) is drone i doing
+    ``a_i``. ``fusion`` "sum" adds over drones (eq. 24), "min" takes the smallest (eq. 25).
+    The table grows one drone at a time by broadcasting, drone i's five values against the
+    5**i of drones 0..i-1, so drone i's action becomes the index's digit i; the sum runs over
+    the drones in order, ``((Q_0 + Q_1) + Q_2) + ...``. (A gather of the (B, 5**n, n) table and
+    a reduction over its last axis would build the same numbers 7-80x slower.)
     """
     check_choice("fusion", fusion, FUSIONS)
     if per_drone.ndim != 3 or per_drone.shape[2] != N_ACTIONS:
         raise ValueError(f"per_drone must have shape (B, n, {N_ACTIONS}), got {per_drone.shape}")
-    n = per_drone.shape[1]
-    if digits.shape != (N_ACTIONS**n, n):
-        raise ValueError(f"digits must have shape ({N_ACTIONS**n}, {n}), got {tuple(digits.shape)}")
-    agents = torch.arange(n, device=per_drone.device)
-    table = per_drone[:, agents, digits]  # (B, A, n)
-    return table.sum(dim=2) if fusion == "sum" else table.min(dim=2).values
+    combine = torch.add if fusion == "sum" else torch.minimum
+    b, n = per_drone.shape[:2]
+    table = per_drone[:, 0]
+    for i in range(1, n):  # n is a handful of drones; each step is one batched op
+        table = combine(table[:, None, :], per_drone[:, i, :, None]).reshape(b, -1)
+    return table
 
 
 def done_drones(obs: np.ndarray | torch.Tensor, kind: str, width: int, height: int, f_max: int):
@@ -92,6 +95,11 @@ class DecomposedQ(nn.Module):
 
     ``single`` maps one drone's observation (``obs_size(obs, W, H, F)`` floats) to 5 Q-values.
     It is frozen here (``requires_grad=False``, kept in eval mode).
+
+    Being frozen, it is never copied: ``copy.deepcopy`` of a network holding it (DQN's target
+    network) shares it. It keeps its last output: a double-DQN step asks the online and the
+    target network for the same next observations, and the second call reuses the first's
+    table (the same tensor, unchanged since, through the same weights: the same numbers).
     """
 
     def __init__(self, single: nn.Module, config: DeliveryConfig, obs: str, fusion: str = "sum"):
@@ -107,8 +115,10 @@ class DecomposedQ(nn.Module):
         self.single = single
         self.single.requires_grad_(False)
         self.single.eval()
-        digits = torch.from_numpy(joint_action_digits(self.n_agents))
-        self.register_buffer("digits", digits, persistent=False)
+        self._last = None  # (input, output, their versions) of the last call
+
+    def __deepcopy__(self, memo):
+        return self
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -124,12 +134,27 @@ class DecomposedQ(nn.Module):
         return q.masked_fill(done[..., None], 0.0), done
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        # Inference tensors (acting, evaluation) keep no version counter: never cached.
+        cacheable = not obs.is_inference() and not torch.is_inference_mode_enabled()
+        last = self._last
+        if (
+            cacheable
+            and last is not None
+            and last[0] is obs
+            and last[2] == (obs._version, last[1]._version)
+        ):
+            return last[1]
+        joint = self._joint_q(obs)
+        self._last = (obs, joint, (obs._version, joint._version)) if cacheable else None
+        return joint
+
+    def _joint_q(self, obs: torch.Tensor) -> torch.Tensor:
         q, done = self.per_drone_q(obs)
         if self.fusion == "sum":
-            return joint_q(q, self.digits, "sum")
+            return joint_q(q, "sum")
         # A drone that is done takes no part in the min (it cannot limit the joint value);
         # when all are done the joint value is 0.
-        joint = joint_q(q.masked_fill(done[..., None], torch.inf), self.digits, "min")
+        joint = joint_q(q.masked_fill(done[..., None], torch.inf), "min")
         return joint.masked_fill(done.all(dim=1, keepdim=True), 0.0)
 
 
