@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.learn.bench import BenchConfig, fit_exact, visited_states
+from dronelib.learn.bench import BenchConfig, exact_targets, fit_exact, visited_states
 from dronelib.learn.policy import greedy_policy_values
 from dronelib.learn.ppo import MASKED_LOGIT, PPOConfig, masked_logits, train_ppo
 from dronelib.solve.exact import task_values
@@ -53,6 +55,22 @@ def test_bench_fits_the_exact_targets(loss):
     first, last = result.log[0], result.log[-1]
     assert last["regret_mean"] < 0.6 * first["regret_mean"]
     assert last["gradient_steps"] == 600
+
+
+def test_shared_targets_give_the_same_fit_and_must_be_this_fits():
+    config = BenchConfig(hidden=(16,), train_tasks=20, eval_tasks=20, gradient_steps=40)
+    config = dataclasses.replace(config, batch_size=32, eval_every=20)
+    targets = exact_targets(config, CFG5)
+    assert not targets.q.flags.writeable and not targets.optimum.flags.writeable
+    for other in (dataclasses.replace(config, loss="regression", states="optimal"), config):
+        alone, shared = fit_exact(other, CFG5), fit_exact(other, CFG5, targets=targets)
+        drop = lambda log: [{k: v for k, v in r.items() if k != "wall_s"} for r in log]  # noqa: E731
+        assert drop(shared.log) == drop(alone.log)
+    for wrong in (dataclasses.replace(config, seed=1), dataclasses.replace(config, eval_tasks=21)):
+        with pytest.raises(ValueError, match="targets must be exact_targets"):
+            fit_exact(wrong, CFG5, targets=targets)
+    with pytest.raises(ValueError, match="targets must be exact_targets"):
+        fit_exact(config, DeliveryConfig(), targets=targets)
 
 
 def test_masked_logits_never_choose_a_forbidden_action():

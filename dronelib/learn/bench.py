@@ -97,6 +97,32 @@ def _tasks(delivery: DeliveryConfig, n: int, seed: int):
     return env, env.cell[:, 0].copy(), env.task_packet[:, 0].copy(), env.task_dest[:, 0].copy()
 
 
+@dataclass(frozen=True)
+class BenchTargets:
+    """The exact side of a fit (``exact_targets``): what every fit with the same delivery
+    config, task counts and seed shares, whatever its loss, states or network."""
+
+    key: tuple
+    """(delivery config, train_tasks, eval_tasks, seed)."""
+    q: np.ndarray
+    """(K, 2, F, C, 4) float32 optimal Q-values at t = 0 of the training tasks' moves."""
+    optimum: np.ndarray
+    """(E,) exact optimal value of each held-out task from its start."""
+
+
+def exact_targets(config: BenchConfig, delivery: DeliveryConfig | None = None) -> BenchTargets:
+    """The exact Q* of ``config``'s training tasks and the optimum of its held-out ones (the
+    costly part of a fit's setup; pass it to several ``fit_exact`` calls to solve it once)."""
+    delivery = DeliveryConfig() if delivery is None else delivery.with_(n_agents=1)
+    _, _, packets, dests = _tasks(delivery, config.train_tasks, config.seed)
+    _, e_starts, e_packets, e_dests = _tasks(delivery, config.eval_tasks, config.seed + 10_000)
+    q = SingleDroneModel.of(delivery).q_values(packets, dests).astype(np.float32)
+    for array in (q, optimum := task_values(delivery, e_starts, e_packets, e_dests)):
+        array.flags.writeable = False  # shared between fits
+    key = (delivery, config.train_tasks, config.eval_tasks, config.seed)
+    return BenchTargets(key=key, q=q, optimum=optimum)
+
+
 def visited_states(env: DeliveryEnv, policy, repeats: int = 4) -> np.ndarray:
     """(M, 2) ``(task, flat active state)`` pairs met by ``policy`` in ``repeats`` rollouts of
     every episode of ``env`` (one drone each) from its start; the flat state is
@@ -118,12 +144,17 @@ def visited_states(env: DeliveryEnv, policy, repeats: int = 4) -> np.ndarray:
 
 
 def fit_exact(
-    config: BenchConfig, delivery: DeliveryConfig | None = None, policy=None, progress=False
+    config: BenchConfig,
+    delivery: DeliveryConfig | None = None,
+    policy=None,
+    progress=False,
+    targets: BenchTargets | None = None,
 ) -> BenchResult:
     """Fit a fresh candidate network to the exact targets and score it along the way.
 
     ``policy`` (with ``states="policy"``): the policy whose visited states are the training
     states (anything ``dronelib.env.rollout`` flies, e.g. ``QPolicy`` of a learner).
+    ``targets``: ``exact_targets(config, delivery)`` solved already (else solved here).
     """
     cfg = config
     delivery = DeliveryConfig() if delivery is None else delivery.with_(n_agents=1)
@@ -134,8 +165,15 @@ def fit_exact(
     rng = np.random.default_rng(cfg.seed)
     env, _, packets, dests = _tasks(delivery, cfg.train_tasks, cfg.seed)
     _, e_starts, e_packets, e_dests = _tasks(delivery, cfg.eval_tasks, cfg.seed + 10_000)
-    optimum = task_values(delivery, e_starts, e_packets, e_dests)
-    q = SingleDroneModel.of(delivery).q_values(packets, dests).astype(np.float32)  # (K,2,F,C,4)
+    if targets is None:
+        targets = exact_targets(cfg, delivery)
+    key = (delivery, cfg.train_tasks, cfg.eval_tasks, cfg.seed)
+    if not isinstance(targets, BenchTargets) or targets.key != key:
+        raise ValueError(
+            "targets must be exact_targets(config, delivery) of this fit's delivery config, "
+            "train_tasks, eval_tasks and seed"
+        )
+    q, optimum = targets.q, targets.optimum  # (K, 2, F, C, 4) and (E,)
 
     if cfg.states == "uniform":
         free = np.flatnonzero(~g.blocked.reshape(-1))

@@ -17,6 +17,7 @@ uniformly random policy, exact success probability, and the regret diagnostics o
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,7 +27,7 @@ import torch
 
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.learn.bench import BenchConfig, fit_exact
+from dronelib.learn.bench import BenchConfig, BenchTargets, exact_targets, fit_exact
 from dronelib.learn.curriculum import EVAL_SEED
 from dronelib.learn.diagnostics import exact_scorer
 from dronelib.learn.policy import greedy_table, load_q_network, network_hash, save_q_network
@@ -145,10 +146,19 @@ def seed_summary(values) -> dict:
     return {"mean": mean, "ci95": [lo, hi], "values": [float(v) for v in values]}
 
 
+@functools.lru_cache(maxsize=1)
+def _bench_targets(train_tasks: int, eval_tasks: int, seed: int) -> BenchTargets:
+    # One worker runs several of the bench's fits, which share their tasks: solve them once.
+    return exact_targets(BenchConfig(train_tasks=train_tasks, eval_tasks=eval_tasks, seed=seed))
+
+
 def run_bench(config: BenchConfig, seed: int) -> dict:
     """One upper-bound bench fit for ``dronelib.study.sweeps.run_sweep``: ``config`` with seed
-    ``seed``. Returns its ``log`` (exact scores along the fit) and ``wall_s`` (fitting only)."""
-    result = fit_exact(dataclasses.replace(config, seed=int(seed)))
+    ``seed``. Returns its ``log`` (exact scores along the fit) and ``wall_s`` (fitting only).
+    A process solves the exact targets of one (train_tasks, eval_tasks, seed) once."""
+    config = dataclasses.replace(config, seed=int(seed))
+    targets = _bench_targets(config.train_tasks, config.eval_tasks, config.seed)
+    result = fit_exact(config, targets=targets)
     return {"log": result.log, "wall_s": result.wall_s, "final": result.log[-1]}
 
 
