@@ -110,17 +110,24 @@ class BenchTargets:
     """(E,) exact optimal value of each held-out task from its start."""
 
 
+def _one_drone(delivery: DeliveryConfig | None) -> DeliveryConfig:
+    return DeliveryConfig() if delivery is None else delivery.with_(n_agents=1)
+
+
+def _targets_key(config: BenchConfig, delivery: DeliveryConfig) -> tuple:
+    return (delivery, config.train_tasks, config.eval_tasks, config.seed)
+
+
 def exact_targets(config: BenchConfig, delivery: DeliveryConfig | None = None) -> BenchTargets:
     """The exact Q* of ``config``'s training tasks and the optimum of its held-out ones (the
     costly part of a fit's setup; pass it to several ``fit_exact`` calls to solve it once)."""
-    delivery = DeliveryConfig() if delivery is None else delivery.with_(n_agents=1)
+    delivery = _one_drone(delivery)
     _, _, packets, dests = _tasks(delivery, config.train_tasks, config.seed)
     _, e_starts, e_packets, e_dests = _tasks(delivery, config.eval_tasks, config.seed + 10_000)
     q = SingleDroneModel.of(delivery).q_values(packets, dests).astype(np.float32)
-    for array in (q, optimum := task_values(delivery, e_starts, e_packets, e_dests)):
-        array.flags.writeable = False  # shared between fits
-    key = (delivery, config.train_tasks, config.eval_tasks, config.seed)
-    return BenchTargets(key=key, q=q, optimum=optimum)
+    optimum = task_values(delivery, e_starts, e_packets, e_dests)
+    q.flags.writeable = optimum.flags.writeable = False  # shared between fits
+    return BenchTargets(key=_targets_key(config, delivery), q=q, optimum=optimum)
 
 
 def visited_states(env: DeliveryEnv, policy, repeats: int = 4) -> np.ndarray:
@@ -157,7 +164,7 @@ def fit_exact(
     ``targets``: ``exact_targets(config, delivery)`` solved already (else solved here).
     """
     cfg = config
-    delivery = DeliveryConfig() if delivery is None else delivery.with_(n_agents=1)
+    delivery = _one_drone(delivery)
     if cfg.states == "policy" and policy is None:
         raise ValueError("states='policy' needs the policy whose states to fit on")
     g, f_max = delivery.grid, delivery.f_max
@@ -167,8 +174,7 @@ def fit_exact(
     _, e_starts, e_packets, e_dests = _tasks(delivery, cfg.eval_tasks, cfg.seed + 10_000)
     if targets is None:
         targets = exact_targets(cfg, delivery)
-    key = (delivery, cfg.train_tasks, cfg.eval_tasks, cfg.seed)
-    if not isinstance(targets, BenchTargets) or targets.key != key:
+    if not isinstance(targets, BenchTargets) or targets.key != _targets_key(cfg, delivery):
         raise ValueError(
             "targets must be exact_targets(config, delivery) of this fit's delivery config, "
             "train_tasks, eval_tasks and seed"
