@@ -26,7 +26,12 @@ log_dir (log files and checkpoints, so ``checkpoint_every`` is unused, as in ``d
 without a log_dir), resume, ``init_state``, ``stop_when`` and ``stop_after_env_steps``.
 
 Exactness: on CPU a stack reproduces ``dqn.train`` of each of its configs bit for bit (same
-final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``), because
+final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``) wherever MKL
+runs the stack's gemms with the rounding of F.linear's. That held for every test on the Intel
+machines of 2026-12-16/18. On an AMD EPYC with AVX-512 (2026-12-19) it held for the study's
+networks (``benchmarks/stacked_dqn.py`` checks their bits), but three tests of small layers
+(4-12 outputs, or 4-8 inputs at batch 8-16) came out within float32 rounding only; they end as
+xfails that say so. Where it holds, it is because
 
 - the products are ``torch.baddbmm`` over the run axis: MKL runs each run's gemm with the very
   shapes ``F.linear`` gives it alone. A weight whose per-run slice is a whole number of
@@ -94,8 +99,11 @@ evening): 12.17x the run-gradient-steps per second of the runs one at a time for
 6.70x; earlier that day 8.14x, 9.16x, 6.62x; before the three levers 6.97x, 5.81x, 4.33x).
 The one-at-a-time rate drifts with this machine within a benchmark run: at (64, 64) it was 321
 at R = 36 but 343 at R = 1 and 401 at R = 12, so the 10x there is narrow (two repeats of
-``--hidden 64 --runs 36`` right after: x12.66 and x10.05, one at a time 297 and 283). What
-remains at
+``--hidden 64 --runs 36`` right after: x12.66 and x10.05, one at a time 297 and 283). On an
+AMD EPYC (2026-12-19, the same benchmark, bits identical) both sides ran faster, the runs one
+at a time most (1370-1558 against 321-419 at R = 36, stacked 8612-11835 against 3340-5461), so
+the ratio fell to 8.64x, 7.81x and 5.53x, likely because the per-op fixed cost that a stack
+amortizes is smaller there (not profiled). What remains at
 (64, 64): MKL's batched small gemms (the online forward's ``baddbmm`` and the backward's
 ``bmm``: the backward is about a quarter of a round), fused Adam (about a tenth) and the many
 small ops of a round, each 20-150 us on this machine. A
