@@ -8,7 +8,7 @@ from concurrent.futures import Future
 import numpy as np
 import pytest
 import torch
-from test_stacked import ROUNDING, cpu_model
+from test_stacked import ROUNDING, bits_or_rounding
 
 from dronelib.env.tabular import Rendezvous
 from dronelib.learn.dqn import QNetwork
@@ -137,22 +137,6 @@ def _close_rows(a: dict, b: dict) -> None:
             np.testing.assert_equal(a[key], b[key])
 
 
-def _same_rows_here(pairs) -> None:
-    """``_same_rows`` of every pair, or an xfail where only float rounding differs (the reason
-    is ``test_stacked.assert_same_runs_here``'s)."""
-    differ = []
-    for a, b in pairs:
-        try:
-            _same_rows(a, b)
-        except AssertionError as exact:
-            _close_rows(a, b)
-            differ.append(f"config {a['config_index']}: " + " ".join(str(exact).split())[:160])
-    if differ:
-        pytest.xfail(
-            f"bits differ on this CPU ({cpu_model()}), within float32 rounding: {differ[0]}"
-        )
-
-
 def test_the_stacked_sweep_gives_the_rows_of_the_one_at_a_time_sweep():
     """Bit for bit but the wall times, in the same order, for configs that stack together
     (two learning rates and two batch sizes) and one that needs a stack of its own (another
@@ -169,7 +153,12 @@ def test_the_stacked_sweep_gives_the_rows_of_the_one_at_a_time_sweep():
     stacks, pairs = rendezvous_stacks(configs, seeds, max_stack=3)
     assert [len(p) for p in pairs] == [2, 2, 2]  # 4 runs split evenly, and the other hidden size
     assert sorted(p for chunk in pairs for p in chunk) == [(i, s) for i in range(3) for s in seeds]
-    _same_rows_here(list(zip(one, stacked, strict=True)))  # last: it may end in an xfail
+
+    def label(row):
+        return f"config {row['config_index']}: "
+
+    # Last: it may end in an xfail.
+    bits_or_rounding(zip(one, stacked, strict=True), _same_rows, _close_rows, label)
 
 
 def test_the_grid_search_configs_are_table_2_s_36_cells():

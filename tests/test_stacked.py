@@ -95,19 +95,25 @@ def assert_close_run(stacked, single) -> None:
 
 
 def assert_same_runs_here(pairs) -> None:
-    """``assert_same_run`` of every (stacked, single) pair. Where a pair's bits differ but it
-    holds within ``ROUNDING``, the test ends as an xfail that names the CPU: on an AMD EPYC
-    with AVX-512 (2026-12-19) MKL's small gemms for some of these shapes (4-12 output columns
-    of a W^T; 4-8 inputs at batch 8-16) round otherwise than F.linear's, so the stack is
-    exact there only to float rounding, while on the Intel machines of 2026-12-16/18 these
-    tests held bit for bit. Anything beyond rounding still fails."""
+    """``assert_same_run`` of every (stacked, single) pair, or the xfail of
+    ``bits_or_rounding``."""
+    bits_or_rounding(pairs, assert_same_run, assert_close_run)
+
+
+def bits_or_rounding(pairs, same, close, label=lambda a: "") -> None:
+    """``same(a, b)`` for every pair. Where a pair's bits differ but ``close(a, b)`` holds
+    (within ``ROUNDING``), the test ends as an xfail that names the CPU: on an AMD EPYC with
+    AVX-512 (2026-12-19) MKL's small gemms for some of these shapes (4-12 output columns of a
+    W^T; 4-8 inputs at batch 8-16) round otherwise than F.linear's, so the stack is exact
+    there only to float rounding, while on the Intel machines of 2026-12-16/18 these tests
+    held bit for bit. Anything beyond rounding still fails."""
     differ = []
-    for stacked, single in pairs:
+    for a, b in pairs:
         try:
-            assert_same_run(stacked, single)
+            same(a, b)
         except AssertionError as exact:
-            assert_close_run(stacked, single)
-            differ.append(" ".join(str(exact).split())[:160])
+            close(a, b)
+            differ.append(label(a) + " ".join(str(exact).split())[:160])
     if differ:
         pytest.xfail(
             f"bits differ on this CPU ({cpu_model()}), within float32 rounding: {differ[0]}"
