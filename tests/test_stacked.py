@@ -105,8 +105,8 @@ def bits_or_rounding(pairs, same, close, label=lambda a: "") -> None:
     (within ``ROUNDING``), the test ends as an xfail that names the CPU: on an AMD EPYC with
     AVX-512 (2026-12-19) MKL's small gemms for some of these shapes (4-12 output columns of a
     W^T; 4-8 inputs at batch 8-16) round otherwise than F.linear's, so the stack is exact
-    there only to float rounding, while on the Intel machines of 2026-12-16/18 these tests
-    held bit for bit. Anything beyond rounding still fails."""
+    there only to float rounding, while on the machines of 2026-12-16/18 (CPU model not
+    recorded) these tests held bit for bit. Anything beyond rounding still fails."""
     differ = []
     for a, b in pairs:
         try:

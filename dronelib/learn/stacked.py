@@ -27,11 +27,11 @@ without a log_dir), resume, ``init_state``, ``stop_when`` and ``stop_after_env_s
 
 Exactness: on CPU a stack reproduces ``dqn.train`` of each of its configs bit for bit (same
 final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``) wherever MKL
-runs the stack's gemms with the rounding of F.linear's. That held for every test on the Intel
-machines of 2026-12-16/18. On an AMD EPYC with AVX-512 (2026-12-19) it held for the study's
-networks (``benchmarks/stacked_dqn.py`` checks their bits), but three tests of small layers
-(4-12 outputs, or 4-8 inputs at batch 8-16) came out within float32 rounding only; they end as
-xfails that say so. Where it holds, it is because
+runs the stack's gemms with the rounding of F.linear's. That held for every test on the
+machines of 2026-12-16/18 (their CPU model was not recorded). On an AMD EPYC with AVX-512
+(2026-12-19) it held for the study's networks (``benchmarks/stacked_dqn.py`` checks their
+bits), but three tests of small layers (4-12 outputs, or 4-8 inputs at batch 8-16) came out
+within float32 rounding only; they end as xfails that say so. Where it holds, it is because
 
 - the products are ``torch.baddbmm`` over the run axis: MKL runs each run's gemm with the very
   shapes ``F.linear`` gives it alone. A weight whose per-run slice is a whole number of
