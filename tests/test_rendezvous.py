@@ -8,7 +8,7 @@ from concurrent.futures import Future
 import numpy as np
 import pytest
 import torch
-from test_stacked import ROUNDING, bits_or_rounding
+from test_stacked import ROUNDING, bits_or_rounding, without_wall
 
 from dronelib.env.tabular import Rendezvous
 from dronelib.learn.dqn import QNetwork
@@ -125,15 +125,14 @@ def _same_rows(a: dict, b: dict) -> None:
 def _close_rows(a: dict, b: dict) -> None:
     """``_same_rows`` within ``test_stacked.ROUNDING``: every count equal, every float close."""
     assert a.keys() == b.keys()
-    for key in a:
+    for key in a.keys() - {"wall_s"}:
         if key == "log":
-            for ra, rb in zip(a["log"], b["log"], strict=True):
+            for ra, rb in zip(without_wall(a["log"]), without_wall(b["log"]), strict=True):
                 for k in ra:
-                    if k != "wall_s":
-                        np.testing.assert_allclose(ra[k], rb[k], **ROUNDING, err_msg=k)
-        elif key != "wall_s" and isinstance(a[key], float):
+                    np.testing.assert_allclose(ra[k], rb[k], **ROUNDING, err_msg=k)
+        elif isinstance(a[key], float):
             np.testing.assert_allclose(a[key], b[key], **ROUNDING, err_msg=key)
-        elif key != "wall_s":
+        else:
             np.testing.assert_equal(a[key], b[key])
 
 
