@@ -399,3 +399,19 @@ def test_render_scaling_tables(tmp_path):
     path.write_text(json.dumps({**head, "metrics": metrics}))
     with pytest.raises(CorruptFileError, match="metrics are malformed"):
         study.render_scaling(results)
+
+
+def test_the_kernel_environment_creates_its_config_folders_under_build(tmp_path, monkeypatch):
+    for variable in study.CONFIG_DIRS:
+        monkeypatch.delenv(variable, raising=False)
+    elsewhere = tmp_path / "theirs" / "ipython"
+    monkeypatch.setenv("IPYTHONDIR", str(elsewhere))
+    with study.kernel_environment(tmp_path):
+        for variable, folder in study.CONFIG_DIRS.items():
+            if variable != "IPYTHONDIR":
+                assert os.environ[variable] == str(tmp_path / "build" / ".config" / folder)
+                assert Path(os.environ[variable]).is_dir()
+        assert os.environ["IPYTHONDIR"] == str(elsewhere)
+    # A folder the user chose outside build/ is theirs: left to the tool that uses it.
+    assert not elsewhere.exists()
+    assert "MPLCONFIGDIR" not in os.environ

@@ -113,13 +113,20 @@ def find_notebooks(notebooks_dir: Path, only=None) -> list[Path]:
 
 @contextlib.contextmanager
 def kernel_environment(repo_root: Path):
-    """Let kernels import the working tree's dronelib and keep their state out of ``$HOME``."""
+    """Let kernels import the working tree's dronelib and keep their state out of ``$HOME``
+    (the state folders under ``build/`` are created first)."""
     saved = dict(os.environ)
     # The repo under run first, then the tree this runner comes from (they differ in tests).
     paths = [str(repo_root), str(REPO_ROOT), *os.environ.get("PYTHONPATH", "").split(os.pathsep)]
     os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(path for path in paths if path))
+    build = (repo_root / "build").resolve()
     for variable, folder in CONFIG_DIRS.items():
         os.environ.setdefault(variable, str(repo_root / "build" / ".config" / folder))
+        where = Path(os.environ[variable]).resolve()
+        if where.is_relative_to(build):
+            # IPython only creates its folder when the parent exists; else it warns "not a
+            # writable location" and falls back to a temp directory.
+            where.mkdir(parents=True, exist_ok=True)
     try:
         yield
     finally:
