@@ -111,7 +111,13 @@ a round, of which the backward's five ``bmm`` 0.37 ms and the forward's three ``
 round's other ops and Python (the lockstep draw 0.13 ms, fused Adam 0.09 ms, the seven takes
 0.07 ms, the TD targets 0.10 ms, ...), while a run alone spends about 0.6 ms a gradient step
 there, most of it fixed costs, so the stack amortizes less than on the slower machines of
-2026-12-18 (about 2.5-3 ms a step). What remains at
+2026-12-18 (about 2.5-3 ms a step). The gemms there are compute-bound: ``baddbmm`` of 18
+runs' (32, 64) x (64, 64) products took 60 us, 3.4 us a run, against 5.7 us for the one
+``F.linear`` of a run alone (single thread, 2000 calls each). Drawing and gathering all rounds'
+batches of an env step at once (one lockstep draw and seven takes instead of one per round,
+the same bits) gave no gain in two alternated pairs (14266 and 13597 against 14345 and 14024
+run-gradient-steps per second at (64, 64), 36 runs), so that profile's numpy share is mostly
+the profiler's own. What remains at
 (64, 64): MKL's batched small gemms (the online forward's ``baddbmm`` and the backward's
 ``bmm``: the backward is about a quarter of a round), fused Adam (about a tenth) and the many
 small ops of a round, each 20-150 us on this machine. A
