@@ -102,22 +102,19 @@ at R = 36 but 343 at R = 1 and 401 at R = 12, so the 10x there is narrow (two re
 ``--hidden 64 --runs 36`` right after: x12.66 and x10.05, one at a time 297 and 283). On an
 AMD EPYC (2026-12-19, the same benchmark, bits identical) both sides ran faster, the runs one
 at a time most (1370-1558 against 321-419 at R = 36, stacked 8612-11835 against 3340-5461), so
-the ratio fell to 8.64x, 7.81x and 5.53x. Four hours later, the same CPU model in a faster
+the ratio fell to 8.64x, 7.81x and 5.53x. Later that day, the same CPU model in a faster
 phase (``make all`` 46.9 min against 79.1): 10.82x, 11.19x and 7.48x (one at a time
 1681-1933, stacked 12568-20905), and two repeats of ``--hidden 64 --runs 36`` gave 9.16x and
-7.39x. A profile of that (64, 64) stack there (torch.profiler, 36 runs, 400 env steps): 1.67 ms
-a round, of which the backward's five ``bmm`` 0.37 ms and the forward's three ``baddbmm``
-0.22 ms, about 20-45 GMAC/s on one core, near what MKL does with 32-row gemms; the rest is the
-round's other ops and Python (the lockstep draw 0.13 ms, fused Adam 0.09 ms, the seven takes
-0.07 ms, the TD targets 0.10 ms, ...), while a run alone spends about 0.6 ms a gradient step
-there, most of it fixed costs, so the stack amortizes less than on the slower machines of
-2026-12-18 (about 2.5-3 ms a step). The gemms there are compute-bound: ``baddbmm`` of 18
-runs' (32, 64) x (64, 64) products took 60 us, 3.4 us a run, against 5.7 us for the one
-``F.linear`` of a run alone (single thread, 2000 calls each). Drawing and gathering all rounds'
-batches of an env step at once (one lockstep draw and seven takes instead of one per round,
-the same bits) gave no gain in two alternated pairs (14266 and 13597 against 14345 and 14024
-run-gradient-steps per second at (64, 64), 36 runs), so that profile's numpy share is mostly
-the profiler's own. What remains at
+7.39x. A profile of that (64, 64) stack there (36 runs, 400 env steps): 1.67 ms a round, of
+which the backward's five ``bmm`` 0.37 ms and the forward's three ``baddbmm`` 0.22 ms
+(torch.profiler). Those gemms are compute-bound: ``baddbmm`` of 18 runs' (32, 64) x (64, 64)
+products took 60 us, 3.4 us a run, against 5.7 us for the one ``F.linear`` of a run alone
+(single thread, 2000 calls each), while a run alone spends about 0.6 ms a gradient step, most
+of it fixed costs (about 2.5-3 ms on the machines of 2026-12-18), so a stack has less to
+amortize there. cProfile put 0.13 ms of a round in the lockstep draw and 0.07 ms in the seven
+takes, but drawing and gathering all rounds' batches of an env step at once (the same bits)
+gave no gain in two alternated pairs (14266 and 13597 against 14345 and 14024
+run-gradient-steps per second), so that share was mostly the profiler's own. What remains at
 (64, 64): MKL's batched small gemms (the online forward's ``baddbmm`` and the backward's
 ``bmm``: the backward is about a quarter of a round), fused Adam (about a tenth) and the many
 small ops of a round, each 20-150 us on this machine. A
