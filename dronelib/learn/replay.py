@@ -525,7 +525,13 @@ class LockstepIntegers:
 
     CHUNK = 1024  # 64-bit outputs read per refill of a generator's words
 
-    def __init__(self, generators):
+    def __init__(self, generators, kernel=None):
+        """``kernel``: None, or a function that computes ``draw``'s arithmetic instead of
+        numpy, ``kernel(words, start, rows, sizes, n, width) -> (draws, skipped)`` on this
+        object's ``words`` (uint64), ``start``, the rows and sizes (int64) and the bounds
+        ``n`` (uint64): the draws (len(rows), width) int64 of each row's next words, zero past
+        its size, and whether a row met a skipped word (``fused_round.fused_lemire_draw``)."""
+        self.kernel = kernel
         if not np.little_endian:  # pragma: no cover
             raise RuntimeError("LockstepIntegers reads PCG64's halves on little-endian CPUs only")
         self.generators = [g.bit_generator for g in generators]
@@ -569,13 +575,16 @@ class LockstepIntegers:
         width = int(sizes.max())
         for i in rows[self.start[rows] + width > self.end[rows]]:
             self._refill(int(i), width)
-        used = np.arange(width) < sizes[:, None]
-        m = self.words[rows[:, None], self.start[rows, None] + np.arange(width)] * n[:, None]
-        # n = 1: every word gives 0 and none is skipped (the threshold is 0); it reads none.
-        skipped = ((m & 0xFFFFFFFF) < ((2**32 - n) % n)[:, None]) & used
-        out = np.where(used, m >> 32, 0).astype(np.int64)
+        if self.kernel is not None:
+            out, skipped = self.kernel(self.words, self.start, rows, sizes, n, width)
+        else:
+            used = np.arange(width) < sizes[:, None]
+            m = self.words[rows[:, None], self.start[rows, None] + np.arange(width)] * n[:, None]
+            # n = 1: every word gives 0 and none is skipped (the threshold is 0); reads none.
+            skipped = (((m & 0xFFFFFFFF) < ((2**32 - n) % n)[:, None]) & used).any(axis=1)
+            out = np.where(used, m >> 32, 0).astype(np.int64)
         read = np.where(n > 1, sizes, 0)
-        for g in np.flatnonzero(skipped.any(axis=1)):
+        for g in np.flatnonzero(skipped):
             out[g], read[g] = self._word_by_word(int(rows[g]), int(sizes[g]), int(n[g]), width)
         self.start[rows] += read
         return out

@@ -139,7 +139,6 @@ from collections.abc import Callable, Collection, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from dronelib.common.checks import check_type
@@ -152,6 +151,7 @@ from dronelib.learn.dqn import (
     deterministic,
     td_target,
 )
+from dronelib.learn.fused_round import kernels
 from dronelib.learn.replay import LockstepIntegers, ReplayBuffer
 
 SHARED = ("hidden", "num_envs", "total_env_steps", "device")
@@ -323,6 +323,10 @@ class _Stack:
         self.online = stack_networks([m.net for m in self.members], self.transposed)
         self.ordered = {i: self.online[i].mT.contiguous() for i in self.transposed}  # scratch
         self.forward = functools.partial(stacked_forward, transposed=self.transposed)
+        self.is_transposed = [i in self.transposed for i in range(len(self.online))]
+        # A round's draws, gathers, forward, losses and gradients: the C++ extension's, or
+        # numpy's and autograd's (the same bits).
+        self.kernels = kernels()
         self.target = [p.clone() for p in self.online]
         # Adam's state as torch keeps it (exp_avg and exp_avg_sq like the parameter, a step
         # count per run), and persistent buffers for the clipped gradients.
@@ -344,6 +348,7 @@ class _Stack:
         self.state = (self.online, self.grad, self.exp_avg, self.exp_avg_sq)
         self.aligned = [p[0].numel() % ALIGN == 0 for p in self.online]
         self.adam_args: dict[tuple[int, int], tuple[list, ...]] = {}  # (start, stop) -> lists
+        self.adam_plans: dict[tuple, list] = {}  # a round's pattern -> its calls (_adam_plan)
         self.lr = [m.config.lr for m in self.members]
         self.max_grad_norm = torch.tensor(
             [m.config.max_grad_norm for m in self.members], dtype=torch.float32, device=device
@@ -383,7 +388,8 @@ class _Stack:
             flat = {f: a.reshape(len(rows) * depth, *a.shape[2:]) for f, a in store.items()}
             # Uniform buffers draw their indices all at once (the same draws, bit for bit).
             uniform = all(type(b) is ReplayBuffer for b in buffers)
-            lockstep = LockstepIntegers([b.generator for b in buffers]) if uniform else None
+            generators = [b.generator for b in buffers]
+            lockstep = LockstepIntegers(generators, self.kernels.lemire_draw) if uniform else None
             self.stores[key] = (flat, {r: g for g, r in enumerate(rows)}, depth, lockstep)
         self.table = self._target_table()
 
@@ -470,8 +476,9 @@ class _Stack:
         """One gradient step of every run in rows ``active`` (sorted; ``dqn._Run.gradient_step``
         for each)."""
         active_set = set(active)
-        total, done = 0.0, []  # the sum of the runs' losses; (row, loss, td, indices) per run
-        parts = []  # (where, leaves) per group: the rows its gradients belong to
+        done = []  # (row, loss, td, indices) per run
+        parts = []  # (where, gradients) per group: the rows its gradients belong to
+        norms = []  # per group, the norm of its gradients together
         for key, rows in self.groups.items():
             double_dqn, delta = key
             rows = [r for r in rows if r in active_set]
@@ -507,26 +514,23 @@ class _Stack:
                 }
             b = {k: torch.from_numpy(v).to(self.device) for k, v in arrays.items()}
             where = self._where(rows)
-            # Leaves: gradients of these rows only.
-            online = [p.requires_grad_() for p in self._take(self.online, where)]
-            parts.append((where, online))
-            q = self.forward(online, b["obs"]).gather(2, b["action"].unsqueeze(2))[..., 0]
+            online = self._take(self.online, where)  # gradients of these rows only
             with torch.no_grad():
                 # td_target works on (batch, actions): put the groups' batches end to end.
                 online_next = self.forward(online, b["next_obs"]) if double_dqn else None
                 y = self._td_targets(rows, where, arrays, b, online_next).reshape(len(rows), width)
             # Row g is run g's loss, the mean over its own batch (its first batch_size columns:
-            # the padding gets no gradient) as in the single run.
-            weighted = b["weights"] * F.huber_loss(q, y, reduction="none", delta=delta)
-            spans = _spans(sizes)
-            if len(spans) == 1:
-                loss = weighted.mean(dim=1)
-            else:
-                loss = torch.cat([weighted[a:z, :size].mean(dim=1) for a, z, size in spans])
-            total = total + loss.sum()  # d total / d loss_r = 1: each run gets its own gradient
+            # the padding gets no gradient) as in the single run; the gradients are those of
+            # the sum of the runs' losses, so each run gets its own loss's.
+            spans = [n for span in _spans(sizes) for n in span]
+            *grads, loss, q, norm = self.kernels.loss_and_grads(
+                online, self.is_transposed, b["obs"], b["action"], y, b["weights"], delta, spans
+            )
+            parts.append((where, grads))
+            norms.append(norm)
             # |TD errors| for the runs' priorities (uniform replay has none to update).
             prioritized = any(self.members[r].config.prioritized for r in rows)
-            td = (y - q).detach().abs().cpu().numpy() if prioritized else None
+            td = (y - q).abs().cpu().numpy() if prioritized else None
             for g, (r, value) in enumerate(zip(rows, loss.tolist(), strict=True)):
                 if td is None:
                     done.append((r, value, None, None))
@@ -540,13 +544,10 @@ class _Stack:
                     f"{c['gradient_steps'] + 1} (env step {c['env_steps']}); lower lr or check "
                     "the rewards"
                 )
-        grads = torch.autograd.grad(total, [p for _, leaves in parts for p in leaves])
-        n = len(self.online)
-        per_part = [(where, grads[i * n : (i + 1) * n]) for i, (where, _) in enumerate(parts)]
-        if self._clips_nothing(grads):
-            sources = self._as_they_are(per_part)
+        if self._clips_nothing(norms):
+            sources = self._as_they_are(parts)
         else:
-            for where, part_grads in per_part:
+            for where, part_grads in parts:
                 self._clip(where, part_grads)
             sources = {}
         self._adam(active, sources)
@@ -592,16 +593,17 @@ class _Stack:
             None if online_next is None else online_next.flatten(0, 1),
         )
 
-    def _clips_nothing(self, grads) -> bool:
+    def _clips_nothing(self, norms: list[torch.Tensor]) -> bool:
         """Whether every run's ``clip_grad_norm_`` would multiply its gradients by exactly 1:
-        the norm of all of ``grads`` together (any order: a bound on each run's norm) is
-        well below the smallest max_grad_norm. The factor 2 (``unclipped_below``) covers the
-        rounding of a sum of squares in another order (at most about numel * 2**-24 of it),
-        so then each run's own norm, as torch sums it, is below its max_grad_norm and torch's
-        clamped coefficient is 1.0. NaN or inf gradients fail the test (the exact clip)."""
+        the norm of the round's gradients together (from each group's norm of its own,
+        ``norms``; any order: a bound on each run's norm) is well below the smallest
+        max_grad_norm. The factor 2 (``unclipped_below``) covers the rounding of a sum of
+        squares in another order (at most about numel * 2**-24 of it), so then each run's own
+        norm, as torch sums it, is below its max_grad_norm and torch's clamped coefficient is
+        1.0. NaN or inf gradients fail the test (the exact clip)."""
         with torch.no_grad():
-            bound = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads))).item()
-        return bound + 1e-6 <= self.unclipped_below
+            bound = norms[0] if len(norms) == 1 else torch.linalg.vector_norm(torch.stack(norms))
+            return bound.item() + 1e-6 <= self.unclipped_below
 
     def _as_they_are(self, per_part) -> dict[int, tuple[int, list]]:
         """The round's gradients where nothing is clipped (``_clips_nothing``), for Adam:
@@ -674,47 +676,74 @@ class _Stack:
             self.adam_args[(start, stop)] = (lists, slots)
         return self.adam_args[(start, stop)]
 
-    def _adam(self, active: list[int], sources: dict[int, tuple[int, list]]) -> None:
-        """Adam on the active rows only, each with its own step count: torch's fused kernel,
-        one call per learning rate (``_adam_args`` says on which tensors), reading the
-        gradients from the buffers or, for a group in ``sources`` (``_as_they_are``), from
-        the round's own gradients."""
+    def _adam_plan(self, active: list[int], taken: list[int]) -> list[tuple]:
+        """The fused Adam calls of a round on rows ``active`` whose Adam steps so far are
+        ``taken``: per learning rate, (lr, the call's five lists, and per range of runs in
+        step (``_adam_args``) its first row, group and aligned tensors' (position, index))."""
         by_lr: dict[float, list[int]] = {}
         for r in active:
             by_lr.setdefault(self.lr[r], []).append(r)
-        # Adam steps taken so far, one per gradient step (counted after the round).
+        plan = []
+        for lr, rows in by_lr.items():
+            lists: tuple[list, ...] = ([], [], [], [], [])
+            ranges = []
+            start = rows[0]  # rows in step and neighbours: one range
+            for prev, r in zip(rows, [*rows[1:], None], strict=True):
+                if (
+                    r is None
+                    or r != prev + 1
+                    or taken[r] != taken[prev]
+                    or self.group_of[r] != self.group_of[prev]
+                ):
+                    args, slots = self._adam_args(start, prev + 1)
+                    offset = len(lists[0])
+                    ranges.append(
+                        (start, prev + 1, self.group_of[start], [(offset + p, i) for p, i in slots])
+                    )
+                    for out, arg in zip(lists, args, strict=True):
+                        out += arg
+                    start = r
+            plan.append((lr, lists, ranges))
+        return plan
+
+    def _adam(self, active: list[int], sources: dict[int, tuple[int, list]]) -> None:
+        """Adam on the active rows only, each with its own step count: torch's fused kernel,
+        one call per learning rate (``_adam_plan`` says on which tensors), reading the
+        gradients from the buffers or, for a group in ``sources`` (``_as_they_are``), from
+        the round's own gradients."""
+        # Adam steps taken so far, one per gradient step (counted after the round). The plan
+        # depends on which active neighbours are in step, so that is part of its key.
         taken = [m.counters["gradient_steps"] for m in self.members]
+        key = (tuple(active), tuple(taken[a] == taken[b] for a, b in itertools.pairwise(active)))
+        plan = self.adam_plans.get(key)
+        if plan is None:
+            if len(self.adam_plans) > 4096:  # many patterns of active rows: start afresh
+                self.adam_plans.clear()
+            plan = self.adam_plans[key] = self._adam_plan(active, taken)
         with torch.no_grad():
             where = self._where(active)
             if isinstance(where, slice):
                 self.steps[where] += 1
             else:
                 self.steps.index_add_(0, where, torch.ones(len(active), device=self.device))
-            for lr, rows in by_lr.items():
-                lists: tuple[list, ...] = ([], [], [], [], [])
-                start = rows[0]  # rows in step and neighbours: one range
-                for prev, r in zip(rows, [*rows[1:], None], strict=True):
-                    if (
-                        r is None
-                        or r != prev + 1
-                        or taken[r] != taken[prev]
-                        or self.group_of[r] != self.group_of[prev]
-                    ):
-                        args, slots = self._adam_args(start, prev + 1)
-                        source = sources.get(self.group_of[start])
-                        if source is not None:
-                            first, given = source
-                            grads = list(args[1])
-                            for pos, i in slots:
-                                if given[i] is not None:
-                                    grads[pos] = given[i][start - first : prev + 1 - first]
-                            args = (args[0], grads, *args[2:])
-                        for out, arg in zip(lists, args, strict=True):
-                            out += arg
-                        start = r
+            for lr, lists, ranges in plan:
+                grads = lists[1]
+                for start, stop, group, slots in ranges:
+                    source = sources.get(group)
+                    if source is None:
+                        continue
+                    first, given = source
+                    if grads is lists[1]:
+                        grads = list(grads)
+                    for pos, i in slots:
+                        if given[i] is not None:
+                            grads[pos] = given[i][start - first : stop - first]
                 # What torch.optim.Adam(fused=True).step() calls, with the same arguments.
                 torch._fused_adam_(
-                    *lists[:4],
+                    lists[0],
+                    grads,
+                    lists[2],
+                    lists[3],
                     [],
                     lists[4],
                     amsgrad=False,
