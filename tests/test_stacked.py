@@ -19,11 +19,22 @@ import torch
 
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.tabular import Rendezvous
+from dronelib.learn import fused_round
 from dronelib.learn.dqn import DQNConfig, QNetwork, train
 from dronelib.learn.stacked import SHARED, _Stack, check_stack, train_stacked
 from dronelib.learn.tasks import DeliveryTask, RendezvousTask
 
 RENDEZVOUS = Rendezvous(2)
+
+
+@pytest.fixture(autouse=True, params=["fused", "reference"])
+def round_kernels(request, monkeypatch):
+    """Every test twice: with the C++ round (``fused_round.FUSED``) and with numpy's and
+    autograd's (``REFERENCE``, what a machine without a compiler runs)."""
+    chosen = fused_round.FUSED if request.param == "fused" else fused_round.REFERENCE
+    monkeypatch.setattr("dronelib.learn.stacked.kernels", lambda: chosen)
+    return chosen
+
 make_rendezvous = functools.partial(RendezvousTask, RENDEZVOUS)
 
 # Tiny, but every moving part: PER, double DQN, n-step, Polyak targets, several epochs.
