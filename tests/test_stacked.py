@@ -35,6 +35,7 @@ def round_kernels(request, monkeypatch):
     monkeypatch.setattr("dronelib.learn.stacked.kernels", lambda: chosen)
     return chosen
 
+
 make_rendezvous = functools.partial(RendezvousTask, RENDEZVOUS)
 
 # Tiny, but every moving part: PER, double DQN, n-step, Polyak targets, several epochs.
