@@ -131,6 +131,7 @@ call).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import math
@@ -286,6 +287,25 @@ def _spans(sizes: list[int]) -> list[tuple[int, int, int]]:
     return spans
 
 
+@dataclasses.dataclass(frozen=True)
+class _Layout:
+    """A group's rows in a round (``_Stack._layout``): batch sizes and their padded width,
+    where the rows are (and views of their parameters), their store positions, the weights
+    of a uniform batch (0 on padding), the loss spans, their first rows in the table, and
+    whether any has priorities to update."""
+
+    sizes: list[int]
+    width: int
+    where: slice | torch.Tensor
+    online: list[torch.Tensor] | None
+    at: np.ndarray
+    first_slot: np.ndarray
+    weights: np.ndarray
+    spans: list[int]
+    table_row: np.ndarray
+    prioritized: bool
+
+
 class _Stack:
     """The R runs' networks, targets and Adam state as stacked tensors, and the two batched
     computations of the loop: acting for every run, and one gradient round.
@@ -349,6 +369,7 @@ class _Stack:
         self.aligned = [p[0].numel() % ALIGN == 0 for p in self.online]
         self.adam_args: dict[tuple[int, int], tuple[list, ...]] = {}  # (start, stop) -> lists
         self.adam_plans: dict[tuple, list] = {}  # a round's pattern -> its calls (_adam_plan)
+        self.layouts: dict[tuple[int, ...], _Layout] = {}  # a group's active rows -> _Layout
         self.lr = [m.config.lr for m in self.members]
         self.max_grad_norm = torch.tensor(
             [m.config.max_grad_norm for m in self.members], dtype=torch.float32, device=device
@@ -481,20 +502,19 @@ class _Stack:
         norms = []  # per group, the norm of its gradients together
         for key, rows in self.groups.items():
             double_dqn, delta = key
-            rows = [r for r in rows if r in active_set]
+            rows = tuple(r for r in rows if r in active_set)
             if not rows:
                 continue
-            sizes = [self.batch_size[r] for r in rows]
-            width = max(sizes)
+            lay = self.layouts.get(rows) or self._layout(key, rows)
+            sizes, width = lay.sizes, lay.width
             if key in self.stores:
                 # The same draws as each run's own sample(), then one gather per field.
-                store, position, depth, lockstep = self.stores[key]
-                at = np.array([position[r] for r in rows])
+                store, _, depth, lockstep = self.stores[key]
                 # Padding: slot 0 of the run's own buffer (a real transition), weight 0.
                 if lockstep is not None:
                     bounds = [len(self.members[r].replay) for r in rows]
-                    indices = lockstep.draw(at, sizes, bounds)
-                    weights = (np.arange(width) < np.array(sizes)[:, None]).astype(np.float32)
+                    indices = lockstep.draw(lay.at, sizes, bounds)
+                    weights = lay.weights
                     samples = None  # uniform: no priorities to update
                 else:
                     samples = [self.members[r].replay.draw(self.batch_size[r]) for r in rows]
@@ -503,7 +523,7 @@ class _Stack:
                     for g, sample in enumerate(samples):
                         indices[g, : sizes[g]] = sample["indices"]
                         weights[g, : sizes[g]] = sample["weights"]
-                indices += at[:, None] * depth  # slots of the flat store
+                indices += lay.first_slot  # slots of the flat store
                 arrays = {k: store[k].take(indices, axis=0) for k in _BATCH_KEYS}
                 arrays["weights"] = weights
             else:
@@ -512,25 +532,22 @@ class _Stack:
                     k: np.stack([_pad(s[k], width) for s in samples])
                     for k in (*_BATCH_KEYS, "weights")
                 }
-            b = {k: torch.from_numpy(v).to(self.device) for k, v in arrays.items()}
-            where = self._where(rows)
-            online = self._take(self.online, where)  # gradients of these rows only
+            b = {k: self._tensor(v) for k, v in arrays.items()}
+            where = lay.where
+            online = lay.online or self._take(self.online, where)  # these rows' gradients only
             with torch.no_grad():
-                # td_target works on (batch, actions): put the groups' batches end to end.
                 online_next = self.forward(online, b["next_obs"]) if double_dqn else None
-                y = self._td_targets(rows, where, arrays, b, online_next).reshape(len(rows), width)
+                y = self._td_targets(lay, arrays, b, online_next)
             # Row g is run g's loss, the mean over its own batch (its first batch_size columns:
             # the padding gets no gradient) as in the single run; the gradients are those of
             # the sum of the runs' losses, so each run gets its own loss's.
-            spans = [n for span in _spans(sizes) for n in span]
             *grads, loss, q, norm = self.kernels.loss_and_grads(
-                online, self.is_transposed, b["obs"], b["action"], y, b["weights"], delta, spans
+                online, self.is_transposed, b["obs"], b["action"], y, b["weights"], delta, lay.spans
             )
             parts.append((where, grads))
             norms.append(norm)
             # |TD errors| for the runs' priorities (uniform replay has none to update).
-            prioritized = any(self.members[r].config.prioritized for r in rows)
-            td = (y - q).abs().cpu().numpy() if prioritized else None
+            td = (y - q).abs().cpu().numpy() if lay.prioritized else None
             for g, (r, value) in enumerate(zip(rows, loss.tolist(), strict=True)):
                 if td is None:
                     done.append((r, value, None, None))
@@ -568,22 +585,24 @@ class _Stack:
         if refreshed and self.table is not None:
             self._refresh_table(sorted(refreshed))
 
-    def _td_targets(self, rows, where, arrays: dict, b: dict, online_next) -> torch.Tensor:
-        """``dqn.td_target`` of a group's batches end to end, (G * width,): from the target
-        table where the stack keeps one, else from the target networks."""
-        flat = {k: b[k].flatten(0, 1) for k in ("reward", "discount", "terminated", "next_mask")}
-        if self.table is None:
-            next_q_target = self.forward(self._take(self.target, where), b["next_obs"])
-        else:  # row r's values of observation k are row r * K + k of the flat table
-            K = self.table.shape[1]
-            slots = self.observation_index(arrays["next_obs"]) + np.array(rows)[:, None] * K
-            slots = torch.from_numpy(slots.reshape(-1)).to(self.device)
+    def _td_targets(self, lay: _Layout, arrays: dict, b: dict, online_next) -> torch.Tensor:
+        """``dqn.td_target`` of a group's batches (G, width): from the target table where the
+        stack keeps one, else from the target networks (td_target works on (batch, actions):
+        the batches go end to end)."""
+        G, width = len(lay.sizes), lay.width
+        if self.table is not None:
+            # Row r's values of observation k are row r * K + k of the flat table.
+            slots = self._tensor(self.observation_index(arrays["next_obs"]) + lay.table_row)
             if online_next is None and arrays["next_mask"].all():
                 # td_target where every next action is allowed (its where and any are then
-                # identities), with max_a Q_target(s', a) from the table's row maxima.
-                next_v = self.table_max.view(-1).index_select(0, slots)
-                return bootstrapped(flat["reward"], flat["discount"], ~flat["terminated"], next_v)
-            next_q_target = self.table.view(-1, self.table.shape[2]).index_select(0, slots)
+                # identities), with max_a Q_target(s', a) from the table's row maxima; the
+                # same elementwise ops on (G, width) as on its flat batch.
+                next_v = self.table_max.view(-1).index_select(0, slots.view(-1)).view(G, width)
+                return bootstrapped(b["reward"], b["discount"], ~b["terminated"], next_v)
+            next_q_target = self.table.view(-1, self.table.shape[2]).index_select(0, slots.view(-1))
+        else:
+            next_q_target = self.forward(self._take(self.target, lay.where), b["next_obs"])
+        flat = {k: b[k].flatten(0, 1) for k in ("reward", "discount", "terminated", "next_mask")}
         return td_target(
             flat["reward"],
             flat["discount"],
@@ -591,7 +610,41 @@ class _Stack:
             flat["next_mask"],
             next_q_target.reshape(-1, next_q_target.shape[-1]),
             None if online_next is None else online_next.flatten(0, 1),
+        ).view(G, width)
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        """``array`` as a tensor on the stack's device (sharing its memory on CPU)."""
+        tensor = torch.from_numpy(array)
+        return tensor if self.device.type == "cpu" else tensor.to(self.device)
+
+    def _layout(self, key: tuple, rows: tuple[int, ...]) -> _Layout:
+        """What a round of group ``key`` on ``rows`` needs that depends on the rows alone,
+        kept for the next round on them (the rounds of a loop iteration repeat)."""
+        sizes = [self.batch_size[r] for r in rows]
+        width = max(sizes)
+        where = self._where(list(rows))
+        depth = self.stores[key][2] if key in self.stores else 0
+        position = self.stores[key][1] if key in self.stores else {}
+        at = np.array([position.get(r, 0) for r in rows], np.int64)
+        K = 0 if self.table is None else self.table.shape[1]
+        lay = _Layout(
+            sizes=sizes,
+            width=width,
+            where=where,
+            # Views of the stacked tensors (which Adam updates in place) stay valid; a gather
+            # is a copy, taken afresh each round.
+            online=self._take(self.online, where) if isinstance(where, slice) else None,
+            at=at,
+            first_slot=at[:, None] * depth,
+            weights=(np.arange(width) < np.array(sizes)[:, None]).astype(np.float32),
+            spans=[n for span in _spans(sizes) for n in span],
+            table_row=np.array(rows, np.int64)[:, None] * K,
+            prioritized=any(self.members[r].config.prioritized for r in rows),
         )
+        if len(self.layouts) > 4096:  # many patterns of active rows: start afresh
+            self.layouts.clear()
+        self.layouts[rows] = lay
+        return lay
 
     def _clips_nothing(self, norms: list[torch.Tensor]) -> bool:
         """Whether every run's ``clip_grad_norm_`` would multiply its gradients by exactly 1:
