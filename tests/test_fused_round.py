@@ -119,3 +119,14 @@ def test_the_extensions_draws_are_numpys():
             expected = own[r].integers(0, n, size=size, dtype=np.int64)
             np.testing.assert_array_equal(got[g, :size], expected)
             assert not got[g, size:].any()
+
+
+def test_the_extensions_draws_refuse_bad_bounds_and_sizes():
+    import numpy as np
+
+    from dronelib.learn.replay import LockstepIntegers
+
+    lockstep = LockstepIntegers([np.random.default_rng(0)], fused_round.fused_lemire_draw)
+    for sizes, bounds in (([4], [0]), ([4], [2**32]), ([0], [5])):
+        with pytest.raises(ValueError, match="bounds must be in"):
+            lockstep.draw([0], sizes, bounds)

@@ -4,6 +4,7 @@
 // stacked_forward + gather + huber_loss + mean (tests/test_fused_round.py checks the bits).
 #include <torch/extension.h>
 
+#include <algorithm>
 #include <vector>
 
 using at::Tensor;
@@ -76,41 +77,60 @@ std::vector<Tensor> loss_and_grads(const std::vector<Tensor>& params,
   return grads;
 }
 
-// LockstepIntegers.draw's arithmetic (dronelib/learn/replay.py): row g's first sizes[g]
-// draws from [0, n[g]) by Lemire's method on generator rows[g]'s words from start[rows[g]]
-// on (words hold 32-bit values in int64), 0 past them. Returns the draws (G, width) and
-// whether row g met a word Lemire's method skips (the caller redoes such rows).
-std::vector<Tensor> lemire_draw(const Tensor& words, const Tensor& start, const Tensor& rows,
-                                const Tensor& sizes, const Tensor& n, int64_t width) {
+// LockstepIntegers.draw (dronelib/learn/replay.py) but for its rare cases: row g's first
+// sizes[g] draws from [0, bounds[g]) by Lemire's method on generator rows[g]'s words
+// words[rows[g], start[rows[g]]:end[rows[g]]] (32-bit values kept in int64), 0 past them.
+// Returns (draws (G, width), skipped (G,) bool) and advances start past the words read, but
+// for the rows that met a word Lemire's method skips (skipped: start untouched, the caller
+// redoes them word by word). Returns an empty draws tensor, touching nothing, if a row has
+// fewer words ahead than width (the caller refills them and calls again).
+std::vector<Tensor> lemire_draw(const Tensor& words, Tensor& start, const Tensor& end,
+                                const std::vector<int64_t>& rows,
+                                const std::vector<int64_t>& sizes,
+                                const std::vector<int64_t>& bounds) {
   TORCH_CHECK(words.dim() == 2 && words.is_contiguous() && words.scalar_type() == at::kLong,
               "words must be a contiguous (generators, words) int64 tensor");
-  for (const Tensor* t : {&start, &rows, &sizes, &n}) {
-    TORCH_CHECK(t->dim() == 1 && t->is_contiguous() && t->scalar_type() == at::kLong,
-                "start, rows, sizes and n must be contiguous 1-d int64 tensors");
+  for (const Tensor* t : {static_cast<const Tensor*>(&start), &end}) {
+    TORCH_CHECK(t->dim() == 1 && t->is_contiguous() && t->scalar_type() == at::kLong &&
+                    t->size(0) == words.size(0),
+                "start and end must be contiguous int64 tensors, one entry per generator");
   }
-  const int64_t G = rows.size(0), stride = words.size(1);
+  const auto G = static_cast<int64_t>(rows.size());
+  TORCH_CHECK_VALUE(G >= 1 && sizes.size() == rows.size() && bounds.size() == rows.size(),
+                    "rows, sizes and bounds must be as long as each other, and not empty");
+  int64_t width = 0;
+  for (int64_t g = 0; g < G; ++g) {
+    TORCH_CHECK_VALUE(bounds[g] >= 1 && bounds[g] < (int64_t{1} << 32) && sizes[g] >= 1,
+                      "bounds must be in [1, 2**32) and sizes >= 1, got bound ", bounds[g],
+                      " and size ", sizes[g]);
+    TORCH_CHECK_VALUE(rows[g] >= 0 && rows[g] < words.size(0), "row ", rows[g],
+                      " is not a generator's");
+    width = std::max(width, sizes[g]);
+  }
+  const int64_t stride = words.size(1);
+  int64_t* st = start.mutable_data_ptr<int64_t>();
+  const int64_t* en = end.const_data_ptr<int64_t>();
+  for (int64_t g = 0; g < G; ++g) {
+    if (st[rows[g]] + width > en[rows[g]]) return {at::empty({0}, words.options())};
+  }
   Tensor out = at::zeros({G, width}, words.options());
   Tensor skipped = at::zeros({G}, words.options().dtype(at::kBool));
   const auto* w = reinterpret_cast<const uint64_t*>(words.const_data_ptr<int64_t>());
-  const int64_t* st = start.const_data_ptr<int64_t>();
-  const int64_t* r = rows.const_data_ptr<int64_t>();
-  const int64_t* sz = sizes.const_data_ptr<int64_t>();
-  const int64_t* bound = n.const_data_ptr<int64_t>();
   int64_t* o = out.mutable_data_ptr<int64_t>();
   bool* skip = skipped.mutable_data_ptr<bool>();
   for (int64_t g = 0; g < G; ++g) {
-    const uint64_t n_g = static_cast<uint64_t>(bound[g]);
-    TORCH_CHECK(n_g >= 1 && n_g < (uint64_t{1} << 32) && sz[g] >= 1 && sz[g] <= width,
-                "bounds must be in [1, 2**32) and sizes in [1, width]");
-    if (n_g == 1) continue;  // zeros, and no word read
-    const uint64_t threshold = ((uint64_t{1} << 32) - n_g) % n_g;
-    const uint64_t* row = w + r[g] * stride + st[r[g]];
-    TORCH_CHECK(st[r[g]] + sz[g] <= stride, "a row has fewer words ahead than it draws");
-    for (int64_t j = 0; j < sz[g]; ++j) {
-      const uint64_t m = row[j] * n_g;
+    const auto n = static_cast<uint64_t>(bounds[g]);
+    if (n == 1) continue;  // zeros, and no word read
+    const uint64_t threshold = ((uint64_t{1} << 32) - n) % n;
+    const uint64_t* row = w + rows[g] * stride + st[rows[g]];
+    for (int64_t j = 0; j < sizes[g]; ++j) {
+      const uint64_t m = row[j] * n;
       skip[g] = skip[g] || (m & 0xFFFFFFFFu) < threshold;
       o[g * width + j] = static_cast<int64_t>(m >> 32);
     }
+  }
+  for (int64_t g = 0; g < G; ++g) {
+    if (!skip[g] && bounds[g] > 1) st[rows[g]] += sizes[g];
   }
   return {out, skipped};
 }

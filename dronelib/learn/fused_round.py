@@ -118,19 +118,21 @@ def fused_loss_and_grads(
     )
 
 
-def fused_lemire_draw(words, start, rows, sizes, n, width) -> tuple[np.ndarray, np.ndarray]:
-    """``replay.LockstepIntegers``'s arithmetic (its ``kernel``) in the extension: the draws
-    (G, width) and which rows met a skipped word, from its uint64 ``words``, int64 ``start``,
-    ``rows`` and ``sizes``, and uint64 bounds ``n``."""
-    out, skipped = _extension().lemire_draw(
+def fused_lemire_draw(words, start, end, rows, sizes, bounds):
+    """A ``replay.LockstepIntegers`` kernel in the extension (its ``kernel`` says what it
+    returns); ``words`` uint64, ``start`` and ``end`` int64 arrays, the others sequences of
+    ints."""
+    result = _extension().lemire_draw(
         torch.from_numpy(words.view(np.int64)),
         torch.from_numpy(start),
-        torch.from_numpy(rows),
-        torch.from_numpy(sizes),
-        torch.from_numpy(n.view(np.int64)),
-        width,
+        torch.from_numpy(end),
+        rows,
+        sizes,
+        bounds,
     )
-    return out.numpy(), skipped.numpy()
+    if len(result) == 1:
+        return None
+    return result[0].numpy(), result[1].numpy()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -526,11 +526,13 @@ class LockstepIntegers:
     CHUNK = 1024  # 64-bit outputs read per refill of a generator's words
 
     def __init__(self, generators, kernel=None):
-        """``kernel``: None, or a function that computes ``draw``'s arithmetic instead of
-        numpy, ``kernel(words, start, rows, sizes, n, width) -> (draws, skipped)`` on this
-        object's ``words`` (uint64), ``start``, the rows and sizes (int64) and the bounds
-        ``n`` (uint64): the draws (len(rows), width) int64 of each row's next words, zero past
-        its size, and whether a row met a skipped word (``fused_round.fused_lemire_draw``)."""
+        """``kernel``: None, or a function that does ``draw``'s common case instead of numpy
+        (``fused_round.fused_lemire_draw``): ``kernel(words, start, end, rows, sizes,
+        bounds)`` on this object's ``words`` (uint64), ``start`` and ``end``, returns None,
+        changing nothing, if a row has fewer words ahead than the widest draw; else the draws
+        (len(rows), max(sizes)) int64, zero past each row's size, and which rows met a skipped
+        word, having advanced ``start`` past the words the other rows read. It raises
+        ValueError for bounds outside [1, 2**32) or sizes below 1."""
         self.kernel = kernel
         if not np.little_endian:  # pragma: no cover
             raise RuntimeError("LockstepIntegers reads PCG64's halves on little-endian CPUs only")
@@ -567,6 +569,15 @@ class LockstepIntegers:
     def draw(self, rows, sizes, bounds) -> np.ndarray:
         """(len(rows), max(sizes)) int64: row g's first ``sizes[g]`` entries are
         ``generators[rows[g]].integers(0, bounds[g], sizes[g])``, the rest 0."""
+        if self.kernel is not None:
+            drawn = self.kernel(self.words, self.start, self.end, rows, sizes, bounds)
+            if drawn is not None:
+                out, skipped = drawn
+                for g in np.flatnonzero(skipped):  # start[rows[g]] is where it was
+                    i, n = int(rows[g]), int(bounds[g])
+                    out[g], read = self._word_by_word(i, int(sizes[g]), n, out.shape[1])
+                    self.start[i] += read
+                return out
         rows = np.asarray(rows, np.int64)
         sizes = np.asarray(sizes, np.int64)
         n = np.asarray(bounds, np.uint64)
@@ -575,14 +586,11 @@ class LockstepIntegers:
         width = int(sizes.max())
         for i in rows[self.start[rows] + width > self.end[rows]]:
             self._refill(int(i), width)
-        if self.kernel is not None:
-            out, skipped = self.kernel(self.words, self.start, rows, sizes, n, width)
-        else:
-            used = np.arange(width) < sizes[:, None]
-            m = self.words[rows[:, None], self.start[rows, None] + np.arange(width)] * n[:, None]
-            # n = 1: every word gives 0 and none is skipped (the threshold is 0); reads none.
-            skipped = (((m & 0xFFFFFFFF) < ((2**32 - n) % n)[:, None]) & used).any(axis=1)
-            out = np.where(used, m >> 32, 0).astype(np.int64)
+        used = np.arange(width) < sizes[:, None]
+        m = self.words[rows[:, None], self.start[rows, None] + np.arange(width)] * n[:, None]
+        # n = 1: every word gives 0 and none is skipped (the threshold is 0); it reads none.
+        skipped = (((m & 0xFFFFFFFF) < ((2**32 - n) % n)[:, None]) & used).any(axis=1)
+        out = np.where(used, m >> 32, 0).astype(np.int64)
         read = np.where(n > 1, sizes, 0)
         for g in np.flatnonzero(skipped):
             out[g], read[g] = self._word_by_word(int(rows[g]), int(sizes[g]), int(n[g]), width)

@@ -298,7 +298,7 @@ class _Layout:
     width: int
     where: slice | torch.Tensor
     online: list[torch.Tensor] | None
-    at: np.ndarray
+    positions: list[int]
     first_slot: np.ndarray
     weights: np.ndarray
     spans: list[int]
@@ -513,7 +513,7 @@ class _Stack:
                 # Padding: slot 0 of the run's own buffer (a real transition), weight 0.
                 if lockstep is not None:
                     bounds = [len(self.members[r].replay) for r in rows]
-                    indices = lockstep.draw(lay.at, sizes, bounds)
+                    indices = lockstep.draw(lay.positions, sizes, bounds)
                     weights = lay.weights
                     samples = None  # uniform: no priorities to update
                 else:
@@ -625,7 +625,7 @@ class _Stack:
         where = self._where(list(rows))
         depth = self.stores[key][2] if key in self.stores else 0
         position = self.stores[key][1] if key in self.stores else {}
-        at = np.array([position.get(r, 0) for r in rows], np.int64)
+        positions = [position.get(r, 0) for r in rows]
         K = 0 if self.table is None else self.table.shape[1]
         lay = _Layout(
             sizes=sizes,
@@ -634,8 +634,8 @@ class _Stack:
             # Views of the stacked tensors (which Adam updates in place) stay valid; a gather
             # is a copy, taken afresh each round.
             online=self._take(self.online, where) if isinstance(where, slice) else None,
-            at=at,
-            first_slot=at[:, None] * depth,
+            positions=positions,
+            first_slot=np.array(positions, np.int64)[:, None] * depth,
             weights=(np.arange(width) < np.array(sizes)[:, None]).astype(np.float32),
             spans=[n for span in _spans(sizes) for n in span],
             table_row=np.array(rows, np.int64)[:, None] * K,
