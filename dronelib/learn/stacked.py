@@ -25,6 +25,12 @@ sizes; relabeling tasks work). What ``train_stacked`` does not offer, as ``dqn.t
 log_dir (log files and checkpoints, so ``checkpoint_every`` is unused, as in ``dqn.train``
 without a log_dir), resume, ``init_state``, ``stop_when`` and ``stop_after_env_steps``.
 
+A round's forward, losses, gradients and clipping norm are one call (``fused_round``): a C++
+extension that torch compiles on first use, running the ATen ops autograd's backward runs, in
+its order and layouts, or autograd itself where the extension cannot build (no compiler or
+ninja; a warning says so). Both give the same bits; ``tests/test_stacked.py`` runs every test
+with each.
+
 Exactness: on CPU a stack reproduces ``dqn.train`` of each of its configs bit for bit (same
 final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``) wherever MKL
 runs the stack's gemms with the rounding of F.linear's. That held for every test on the
@@ -119,14 +125,33 @@ run-gradient-steps per second), so that share was mostly the profiler's own. Wha
 ``bmm``: the backward is about a quarter of a round), fused Adam (about a tenth) and the many
 small ops of a round, each 20-150 us on this machine. A
 hand-written backward (no autograd) and a sparse first layer (the input is one-hot) were both
-tried, and neither was faster. Nor is giving up bit-identity the lever it looked like
+tried in Python, and neither was faster. Nor is giving up bit-identity the lever it looked like
 (``benchmarks/stacked_inexact.py``, 2026-12-18, alternated A/B, hidden (64, 64), 36 runs):
 norms over the W^T memory, without the copies, gave +2%, +4% and +4%; every tensor in one Adam
 call (the output bias too) -6%, +12% and -2%, within this machine's noise; ``torch.compile`` of
 a round's forward, TD target and loss (inductor, gcc; with their backward) took 2.2-2.7 ms
 against 2.2-2.8 ms eager in three runs, as the gemms stay library calls. At R = 1 the stack
-is 0.88-1.05x a single run (the lockstep draw's array operations cost more than one numpy
+was 0.88-1.05x a single run (the lockstep draw's array operations cost more than one numpy
 call).
+
+The hand-written backward in C++ (``fused_round``, 2026-12-19, late; the same AMD EPYC, single
+thread, the same weights bit for bit) is what moved (64, 64). A round of 18 runs at batch 32,
+forward to gradients: 446 us against autograd's 621 (a microbenchmark, 2000 calls); of the
+C++ call's time the eight gemms are about three quarters (torch.profiler: bmm 58 us and
+baddbmm 56 us a call). Whole stacks (36 runs of notebook 02's grid, 600 env steps, alternated):
+17979 and 15312 run-gradient-steps per second against autograd's 13163 and 13104; with the
+lockstep draw's arithmetic in C++ (``LockstepIntegers``' kernel: 37 to 21 us a draw of 18
+runs) and Adam's call lists planned once per pattern of active rows, 15615 and 14286 against
+10060 and 9867 in a slower hour; then each group's per-rows layout kept across rounds. By
+wrapped timers a round then took about 950 us: the C++ call 565, fused Adam 117 (its kernel
+about 76), the draw 60, the TD targets 49, acting 78 (its share of a loop iteration). Tried
+and left out: gathering the batches in C++ (row copies: 31 us against numpy's 19.5 for the
+seven takes), one forward per batch size instead of padding (455 against 478 us, but the
+gradients then need a cat: no gain), and rounds in chunks of 6 or 9 runs to keep their
+tensors in L2 (10600-13700 against 14100-16600: the calls' fixed costs win).
+``benchmarks/stacked_dqn.py`` then: 19.89x (hidden (16, 16)), 17.31x (32, 32) and 11.33x
+(64, 64) at R = 36 (one at a time 1812-1949), 2.58-2.83x at R = 1; three repeats of
+``--hidden 64 --runs 36``: 10.43x, 12.00x, 10.49x.
 """
 
 from __future__ import annotations
