@@ -7,11 +7,13 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
 from dronelib.learn import fused_round
 from dronelib.learn.dqn import QNetwork
+from dronelib.learn.replay import LockstepIntegers
 from dronelib.learn.stacked import stack_networks
 
 
@@ -101,10 +103,6 @@ def test_a_failed_build_falls_back_to_autograd_with_a_warning(tmp_path):
 
 
 def test_the_extensions_draws_are_numpys():
-    import numpy as np
-
-    from dronelib.learn.replay import LockstepIntegers
-
     def generators():
         return [np.random.default_rng(seed) for seed in range(6)]
 
@@ -122,10 +120,6 @@ def test_the_extensions_draws_are_numpys():
 
 
 def test_the_extensions_draws_refuse_bad_bounds_and_sizes():
-    import numpy as np
-
-    from dronelib.learn.replay import LockstepIntegers
-
     lockstep = LockstepIntegers([np.random.default_rng(0)], fused_round.fused_lemire_draw)
     for sizes, bounds in (([4], [0]), ([4], [2**32]), ([0], [5])):
         with pytest.raises(ValueError, match="bounds must be in"):

@@ -5,16 +5,18 @@ autograd engine between the ops.
 ``loss_and_grads`` is the reference: autograd's backward of ``stacked_forward`` + gather +
 ``huber_loss`` + the per-run means. ``fused_loss_and_grads`` is the same computation in
 ``fused_round.cpp``, a C++ extension torch compiles on first use (``torch.utils.cpp_extension``:
-a C++ compiler and ninja; about 20 s, once per torch version, into ``build/torch_extensions``
-or ``$TORCH_EXTENSIONS_DIR``). It calls the same ATen ops autograd's backward does, in the same
-order and layouts, so its losses and gradients are the reference's bit for bit
+a C++ compiler and ninja; about 20 s, once per torch version, under ``build/torch_extensions``
+or ``$TORCH_EXTENSIONS_DIR/torch_extensions``). It calls the same ATen ops autograd's
+backward does, in the same order and layouts, so its losses and gradients are the reference's
+bit for bit
 (``tests/test_fused_round.py``); what it saves is the ~5-10 us of Python and dispatch around
 each of a round's ~30 ops and the autograd graph (a round of 18 runs of hidden (64, 64) at
 batch 32: 446 against 621 us, single thread, 2026-12-19).
 
-``loss_and_grads_fn()`` is the one the stack uses: the extension where it builds, else the
-reference with one warning that names the reason (the results are the same either way, only
-slower). ``DRONELIB_FUSED_ROUND=0`` turns the extension off.
+The extension also runs ``replay.LockstepIntegers``' draws (``fused_lemire_draw``, its
+``kernel``). ``kernels()`` says which the stack uses: ``FUSED`` where the extension builds,
+else ``REFERENCE`` (numpy and autograd) with one warning that names the reason (the results
+are the same either way, only slower). ``DRONELIB_FUSED_ROUND=0`` turns the extension off.
 """
 
 from __future__ import annotations
