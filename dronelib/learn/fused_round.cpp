@@ -77,7 +77,7 @@ std::vector<Tensor> loss_and_grads(const std::vector<Tensor>& params,
   return grads;
 }
 
-// LockstepIntegers.draw (dronelib/learn/replay.py) but for its rare cases: row g's first
+// LockstepIntegers.draw (dronelib/learn/replay.py) except for its rare cases: row g's first
 // sizes[g] draws from [0, bounds[g]) by Lemire's method on generator rows[g]'s words
 // words[rows[g], start[rows[g]]:end[rows[g]]] (32-bit values kept in int64), 0 past them.
 // Returns (draws (G, width), skipped (G,) bool) and advances start past the words read, but

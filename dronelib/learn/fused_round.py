@@ -145,12 +145,10 @@ class RoundKernels:
     """``loss_and_grads``'s signature and results."""
     lemire_draw: Callable | None
     """A ``LockstepIntegers`` kernel, or None for its own numpy arithmetic."""
-    fused: bool
-    """Whether these are the extension's."""
 
 
-REFERENCE = RoundKernels(loss_and_grads, None, fused=False)
-FUSED = RoundKernels(fused_loss_and_grads, fused_lemire_draw, fused=True)
+REFERENCE = RoundKernels(loss_and_grads, None)
+FUSED = RoundKernels(fused_loss_and_grads, fused_lemire_draw)
 
 
 @functools.cache

@@ -369,8 +369,8 @@ class _Stack:
         self.ordered = {i: self.online[i].mT.contiguous() for i in self.transposed}  # scratch
         self.forward = functools.partial(stacked_forward, transposed=self.transposed)
         self.is_transposed = [i in self.transposed for i in range(len(self.online))]
-        # A round's draws, gathers, forward, losses and gradients: the C++ extension's, or
-        # numpy's and autograd's (the same bits).
+        # A round's draws, forward, losses and gradients: the C++ extension's, or numpy's and
+        # autograd's (the same bits).
         self.kernels = kernels()
         self.target = [p.clone() for p in self.online]
         # Adam's state as torch keeps it (exp_avg and exp_avg_sq like the parameter, a step
@@ -392,7 +392,6 @@ class _Stack:
         # the other tensors (the output bias: n_actions values) go per run.
         self.state = (self.online, self.grad, self.exp_avg, self.exp_avg_sq)
         self.aligned = [p[0].numel() % ALIGN == 0 for p in self.online]
-        self.adam_args: dict[tuple[int, int], tuple[list, ...]] = {}  # (start, stop) -> lists
         self.adam_plans: dict[tuple, list] = {}  # a round's pattern -> its calls (_adam_plan)
         self.layouts: dict[tuple[int, ...], _Layout] = {}  # a group's active rows -> _Layout
         self.lr = [m.config.lr for m in self.members]
@@ -740,19 +739,17 @@ class _Stack:
         _fused_adam_ call: each aligned tensor's rows as one slice (the runs are in step,
         so row ``start``'s step count is theirs), each other tensor per run; and the aligned
         tensors' (position in the lists, tensor index)."""
-        if (start, stop) not in self.adam_args:
-            lists: tuple[list, ...] = ([], [], [], [], [])
-            slots = []
-            for i, aligned in enumerate(self.aligned):
-                runs = [slice(start, stop)] if aligned else list(range(start, stop))
-                for run in runs:
-                    if aligned:
-                        slots.append((len(lists[0]), i))
-                    for out, tensors in zip(lists[:4], self.state, strict=True):
-                        out.append(tensors[i][run])
-                    lists[4].append(self.step[start if aligned else run])
-            self.adam_args[(start, stop)] = (lists, slots)
-        return self.adam_args[(start, stop)]
+        lists: tuple[list, ...] = ([], [], [], [], [])
+        slots = []
+        for i, aligned in enumerate(self.aligned):
+            runs = [slice(start, stop)] if aligned else list(range(start, stop))
+            for run in runs:
+                if aligned:
+                    slots.append((len(lists[0]), i))
+                for out, tensors in zip(lists[:4], self.state, strict=True):
+                    out.append(tensors[i][run])
+                lists[4].append(self.step[start if aligned else run])
+        return lists, slots
 
     def _adam_plan(self, active: list[int], taken: list[int]) -> list[tuple]:
         """The fused Adam calls of a round on rows ``active`` whose Adam steps so far are
