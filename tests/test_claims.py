@@ -741,20 +741,36 @@ def test_results_04_correction(results_dir):
         return (entry["mean"], *entry["ci95"])
 
     def curve_at(key, x):
+        """The corrected ratio at x: each seed's exact decomposition plus its paired gain."""
         curve = metrics["curves"][key]
         if min(xs[-1] for xs in curve["bellman_updates"]) < x:
             return None
+        exact = settings[key]["decomposition"]["exact_ratio"]["values"]
         values = [
-            float(np.interp(x, xs, ys))
-            for xs, ys in zip(curve["bellman_updates"], curve["ratio_to_optimum"], strict=True)
+            e + float(np.interp(x, xs, ys)) - ys[0]
+            for e, xs, ys in zip(
+                exact, curve["bellman_updates"], curve["ratio_to_optimum"], strict=True
+            )
         ]
         return mean_ci95(values)
+
+    labels = {"_oracle": "exact Q* (oracle)", "_ppo": "PPO's Q^pi"}
+
+    def others(prefix):
+        return {
+            label: (
+                triple(settings[prefix + s]["corrected_ratio"]),
+                triple(settings[prefix + s]["gain"]),
+            )
+            for s, label in labels.items()
+            if prefix + s in settings
+        }
 
     n_seeds = len(data["seeds"])
     v = claims.c4_verdict(
         ratios={
             1: mean_ci95(base["exact_ratio"]["values"]),
-            **{n: triple(settings[f"5x5_n{n}"]["final_ratio"]) for n in (2, 3, 4)},
+            **{n: triple(settings[f"5x5_n{n}"]["corrected_ratio"]) for n in (2, 3, 4)},
         },
         decomposition={
             n: triple(settings[f"5x5_n{n}"]["decomposition"]["exact_ratio"]) for n in (2, 3, 4)
@@ -765,27 +781,34 @@ def test_results_04_correction(results_dir):
             1: base["bellman_updates"],
             **{n: settings[f"5x5_n{n}"]["bellman_updates"] for n in (2, 3, 4)},
         },
+        other_bases={
+            f"{n} drones, {label}": value
+            for n in (2, 3, 4)
+            for label, value in others(f"5x5_n{n}").items()
+        },
     )
     assert_same(v, recorded["C4"])
     three = settings["10x10_n3"]
     v = claims.c6_verdict(
         correction_at_paper=curve_at("10x10_n3", 2e6),
-        correction_final=triple(three["final_ratio"]),
+        correction_final=triple(three["corrected_ratio"]),
         joint_final=triple(settings["10x10_n3_joint"]["final_ratio"]),
         gain=triple(three["gain"]),
         decomposition=three["decomposition"]["exact_ratio"]["mean"],
         budget=three["bellman_updates"],
         n_seeds=n_seeds,
+        other_bases=others("10x10_n3"),
     )
     assert_same(v, recorded["C6"])
     five = settings["10x10_n5"]
     v = claims.c7_verdict(
         correction_at_paper=curve_at("10x10_n5", 3.5e7),
-        correction_final=triple(five["final_ratio"]),
+        correction_final=triple(five["corrected_ratio"]),
         gain=triple(five["gain"]),
         decomposition=five["decomposition"]["exact_ratio"]["mean"],
         budget=five["bellman_updates"],
         n_seeds=n_seeds,
+        other_bases=others("10x10_n5"),
     )
     assert_same(v, recorded["C7"])
 

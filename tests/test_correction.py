@@ -24,9 +24,11 @@ from dronelib.learn.correction import (
     correction_network,
     done_drones,
     joint_q,
+    network_factory,
     train_correction,
 )
 from dronelib.learn.dqn import QNetwork
+from dronelib.learn.exact_q import TabularQ
 from dronelib.learn.policy import JointQPolicy, QPolicy
 from dronelib.learn.tasks import DeliveryTask, joint_action_digits, joint_action_mask
 from dronelib.solve.single_drone import SingleDroneModel
@@ -340,8 +342,9 @@ def test_decomposed_network_is_the_drones_own_greedy_policy_on_a_training_task()
     np.testing.assert_array_equal(joint_action_digits(3)[greedy], own)
 
 
-def test_default_learner_is_the_papers_dqn_with_per():
+def test_default_learner_is_the_papers_dqn_with_unbiased_per():
     assert CORRECTION_DQN.prioritized and CORRECTION_DQN.double_dqn
+    assert CORRECTION_DQN.per_beta0 == 1.0
 
 
 def test_correction_explorer_builds_and_steps():
@@ -364,3 +367,125 @@ def test_correction_explorer_builds_and_steps():
     assert c["seed"].value == 2 and c["image"].value
     with pytest.raises(ValueError, match="policies"):
         widgets.correction_explorer({}, cfg)
+
+
+# ------------------------------------------------------------- the L2 penalty on delta
+def test_penalty_is_l2_of_delta_outputs_from_the_same_pass():
+    cfg = DeliveryConfig("delivery_5x5", n_agents=2)
+    _, decomposed, _ = corrected(cfg, "onehot")
+    g = cfg.grid
+    delta = QNetwork(2 * obs_size("onehot", g.width, g.height, cfg.f_max), 25, (8,))
+    net = CorrectedQ(decomposed, delta, weight=0.5, delta_l2=3.0)
+    obs = torch.from_numpy(DeliveryTask(cfg, 16, seed=2, obs="onehot").observe())
+    q, penalty = net.q_and_penalty(obs)
+    torch.testing.assert_close(q, net(obs))
+    torch.testing.assert_close(penalty, 3.0 * delta(obs).square().mean())
+    assert CorrectedQ(decomposed, delta).q_and_penalty(obs)[1] is None
+    with pytest.raises(ValueError, match="delta_l2"):
+        CorrectedQ(decomposed, delta, delta_l2=-1.0)
+    with pytest.raises(ValueError, match="delta_l2"):
+        CorrectionConfig(delta_l2=float("inf"))
+
+
+def test_the_penalty_keeps_delta_small_in_training():
+    """The same run with and without a large penalty: the penalised delta stays near 0."""
+
+    def delta_size(l2):
+        cfg = CorrectionConfig("delivery_5x5", n_agents=2, obs="onehot", eval_tasks=8, delta_l2=l2)
+        cfg = cfg.with_(
+            dqn=dict(total_env_steps=2048, num_envs=16, learning_starts=64, hidden=(16,), lr=1e-3)
+        )
+        single = single_network(cfg.delivery().with_(n_agents=1), "onehot")
+        out = train_correction(cfg, single)
+        build = network_factory(cfg, single)
+        net = build(2 * obs_size("onehot", 5, 5, 5), 25)
+        net.load_state_dict(out["state_dict"])
+        obs = torch.from_numpy(DeliveryTask(cfg.delivery(), 64, seed=9, obs="onehot").observe())
+        with torch.no_grad():
+            return float(net.delta(obs).abs().mean())
+
+    assert delta_size(100.0) < 0.2 * delta_size(0.0)
+
+
+# -------------------------------------------------------------------- the oracle test
+@pytest.mark.parametrize(("n_agents", "env_steps"), [(2, 12_000), (3, 8_000)])
+def test_a_correction_keeps_an_exact_base(n_agents, env_steps):
+    """The oracle test: on the exact single-drone Q*, the decomposition is the joint optimum;
+    the study's correction trained on top of it (its learner and L2 coefficient) must stay
+    within 0.02 of it. The corrected ratio is the decomposition's exact ratio plus the paired
+    rollout gain on 500 fixed tasks (a coupled joint policy has no exact evaluator here)."""
+    cfg = CorrectionConfig("delivery_5x5", n_agents=n_agents, eval_tasks=500)
+    cfg = cfg.with_(
+        dqn=dict(total_env_steps=env_steps, learning_starts=2_000, eval_every=env_steps // 2)
+    )
+    out = train_correction(cfg, TabularQ.optimal(cfg.delivery(), cfg.obs))
+    exact = out["decomposition"]["exact_ratio_to_optimum"]
+    assert exact == pytest.approx(1.0, abs=1e-4)
+    gain = out["final"]["ratio_to_optimum"] - out["log"][0]["ratio_to_optimum"]
+    assert out["final"]["bellman_updates"] >= 90_000
+    assert exact + gain >= 0.98, (exact, gain)
+
+
+# ------------------------------------------------------------ notebook 04's settings
+def test_run_configs_name_their_base():
+    from dronelib.study.correction import BASE_SEEDS, CorrectionRunConfig
+
+    cfg = CorrectionConfig("delivery_5x5", n_agents=2)
+    run = CorrectionRunConfig(cfg, "m/dqn_seed{seed}.pt", "dqn")
+    assert run.base_path(BASE_SEEDS + 1).name == "dqn_seed1.pt"
+    assert isinstance(CorrectionRunConfig(cfg, None, "exact").single(7), TabularQ)
+    with pytest.raises(ValueError, match="base_kind"):
+        CorrectionRunConfig(cfg, "m/{seed}.pt", "sarsa")
+    with pytest.raises(ValueError, match="base"):
+        CorrectionRunConfig(cfg, "m/{seed}.pt", "exact")
+    with pytest.raises(ValueError, match="base"):
+        CorrectionRunConfig(cfg, None, "dqn")
+    with pytest.raises(FileNotFoundError, match="notebook 05"):
+        CorrectionRunConfig(cfg, "missing/{seed}.pt", "ppo").single(0)
+
+
+def test_settings_put_an_oracle_beside_every_real_base(tmp_path):
+    from dronelib.study.correction import settings
+    from dronelib.study.profiles import sizes
+
+    found = {s.key: s for s in settings(sizes("04_correction", "smoke"), tmp_path, tmp_path, 2.5)}
+    for key, s in found.items():
+        if s.run.correction.method == "correction" and s.run.base_kind != "exact":
+            if "lr" not in key:
+                stem = key.removesuffix("_ppo")
+                assert found[f"{stem}_oracle"].run.base_kind == "exact", key
+            assert s.run.correction.delta_l2 == 2.5
+    assert {"10x10_n3_ppo", "10x10_n5_ppo", "10x10_n3_joint", "5x5_n4_oracle"} <= set(found)
+
+
+def test_the_tuning_record_chooses_the_best_mean_gain_and_the_smaller_on_a_tie():
+    from dronelib.study.correction import (
+        DELTA_L2_SPACE,
+        CorrectionRunConfig,
+        tuning_record,
+    )
+
+    configs = [
+        CorrectionRunConfig(
+            CorrectionConfig("delivery_5x5", n_agents=3, delta_l2=l2), None, "exact"
+        )
+        for l2 in DELTA_L2_SPACE
+    ]
+    gains = {0.0: -0.3, 0.1: -0.1, 1.0: 0.02, 10.0: 0.02, 100.0: 0.0}
+    rows = [
+        {
+            "config_index": i,
+            "seed": s,
+            "log": [
+                {"ratio_to_optimum": 0.5},
+                {"ratio_to_optimum": 0.5 + gains[c.correction.delta_l2]},
+            ],
+        }
+        for i, c in enumerate(configs)
+        for s in (100, 101)
+    ]
+    record = tuning_record(configs, rows, [100, 101])
+    assert record["chosen"] == {"delta_l2": 1.0}
+    assert record["space"] == {"delta_l2": list(DELTA_L2_SPACE)}
+    assert len(record["trials"]) == 10 and record["tuning_seeds"] == [100, 101]
+    assert record["trials"][0]["score"] == pytest.approx(-0.3)

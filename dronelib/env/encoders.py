@@ -89,6 +89,21 @@ def hot_slots(state: np.ndarray, kind: str, width: int, height: int, f_max: int)
     return np.concatenate(blocks, axis=-1).astype(np.int64)
 
 
+def decode(obs, kind: str, width: int, height: int, f_max: int) -> np.ndarray:
+    """(..., 7) int64 eq. 16 states of (..., D) observations of encoding ``kind``: the inverse
+    of ``encode`` (a sparse code is read from its first seven blocks, whose hot slot is each
+    field; a block's last slot is the -1 sentinel)."""
+    check_obs(kind)
+    obs = np.asarray(obs)
+    if kind == "raw":
+        return np.rint(obs).astype(np.int64)
+    sizes = onehot_sizes(width, height, f_max)
+    bounds = np.concatenate([[0], np.cumsum(sizes)])
+    fields = [obs[..., a:b].argmax(axis=-1) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    state = np.stack(fields, axis=-1).astype(np.int64)
+    return np.where(state == sizes - 1, np.where(np.arange(7) >= 3, -1, state), state)
+
+
 def _scatter(slots: np.ndarray, size: int) -> np.ndarray:
     lead = slots.shape[:-1]
     out = np.zeros((int(np.prod(lead, dtype=np.int64)), size), np.float32)

@@ -13,10 +13,34 @@ The method, for n drones that each carry their own packet:
   (eq. 26). ``delta`` is an MLP over the joint observation with one output per joint action; its
   last layer starts at zero, so at step 0 the greedy policy is exactly the decomposed one.
 - **Training** (``train_correction``): ``learn.dqn.train`` on the joint task, DQN with
-  prioritized replay (eqs. 27-34). The target uses the full ``Q``; only ``delta``'s parameters
-  require a gradient, so only they learn; invalid joint actions (any drone's mask) are masked when
-  acting and in the target's max (``learn.dqn``). ``method="joint"`` trains a plain
-  ``QNetwork`` on the same joint task from scratch: the baseline of the paper's Fig. 12b.
+  prioritized replay (eqs. 27-34). The target is ``r + gamma * Q(s', a')`` with the full
+  ``Q = Q_lo + weight * delta`` of the target network (``a'`` its online argmax, double DQN), so
+  what delta has to learn is the frozen decomposition's own Bellman residual. Only ``delta``'s
+  parameters require a gradient; invalid joint actions (any drone's mask) are masked when acting
+  and in the target's max (``learn.dqn``). ``method="joint"`` trains a plain ``QNetwork`` on the
+  same joint task from scratch: the baseline of the paper's Fig. 12b.
+
+Choices, against Bouton et al. (AAMAS 2018) and their DeepCorrections.jl
+    - **Delta is regularised.** Their loss is DQN's plain Huber TD loss on
+      ``q_lo + q_corr`` (their additive correction takes a weight but does not use it), with
+      PER at beta 0.4; their perfect-``Q_lo`` test (value iteration's Q on a grid world) asserts
+      only a mean return >= 0. Here the TD residual of the joint transitions
+      (sd about 0.2 with an exact base, from the 20% drift outcomes) is far larger than the
+      gaps between a drone's best and second-best move (median 0.035), so an unpenalised
+      delta drifts and flips greedy joint actions even on an exact base. An L2 penalty on
+      delta's outputs (``delta_l2``, ``CorrectedQ``) keeps delta at 0 unless the TD error asks
+      for more; notebook 04 chooses its coefficient by an ablation on tuning seeds and shows
+      the oracle (an exact base) beside every real base.
+    - **PER with beta = 1 from the start.** With beta < 1 the largest TD errors, the drift
+      outcomes, which are negative, are over-weighted: delta at the greedy actions drifts below
+      0, and the rows of joint actions never tried (still 0) win the argmax. Full importance
+      weights remove that bias and keep the paper's prioritized replay.
+    - **Weight 1 and lr 1e-5.** With Adam, weight and lr are not interchangeable: Adam strips
+      the gradient's scale, so the hidden layers move at about lr whatever the weight; a small
+      weight with their lr 1e-4 collapses fastest here. Notebook 04 keeps an lr 1e-4 curve as
+      an ablation.
+    - **The last network is scored**, not the best evaluated one (they keep the best): the
+      evaluation tasks would otherwise choose the model they score.
 
 Why it can only repair: the drones do not interact and rewards add up, so for fixed tasks the
 exact joint ``Q*`` is exactly ``sum_i Q_i*``; the sum fusion is exact when each ``Q_i`` is. What
@@ -28,18 +52,26 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
-from dronelib.common.checks import check_choice, check_finite, check_int, check_type
+from dronelib.common.checks import (
+    check_choice,
+    check_finite,
+    check_float,
+    check_int,
+    check_type,
+)
 from dronelib.common.io import to_jsonable
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import check_obs, obs_size, onehot_sizes
 from dronelib.env.moves import N_ACTIONS
 from dronelib.learn.dqn import DQNConfig, QNetwork, train
+from dronelib.learn.exact_q import TabularQ
 from dronelib.learn.policy import JointQPolicy, QPolicy, greedy_policy_values
 from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
@@ -168,20 +200,38 @@ def correction_network(obs_dim: int, n_actions: int, hidden: tuple[int, ...]) ->
 
 
 class CorrectedQ(nn.Module):
-    """``Q(s, a) = Q_lo(s, a) + weight * delta(s, a)`` (eq. 26); only ``delta`` learns."""
+    """``Q(s, a) = Q_lo(s, a) + weight * delta(s, a)`` (eq. 26); only ``delta`` learns.
 
-    def __init__(self, decomposed: DecomposedQ, delta: nn.Module, weight: float = 1.0):
+    ``delta_l2`` > 0 adds ``delta_l2 * mean(delta(s, .)**2)`` over the batch's joint actions to
+    the TD loss (``q_and_penalty``, which ``learn.dqn`` calls when a network has it): delta
+    stays at 0 wherever the data does not ask for more, so the decomposition is kept unless the
+    TD error says otherwise.
+    """
+
+    def __init__(
+        self, decomposed: DecomposedQ, delta: nn.Module, weight: float = 1.0, delta_l2=0.0
+    ):
         super().__init__()
         check_type("decomposed", decomposed, DecomposedQ)
         check_type("delta", delta, nn.Module)
         self.decomposed = decomposed
         self.delta = delta
         self.weight = check_finite("weight", weight)
+        self.delta_l2 = check_finite("delta_l2", check_float("delta_l2", delta_l2, 0, math.inf))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
             low = self.decomposed(obs)
         return low + self.weight * self.delta(obs)
+
+    def q_and_penalty(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``forward(obs)`` and the L2 penalty on delta's outputs (None when ``delta_l2`` is 0),
+        from one pass through delta."""
+        with torch.no_grad():
+            low = self.decomposed(obs)
+        delta = self.delta(obs)
+        penalty = self.delta_l2 * delta.square().mean() if self.delta_l2 > 0 else None
+        return low + self.weight * delta, penalty
 
 
 # ------------------------------------------------------------------------------ training
@@ -199,23 +249,25 @@ CORRECTION_DQN = DQNConfig(
     double_dqn=True,
     prioritized=True,
     per_alpha=0.6,
+    per_beta0=1.0,
     eps_start=0.1,
     eps_end=0.02,
     eps_decay_fraction=0.3,
     eval_every=20_000,
     eval_episodes=0,
 )
-"""The learner of the correction: DQN + PER with little exploration, since the decomposition is a
-good policy to start from, and lr 1e-5. DeepCorrections.jl uses 1e-4, ten times smaller than
-from scratch; here 1e-4 made the greedy policy collapse within the first ~1e5 Bellman updates
-(on 5x5 with 2 drones from 0.89 of the optimum to about 0.5; notebook 04 shows it as an
-ablation): Adam moves every weight of delta by about lr per step whatever the gradient's size,
-which soon outweighs the small gaps between the decomposed Q-values of the moves. The joint
-baseline uses ``JOINT_DQN``."""
+"""The learner of the correction (module docstring, "Choices"): double DQN with prioritized
+replay whose importance weights are full from the start (beta = 1), little exploration, since
+the decomposition is a good policy to start from, and lr 1e-5. The joint baseline uses
+``JOINT_DQN``."""
 
-JOINT_DQN = dataclasses.replace(CORRECTION_DQN, lr=5e-4, eps_start=1.0, eps_end=0.05)
-"""The joint DQN+PER baseline from scratch: the same budget, a from-scratch learning rate and
-full exploration."""
+DELTA_L2 = 1.0
+"""The default L2 coefficient on delta's outputs; notebook 04 chooses the one it reports by an
+ablation on tuning seeds (``study.correction.DELTA_L2_SPACE``)."""
+
+JOINT_DQN = dataclasses.replace(CORRECTION_DQN, lr=5e-4, eps_start=1.0, eps_end=0.05, per_beta0=0.4)
+"""The joint DQN+PER baseline from scratch: the same budget, a from-scratch learning rate, full
+exploration and PER's usual annealed beta."""
 
 
 @dataclass(frozen=True)
@@ -233,6 +285,8 @@ class CorrectionConfig:
     """Utility fusion of the decomposition (``FUSIONS``)."""
     weight: float = 1.0
     """Weight of the correction in ``Q = Q_lo + weight * delta``."""
+    delta_l2: float = DELTA_L2
+    """Coefficient of the L2 penalty on delta's outputs (``CorrectedQ``; 0: none)."""
     obs: str = "relative"
     """Observation encoding of each drone (the single-drone network's)."""
     dqn: DQNConfig = CORRECTION_DQN
@@ -248,6 +302,8 @@ class CorrectionConfig:
         check_choice("method", self.method, METHODS)
         check_choice("fusion", self.fusion, FUSIONS)
         object.__setattr__(self, "weight", check_finite("weight", self.weight))
+        bounded = check_float("delta_l2", self.delta_l2, 0, math.inf)
+        object.__setattr__(self, "delta_l2", check_finite("delta_l2", bounded))
         check_obs(self.obs)
         check_type("dqn", self.dqn, DQNConfig)
         check_int("eval_tasks", self.eval_tasks, 1)
@@ -266,6 +322,14 @@ class CorrectionConfig:
 
     def to_dict(self) -> dict:
         return to_jsonable(dataclasses.asdict(self))
+
+
+@functools.lru_cache(maxsize=4)
+def evaluation_tasks(delivery: DeliveryConfig, n_tasks: int, seed: int) -> TaskSet:
+    """The fixed joint tasks a run's log rows score on. Their exact optimum is solved once per
+    process: the runs of one sweep worker share them (``TaskSet.rollout`` always starts them
+    afresh, with the same draws)."""
+    return TaskSet(delivery, n_tasks, seed=seed)
 
 
 def decomposition_scores(single: nn.Module, config: CorrectionConfig, tasks: TaskSet) -> dict:
@@ -302,7 +366,7 @@ def network_factory(config: CorrectionConfig, single: nn.Module | None):
         # A copy: freezing it must not touch the caller's network.
         frozen = DecomposedQ(copy.deepcopy(single).cpu(), delivery, config.obs, config.fusion)
         delta = correction_network(obs_dim, n_actions, config.dqn.hidden)
-        return CorrectedQ(frozen, delta, config.weight)
+        return CorrectedQ(frozen, delta, config.weight, config.delta_l2)
 
     return build
 
@@ -325,15 +389,23 @@ def train_correction(
         check_type("single", single, nn.Module)
         g = delivery.grid
         expected = obs_size(config.obs, g.width, g.height, delivery.f_max)
-        first = next(m for m in single.modules() if isinstance(m, nn.Linear))
-        last = [m for m in single.modules() if isinstance(m, nn.Linear)][-1]
-        if first.in_features != expected or last.out_features != N_ACTIONS:
+        if isinstance(single, TabularQ):
+            if single.obs_dim != expected:
+                raise ValueError(
+                    f"single is a TabularQ of {single.obs_dim}-float {single.obs!r} "
+                    f"observations; this run needs {config.obs!r} ones ({expected} floats on "
+                    f"{g.width}x{g.height})"
+                )
+        elif (linear := [m for m in single.modules() if isinstance(m, nn.Linear)]) and (
+            linear[0].in_features != expected or linear[-1].out_features != N_ACTIONS
+        ):
+            first, last = linear[0], linear[-1]
             raise ValueError(
                 f"single must map one drone's {config.obs!r} observation ({expected} floats on "
                 f"{g.width}x{g.height}) to {N_ACTIONS} Q-values, got {first.in_features} -> "
                 f"{last.out_features}"
             )
-    tasks = TaskSet(delivery, config.eval_tasks, seed=config.eval_seed)
+    tasks = evaluation_tasks(delivery, config.eval_tasks, config.eval_seed)
 
     def eval_fn(q_network):
         scores = tasks.evaluate(JointQPolicy(q_network, delivery, config.obs), optimal=False)

@@ -518,7 +518,11 @@ class _Run(RunData):
         b = {
             k: torch.from_numpy(np.ascontiguousarray(v)).to(self.device) for k, v in sample.items()
         }
-        q = self.q(b["obs"]).gather(1, b["action"][:, None])[:, 0]
+        # A network may add a regularizer of its own outputs to the loss (deep correction's
+        # L2 on delta): ``q_and_penalty(obs) -> (Q, penalty or None)``.
+        penalized = getattr(self.q, "q_and_penalty", None)
+        q_all, penalty = penalized(b["obs"]) if penalized else (self.q(b["obs"]), None)
+        q = q_all.gather(1, b["action"][:, None])[:, 0]
         with torch.no_grad():
             online_next = self.q(b["next_obs"]) if cfg.double_dqn else None
             y = td_target(
@@ -531,6 +535,8 @@ class _Run(RunData):
             )
         # PER importance weights scale each transition's loss (all ones for uniform replay).
         loss = (b["weights"] * F.huber_loss(q, y, reduction="none", delta=cfg.huber_delta)).mean()
+        if penalty is not None:
+            loss = loss + penalty
         value = loss.item()
         if not math.isfinite(value):
             raise FloatingPointError(

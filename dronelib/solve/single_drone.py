@@ -147,9 +147,12 @@ class SingleDroneModel:
         values = np.stack([v0, v1[:, carry_of_task]]).reshape(2, f_max + 1, n_cells, n_tasks)
         return values.transpose(3, 0, 1, 2)
 
-    def optimal(self, packets, destinations, with_policy: bool = False) -> SingleAgentSolution:
+    def optimal(
+        self, packets, destinations, with_policy: bool = False, on_start=None
+    ) -> SingleAgentSolution:
         """Optimal values (and with ``with_policy`` an optimal time-dependent policy table) for
-        tasks given as flat cells ``packets[k]``, ``destinations[k]``."""
+        tasks given as flat cells ``packets[k]``, ``destinations[k]``. ``on_start(q0, q1)``,
+        if given, sees the (F, C, 4, K) move values of both phases at t = 0, in task order."""
         cfg = self.config
         packets, dests = _task_cells(packets, destinations, cfg.grid)
         unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
@@ -162,6 +165,8 @@ class SingleDroneModel:
             if policy is not None:
                 policy[t, 0, 1:] = q0.argmax(axis=2) + 1
                 policy[t, 1, 1:] = q1.argmax(axis=2)[..., dest_of_task] + 1
+            if t == 0 and on_start is not None:
+                on_start(q0, q1[..., dest_of_task])
             return q0.max(axis=2), q1.max(axis=2)
 
         values = self._induction(packets, dests, unique_dests, dest_of_task, best)
@@ -169,22 +174,23 @@ class SingleDroneModel:
             policy = np.ascontiguousarray(policy.transpose(4, 0, 1, 2, 3))
         return SingleAgentSolution(cfg, packets, dests, values, policy)
 
-    def q_values(self, packets, destinations) -> np.ndarray:
-        """(K, 2, F, C, 4) optimal Q-values at t = 0 of the four moves from every active
-        (phase, fuel >= 1, cell) of each task: ``q[k, phase, f - 1, c, a - 1]``. The optimum
-        depends on t through the horizon; at t = 0 it is the value of a whole episode ahead."""
-        cfg = self.config
-        packets, dests = _task_cells(packets, destinations, cfg.grid)
-        unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
+    def q_values(self, packets, destinations, table=None) -> np.ndarray:
+        """(K, 2, F, C, 4) Q-values at t = 0 of the four moves from every active
+        (phase, fuel >= 1, cell) of each task: ``q[k, phase, f - 1, c, a - 1]``, of the optimal
+        policy, or with ``table`` (``evaluate``'s format) of that policy: the move's expected
+        return when the policy is followed afterwards. The optimum depends on t through the
+        horizon; at t = 0 it is the value of a whole episode ahead."""
         first: dict = {}
 
-        def best(t, q0, q1):
-            if t == 0:
-                first["q"] = np.stack([q0, q1[..., dest_of_task]])  # (2, F, C, 4, K)
-            return q0.max(axis=2), q1.max(axis=2)
+        def at_start(q0, q1):
+            first["q"] = (q0, q1)
 
-        self._induction(packets, dests, unique_dests, dest_of_task, best)
-        return np.ascontiguousarray(first["q"].transpose(4, 0, 1, 2, 3))
+        if table is None:
+            self.optimal(packets, destinations, on_start=at_start)
+        else:
+            self.evaluate(packets, destinations, table, on_start=at_start)
+        q0, q1 = first["q"]  # (F, C, 4, K) and (F, C, 4, K) in task order
+        return np.ascontiguousarray(np.stack([q0, q1]).transpose(4, 0, 1, 2, 3))
 
     def uniform_random(self, packets, destinations) -> SingleAgentSolution:
         """The exact values of the uniformly random policy (each of the four moves with
@@ -200,9 +206,10 @@ class SingleDroneModel:
         values = self._induction(packets, dests, unique_dests, dest_of_task, mean)
         return SingleAgentSolution(cfg, packets, dests, values, None)
 
-    def evaluate(self, packets, destinations, table) -> SingleAgentSolution:
+    def evaluate(self, packets, destinations, table, on_start=None) -> SingleAgentSolution:
         """The exact values of the policy ``table`` (module docstring: (K, 2, F+1, C) or
-        (K, T, 2, F+1, C) actions) on tasks given as flat cells."""
+        (K, T, 2, F+1, C) actions) on tasks given as flat cells; ``on_start`` as in
+        ``optimal``."""
         cfg = self.config
         packets, dests = _task_cells(packets, destinations, cfg.grid)
         table = np.asarray(table)
@@ -227,6 +234,8 @@ class SingleDroneModel:
 
         def follow(t, q0, q1):
             m0, m1 = (before[t], carry[t]) if timed else (before, carry)
+            if t == 0 and on_start is not None:
+                on_start(q0, q1[..., carry_of_task.ravel()])
             return (
                 np.take_along_axis(q0, m0, axis=2)[:, :, 0],
                 np.take_along_axis(q1, m1, axis=2)[:, :, 0],

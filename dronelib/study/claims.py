@@ -363,7 +363,24 @@ def _fmt(interval) -> str:
     return f"{interval[0]:.3f} [{interval[1]:.3f}, {interval[2]:.3f}]"
 
 
-def c4_verdict(*, ratios, decomposition, gains, n_seeds, updates) -> Verdict:
+def _other_bases_note(other_bases) -> str:
+    """``; on other bases: <label>: <ratio> (gain <gain>), ...`` for ``other_bases``, a mapping
+    {label: ((mean, lo, hi) ratio, (mean, lo, hi) gain)}; empty for None or {}."""
+    if not other_bases:
+        return ""
+    if not isinstance(other_bases, Mapping):
+        raise ValueError(f"other_bases must map labels to (ratio, gain), got {other_bases!r}")
+    parts = []
+    for label, value in other_bases.items():
+        if not isinstance(value, tuple | list) or len(value) != 2:
+            raise ValueError(f"other_bases[{label!r}] must be (ratio, gain), got {value!r}")
+        ratio = _mean_interval(f"other_bases[{label!r}] ratio", value[0])
+        gain = _mean_interval(f"other_bases[{label!r}] gain", value[1])
+        parts.append(f"{label}: {_fmt(ratio)} (gain {_fmt(gain)})")
+    return "; on other bases: " + "; ".join(parts)
+
+
+def c4_verdict(*, ratios, decomposition, gains, n_seeds, updates, other_bases=None) -> Verdict:
     """C4: deep correction learns 5x5 delivery for 1-4 drones.
 
     ``ratios``: {drones: (mean, lo, hi)} of the final greedy policy's return as a fraction of
@@ -371,7 +388,8 @@ def c4_verdict(*, ratios, decomposition, gains, n_seeds, updates) -> Verdict:
     joint policy, by rollouts on fixed tasks) over ``n_seeds`` seeds; ``decomposition`` and
     ``gains``: {drones: (mean, lo, hi)} of the decomposition alone and of the paired gain of the
     correction over it (2-4 drones); ``updates``: {drones: Bellman updates of the run}. ``ours``
-    is the smallest mean ratio over the drone counts.
+    is the smallest mean ratio over the drone counts. ``other_bases`` ({label: (ratio, gain)},
+    the same runs on other bases) goes into the note only.
     """
     ratios = _by_drones("ratios", ratios)
     decomposition = _by_drones("decomposition", decomposition, allow_empty=True)
@@ -396,7 +414,7 @@ def c4_verdict(*, ratios, decomposition, gains, n_seeds, updates) -> Verdict:
         f"final greedy return / exact joint optimum, {n_seeds} seeds; "
         + "; ".join(parts)
         + f" (rule: every drone count >= {C4_RATIO:g} reproduced; one of them, or all "
-        f">= {C4_PARTLY_RATIO:g}, partly)"
+        f">= {C4_PARTLY_RATIO:g}, partly)" + _other_bases_note(other_bases)
     )
     verdict, note = one_sample_note(verdict, note, n_seeds, "seed")
     return Verdict(verdict, note, ratios[worst][0], ratios[worst][1:], 1.0, {"worst": worst})
@@ -407,7 +425,15 @@ def _check_optional(name: str, value):
 
 
 def c6_verdict(
-    *, correction_at_paper, correction_final, joint_final, gain, decomposition, budget, n_seeds
+    *,
+    correction_at_paper,
+    correction_final,
+    joint_final,
+    gain,
+    decomposition,
+    budget,
+    n_seeds,
+    other_bases=None,
 ) -> Verdict:
     """C6: 10x10 with 3 drones, joint DQN+PER fails and deep correction converges in fewer than
     2e6 Bellman updates.
@@ -417,7 +443,7 @@ def c6_verdict(
     budget ended before), ``correction_final`` and ``joint_final`` at the end of the ``budget``
     (Bellman updates), ``gain``: the correction's paired gain over the decomposition alone, whose
     ratio is ``decomposition``. Converged: at least ``C5_RATIO`` of the optimum at 2e6; failed:
-    the joint DQN's interval below ``C6_FAIL_RATIO``.
+    the joint DQN's interval below ``C6_FAIL_RATIO``. ``other_bases`` as in ``c4_verdict``.
     """
     at_paper = _check_optional("correction_at_paper", correction_at_paper)
     final = _mean_interval("correction_final", correction_final)
@@ -438,13 +464,16 @@ def c6_verdict(
         f"gain {_fmt(gain)}; joint DQN+PER {_fmt(joint)}; {n_seeds} seeds (rule: joint DQN "
         f"below {C6_FAIL_RATIO:g} and the correction >= {C5_RATIO:g} by 2e6 reproduced; joint "
         "DQN below and the correction above it without losing to the decomposition partly)"
+        + _other_bases_note(other_bases)
     )
     verdict, note = one_sample_note(verdict, note, n_seeds, "seed")
     details = {"joint_fails": fails, "converged": converged, "beats_joint": beats}
     return Verdict(verdict, note, shown[0], shown[1:], 1.0, details)
 
 
-def c7_verdict(*, correction_at_paper, correction_final, gain, decomposition, budget, n_seeds):
+def c7_verdict(
+    *, correction_at_paper, correction_final, gain, decomposition, budget, n_seeds, other_bases=None
+):
     """C7: 10x10 with 5 drones, deep correction converges at about 3.5e7 Bellman updates.
 
     As ``c6_verdict``: ``correction_at_paper`` at 3.5e7 updates (None when the ``budget`` ended
@@ -467,6 +496,7 @@ def c7_verdict(*, correction_at_paper, correction_final, gain, decomposition, bu
     if at_paper is None:
         note += f"; the budget stops {PAPER_C7_UPDATES / budget:.0f}x short of the paper's 3.5e7"
     note += f" (rule: >= {C5_RATIO:g} reproduced; a gain over the decomposition above 0 partly)"
+    note += _other_bases_note(other_bases)
     verdict, note = one_sample_note(verdict, note, n_seeds, "seed")
     return Verdict(verdict, note, shown[0], shown[1:], 1.0, {"converged": converged})
 

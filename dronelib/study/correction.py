@@ -1,25 +1,35 @@
 """Notebook 04's runs and summaries: deep correction on 5x5 (Fig. 11) and 10x10 (Fig. 12b).
 
-- The base of the 5x5 corrections is a single-drone DQN on the 5x5 map
-  (``CurriculumConfig(curriculum=False, map="delivery_5x5")``), trained here and kept under
-  ``models/dqn_plain5x5_seed<s>.pt`` (``learn.curriculum.load_or_train``).
-- The base of the 10x10 corrections is notebook 05's curriculum DQN,
-  ``models/dqn_curriculum_seed<s>.pt``: the study's drone policy is PPO's, whose files keep no
-  Q-values (its critic is not saved), and a decomposition needs a Q-network.
-- Every setting (``SETTINGS``) is a ``CorrectionRunConfig``; ``run_any`` is the one function
-  the notebook's sweeps send to worker processes (a base run or a correction run).
-- ``setting_summary`` turns one setting's runs into the numbers of the results file.
+Each correction sits on one of three bases (``BASE_KINDS``), each a single-drone ``Q``:
+
+- ``"exact"``, the oracle: the exact ``Q*`` (``learn.exact_q.TabularQ.optimal``). Its
+  decomposition *is* the joint optimum, so a correction on it must keep it.
+- ``"dqn"``, the paper's base: a single-drone DQN. On 5x5 it is trained here
+  (``CurriculumConfig(curriculum=False, map="delivery_5x5")``, kept under
+  ``models/dqn_plain5x5_seed<s>.pt``); on 10x10 it is notebook 05's curriculum DQN,
+  ``models/dqn_curriculum_seed<s>.pt``.
+- ``"ppo"``, a strong base on 10x10: the exact ``Q^pi`` of the study's drone policy (PPO's
+  greedy actor, ``models/ppo_seed<s>.pt``; ``TabularQ.of_policy``). PPO keeps no
+  Q-function, and its logits are not values; policy evaluation on the single-drone model gives
+  the policy's own values without a fitted critic's error. PPO is trained on 10x10 only.
+
+Correction seed s sits on base seed ``s % BASE_SEEDS``. The L2 coefficient on delta is chosen
+by ``tuning_record`` over ``DELTA_L2_SPACE`` on tuning seeds that are not the reported ones.
+Every setting (``settings``) is a ``CorrectionRunConfig``; ``run_any`` is the one function the
+notebook's sweeps send to worker processes (a base run or a correction run), and
+``setting_summary`` turns one setting's runs into the numbers of the results file.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from dronelib.common.checks import check_type
+from dronelib.common.checks import check_choice, check_type
 from dronelib.common.stats import mean_ci95
 from dronelib.learn.correction import (
     CORRECTION_DQN,
@@ -35,6 +45,8 @@ from dronelib.learn.curriculum import (
     read_policy,
     run_curriculum,
 )
+from dronelib.learn.exact_q import TabularQ
+from dronelib.learn.policy import load_q_network
 from dronelib.study.curves import steps_to_threshold
 from dronelib.study.profiles import CorrectionSizes
 
@@ -42,6 +54,13 @@ BASE_5X5 = "plain5x5"
 """The 5x5 base networks' name in ``models/dqn_<name>_seed<s>.pt``."""
 BASE_10X10 = "curriculum"
 """Notebook 05's curriculum DQN, the base of the 10x10 corrections."""
+BASE_KINDS = ("exact", "dqn", "ppo")
+"""The bases a correction sits on (module docstring)."""
+BASE_LABELS = {"exact": "exact Q* (oracle)", "dqn": "DQN (the paper's base)", "ppo": "PPO's Q^pi"}
+BASE_SEEDS = 3
+"""Base networks per kind (the committed models hold seeds 0-2)."""
+DELTA_L2_SPACE = (0.0, 0.1, 1.0, 10.0, 100.0)
+"""The L2 coefficients the tuning sweep tries."""
 PAPER_UPDATES = {3: 2e6, 5: 3.5e7}
 """The paper's Bellman updates to convergence on 10x10 (C6: < 2e6 with 3 drones; C7: about
 3.5e7 with 5)."""
@@ -54,39 +73,74 @@ class CorrectionRunConfig:
     correction: CorrectionConfig
     """The run; its ``dqn.seed`` is replaced by the sweep's seed."""
     base: str | None = None
-    """The single-drone network's file with ``{seed}`` for the run's seed (a ``save_policy``
-    file, read by ``learn.curriculum.read_policy``); None for the joint baseline."""
+    """The base's file with ``{seed}`` for its seed: a ``save_policy`` file (``"dqn"``) or a
+    PPO file (``"ppo"``); None for the exact base and the joint baseline."""
+    base_kind: str = "dqn"
+    """One of ``BASE_KINDS`` (unused by the joint baseline)."""
 
     def __post_init__(self):
         check_type("correction", self.correction, CorrectionConfig)
+        check_choice("base_kind", self.base_kind, BASE_KINDS)
+        joint = self.correction.method == "joint"
         if self.base is not None:
             check_type("base", self.base, str)
             if "{seed}" not in self.base:
                 raise ValueError(f"base must contain '{{seed}}', got {self.base!r}")
-        if (self.base is None) != (self.correction.method == "joint"):
-            raise ValueError("base is needed for method='correction' and unused for 'joint'")
+        needs_file = not joint and self.base_kind != "exact"
+        if (self.base is not None) != needs_file:
+            raise ValueError(
+                "base is the file of a 'dqn' or 'ppo' base; it is None for base_kind='exact' "
+                "and for method='joint'"
+            )
 
     def base_path(self, seed: int) -> Path:
-        return Path(self.base.replace("{seed}", str(int(seed))))
+        return Path(self.base.replace("{seed}", str(int(seed) % BASE_SEEDS)))
+
+    def single(self, seed: int):
+        """The frozen single-drone ``Q`` of run seed ``seed`` (None for the joint baseline).
+
+        A missing base file raises FileNotFoundError naming it and the notebook that makes it.
+        """
+        if self.correction.method == "joint":
+            return None
+        delivery = self.correction.delivery()
+        if self.base_kind == "exact":
+            return _tabular(delivery, self.correction.obs)
+        path = self.base_path(seed)
+        if not path.exists():
+            raise FileNotFoundError(
+                f"the base network {path} is missing: notebook 04 trains the 5x5 ones and "
+                "notebook 05 the 10x10 curriculum DQN (models/dqn_curriculum_seed<s>.pt) and "
+                "PPO (models/ppo_seed<s>.pt)"
+            )
+        if self.base_kind == "ppo":
+            return _tabular(delivery, self.correction.obs, path)
+        return read_policy(path)[0]
+
+
+@functools.lru_cache(maxsize=8)
+def _tabular(delivery, obs: str, ppo_file: Path | None = None) -> TabularQ:
+    """An exact base, kept per process: the runs of one sweep worker share its solved tasks."""
+    if ppo_file is None:
+        return TabularQ.optimal(delivery, obs)
+    actor, _, _ = load_q_network(ppo_file)
+    return TabularQ.of_policy(actor, delivery, obs)
 
 
 def run_correction(config: CorrectionRunConfig, seed: int) -> dict:
     """One correction (or joint-DQN) run for ``dronelib.study.sweeps.run_sweep``: the result of
-    ``learn.correction.train_correction`` with seed ``seed``, on base network seed ``seed``.
-
-    A missing base file raises FileNotFoundError naming it and the notebook that makes it.
-    """
+    ``learn.correction.train_correction`` with seed ``seed``, on its base (``single``)."""
     cfg = config.correction.with_(dqn={"seed": int(seed)})
-    single = None
-    if config.base is not None:
-        path = config.base_path(seed)
-        if not path.exists():
-            raise FileNotFoundError(
-                f"the base network {path} is missing: notebook 04 trains the 5x5 ones and "
-                "notebook 05 the 10x10 curriculum DQN (models/dqn_curriculum_seed<s>.pt)"
-            )
-        single, _ = read_policy(path)
-    return train_correction(cfg, single)
+    return train_correction(cfg, config.single(seed))
+
+
+def run_cost(config) -> float:
+    """Estimated run time of a sweep's config (arbitrary units), for ``run_sweep(cost=...)``:
+    the long 10x10 runs start first."""
+    if isinstance(config, CorrectionRunConfig):
+        dqn = config.correction.dqn
+        return dqn.total_env_steps / dqn.train_every * dqn.batch_size * dqn.hidden[0]
+    return 0.0
 
 
 def run_any(config, seed: int) -> dict:
@@ -107,7 +161,9 @@ class Setting:
     """One curve of Fig. 11 or Fig. 12b."""
 
     key: str
-    """Its name in the results file."""
+    """Its name in the results file: ``<map>_n<drones>``, then ``_oracle`` (exact base),
+    ``_ppo`` (PPO's base), ``_joint`` (the joint baseline) or ``_lr1e-4``; none for the DQN
+    base."""
     label: str
     figure: str
     """"fig11" or "fig12b"."""
@@ -127,85 +183,146 @@ def base_config(sizes: CorrectionSizes, out_dir) -> CurriculumRunConfig:
         curriculum=False,
         map="delivery_5x5",
         obs="relative",
-        eval_tasks=sizes.small_eval_tasks,
-        level_eval_tasks=sizes.small_eval_tasks,
+        eval_tasks=sizes.base_eval_tasks,
+        level_eval_tasks=sizes.base_eval_tasks,
         exact_every=1,
     )
     return CurriculumRunConfig(curriculum, out_dir=str(Path(out_dir).resolve()), name=BASE_5X5)
 
 
-def settings(sizes: CorrectionSizes, out_dir, base_dir) -> list[Setting]:
-    """Every correction curve of the notebook at the profile's ``sizes``: the 5x5 bases under
-    ``out_dir/models`` (``base_config``), the 10x10 ones under ``base_dir/models`` (notebook 05's
-    full-profile networks, committed with the repo)."""
-    small_base = str(policy_path(out_dir, BASE_5X5, 0)).replace("seed0", "seed{seed}")
-    large_base = str(policy_path(base_dir, BASE_10X10, 0)).replace("seed0", "seed{seed}")
+def _dqn(base, steps, every, **changes):
+    learning_starts = min(base.learning_starts, steps // 4)
+    return dataclasses.replace(
+        base, total_env_steps=steps, eval_every=every, learning_starts=learning_starts, **changes
+    )
 
-    def dqn(base, steps, every, **changes):
-        learning_starts = min(base.learning_starts, steps // 4)
-        return dataclasses.replace(
-            base,
-            total_env_steps=steps,
-            eval_every=every,
-            learning_starts=learning_starts,
-            **changes,
-        )
 
-    small = dict(map="delivery_5x5", eval_tasks=sizes.small_eval_tasks)
-    large = dict(map="delivery_10x10", eval_tasks=sizes.large_eval_tasks)
+def _base_files(out_dir, base_dir) -> dict:
+    """``{(map size, kind): file with {seed}}`` of the bases that are files."""
+
+    def seeded(path):
+        return str(path).replace("seed0", "seed{seed}")
+
+    return {
+        ("5x5", "dqn"): seeded(policy_path(out_dir, BASE_5X5, 0)),
+        ("10x10", "dqn"): seeded(policy_path(base_dir, BASE_10X10, 0)),
+        ("10x10", "ppo"): seeded(Path(base_dir).resolve() / "models" / "ppo_seed0.pt"),
+    }
+
+
+def _with_base(key, label, figure, cfg, files, size, kind) -> Setting:
+    suffix = {"dqn": "", "exact": "_oracle", "ppo": "_ppo"}[kind]
+    run = CorrectionRunConfig(cfg, files.get((size, kind)), kind)
+    return Setting(key + suffix, f"{label}, {BASE_LABELS[kind]}", figure, run)
+
+
+def small_correction(sizes: CorrectionSizes, n_agents: int, delta_l2: float, **dqn_changes):
+    """A 5x5 correction of ``n_agents`` drones at the profile's ``sizes``."""
+    dqn = _dqn(CORRECTION_DQN, sizes.small_env_steps, sizes.small_eval_every, **dqn_changes)
+    return CorrectionConfig(
+        map="delivery_5x5",
+        n_agents=n_agents,
+        dqn=dqn,
+        delta_l2=delta_l2,
+        eval_tasks=sizes.small_eval_tasks,
+    )
+
+
+def settings(sizes: CorrectionSizes, out_dir, base_dir, delta_l2: float) -> list[Setting]:
+    """Every correction curve of the notebook at the profile's ``sizes``, with the L2
+    coefficient ``delta_l2``: the 5x5 bases under ``out_dir/models`` (``base_config``), the
+    10x10 ones under ``base_dir/models`` (notebook 05's full-profile networks, committed with
+    the repo); each real base beside the oracle."""
+    files = _base_files(out_dir, base_dir)
     out = []
     for n in (2, 3, 4):
-        cfg = CorrectionConfig(
-            n_agents=n,
-            dqn=dqn(CORRECTION_DQN, sizes.small_env_steps, sizes.small_eval_every),
-            **small,
-        )
-        out.append(
-            Setting(f"5x5_n{n}", f"{n} drones", "fig11", CorrectionRunConfig(cfg, small_base))
-        )
-    fast = CorrectionConfig(
-        n_agents=2,
-        dqn=dqn(CORRECTION_DQN, sizes.small_env_steps, sizes.small_eval_every, lr=1e-4),
-        **small,
-    )
+        cfg = small_correction(sizes, n, delta_l2)
+        for kind in ("dqn", "exact"):
+            out.append(_with_base(f"5x5_n{n}", f"{n} drones", "fig11", cfg, files, "5x5", kind))
+    fast = small_correction(sizes, 2, delta_l2, lr=1e-4)
     out.append(
         Setting(
-            "5x5_n2_lr1e-4", "2 drones, lr 1e-4", "fig11", CorrectionRunConfig(fast, small_base)
+            "5x5_n2_lr1e-4",
+            "2 drones, lr 1e-4, DQN base",
+            "fig11",
+            CorrectionRunConfig(fast, files[("5x5", "dqn")]),
         )
     )
     every = sizes.large_eval_every
+    large = dict(map="delivery_10x10", eval_tasks=sizes.large_eval_tasks, delta_l2=delta_l2)
+    # The paper's 3-drone network on 10x10 is 64x256x64 (Section 6, widened for 5 drones).
+    paper = dict(batch_size=128, hidden=(64, 256, 64))
     three = CorrectionConfig(
-        n_agents=3,
-        dqn=dqn(CORRECTION_DQN, sizes.large_env_steps, every, batch_size=128),
-        **large,
+        n_agents=3, dqn=_dqn(CORRECTION_DQN, sizes.large_env_steps, every, **paper), **large
     )
     joint = CorrectionConfig(
         n_agents=3,
         method="joint",
-        dqn=dqn(JOINT_DQN, sizes.large_env_steps, every, batch_size=128),
+        dqn=_dqn(JOINT_DQN, sizes.large_env_steps, every, **paper),
         **large,
     )
     # The paper widened the network for 5 drones (64x256x64 to 256x1024x2048).
     five = CorrectionConfig(
         n_agents=5,
-        dqn=dqn(
+        dqn=_dqn(
             CORRECTION_DQN, sizes.five_env_steps, every // 2, batch_size=128, hidden=(512, 512)
         ),
         **large,
     )
-    out += [
-        Setting(
-            "10x10_n3",
-            "3 drones, deep correction",
-            "fig12b",
-            CorrectionRunConfig(three, large_base),
-        ),
-        Setting("10x10_n3_joint", "3 drones, joint DQN+PER", "fig12b", CorrectionRunConfig(joint)),
-        Setting(
-            "10x10_n5", "5 drones, deep correction", "fig12b", CorrectionRunConfig(five, large_base)
-        ),
-    ]
+    for kind in ("dqn", "ppo", "exact"):
+        out.append(_with_base("10x10_n3", "3 drones", "fig12b", three, files, "10x10", kind))
+    out.append(
+        Setting("10x10_n3_joint", "3 drones, joint DQN+PER", "fig12b", CorrectionRunConfig(joint))
+    )
+    for kind in ("dqn", "ppo", "exact"):
+        out.append(_with_base("10x10_n5", "5 drones", "fig12b", five, files, "10x10", kind))
     return out
+
+
+def tuning_settings(sizes: CorrectionSizes, out_dir) -> list[CorrectionRunConfig]:
+    """The L2 coefficient's tuning runs: 5x5 with 3 drones on the DQN and the exact base, for
+    each coefficient of ``DELTA_L2_SPACE`` (run on ``sizes.tuning_seeds``)."""
+    files = _base_files(out_dir, out_dir)
+    return [
+        CorrectionRunConfig(small_correction(sizes, 3, l2), files.get(("5x5", kind)), kind)
+        for l2 in DELTA_L2_SPACE
+        for kind in ("dqn", "exact")
+    ]
+
+
+def tuning_record(configs: list[CorrectionRunConfig], rows: list[dict], seeds) -> dict:
+    """The tuning record of the L2 coefficient (``metrics.tuning.delta_l2``): the space, every
+    trial (coefficient, base, seed, final ratio, paired gain) and the choice.
+
+    Selection metric, fixed in advance: the mean paired gain (final minus step 0 on the same
+    tasks and draws) over the tuning runs of both bases; the largest wins, the smaller
+    coefficient on a tie. ``rows`` are ``run_sweep(configs, tuning seeds, run_any)``'s.
+    """
+    trials, scores = [], {}
+    for row in rows:
+        run = configs[row["config_index"]]
+        l2 = run.correction.delta_l2
+        log = row["log"]
+        gain = log[-1]["ratio_to_optimum"] - log[0]["ratio_to_optimum"]
+        trials.append(
+            {
+                "settings": {"delta_l2": l2, "base": run.base_kind, "n_agents": 3, "map": "5x5"},
+                "seed": int(row["seed"]),
+                "score": float(gain),
+                "final_ratio": float(log[-1]["ratio_to_optimum"]),
+            }
+        )
+        scores.setdefault(l2, []).append(gain)
+    means = {l2: float(np.mean(v)) for l2, v in scores.items()}
+    chosen = max(sorted(means), key=lambda l2: means[l2])  # max keeps the first (smallest) tie
+    return {
+        "space": {"delta_l2": list(DELTA_L2_SPACE)},
+        "metric": "mean paired gain over the decomposition, 5x5, 3 drones, DQN and exact bases",
+        "trials": trials,
+        "mean_score": {str(k): v for k, v in means.items()},
+        "chosen": {"delta_l2": chosen},
+        "tuning_seeds": [int(s) for s in seeds],
+    }
 
 
 # ---------------------------------------------------------------------------- summaries
@@ -237,7 +354,10 @@ def setting_summary(rows: list[dict]) -> dict:
     (exact and by rollouts; None for the joint baseline), the final greedy ratio, the paired gain
     over the decomposition (final minus step 0, on the same tasks and random draws), the share of
     the decomposition's gap to the optimum that the gain closes, the Bellman updates to 95% of the
-    final level, the budget and the training wall time; each with its 95% interval."""
+    final level, the budget and the training wall time; each with its 95% interval. With a
+    base, ``corrected_ratio`` is the decomposition's exact ratio plus the paired gain (a control
+    variate: the corrected policy's ratio without the rollouts' noise in the decomposition's
+    part)."""
     if not rows:
         raise ValueError("setting_summary needs at least one run")
     logs = [r["log"] for r in rows]
@@ -252,6 +372,7 @@ def setting_summary(rows: list[dict]) -> dict:
         "decomposition": None,
         "gain": None,
         "gap_closed": None,
+        "corrected_ratio": None,
     }
     if rows[0]["decomposition"] is not None:
         exact = [r["decomposition"]["exact_ratio_to_optimum"] for r in rows]
@@ -263,4 +384,8 @@ def setting_summary(rows: list[dict]) -> dict:
         }
         out["gain"] = _ci(gains)
         out["gap_closed"] = _ci([g / gap for g, gap in zip(gains, gaps, strict=True)])
+        # E[rollout(corrected) - rollout(decomposition)] on the same draws is the exact
+        # difference of their values, so the exact decomposition plus the paired gain is an
+        # unbiased estimate of the corrected policy's ratio without the rollouts' own noise.
+        out["corrected_ratio"] = _ci(np.add(exact, gains))
     return out

@@ -122,11 +122,15 @@ class CorrectionSizes(Sizes):
     """Notebook 04: deep correction on 5x5 (Fig. 11) and 10x10 (Fig. 12b)."""
 
     n_seeds: int
-    """Seeds per curve (correction seed s sits on base network seed s)."""
+    """Seeds per curve (correction seed s sits on base seed s % 3)."""
+    tuning_seeds: tuple[int, ...]
+    """Seeds of the L2 coefficient's tuning runs, disjoint from the reported ones."""
     base_env_steps: int
     """Env steps of the 5x5 single-drone DQN (the base network of the 5x5 corrections)."""
     base_eval_every: int
     """Env steps between its log rows (each scores it exactly)."""
+    base_eval_tasks: int
+    """Tasks its log rows score it on."""
     small_env_steps: int
     """Env steps of each 5x5 correction run."""
     small_eval_every: int
@@ -255,20 +259,24 @@ PROFILES = {
     "04_correction": {
         "full": CorrectionSizes(
             n_seeds=3,
+            tuning_seeds=(100, 101),
             base_env_steps=1_000_000,
             base_eval_every=100_000,
+            base_eval_tasks=300,
             small_env_steps=24_000,
             small_eval_every=3_000,
             large_env_steps=66_000,
             five_env_steps=6_000,
             large_eval_every=8_250,
-            small_eval_tasks=300,
-            large_eval_tasks=200,
+            small_eval_tasks=1_000,
+            large_eval_tasks=1_000,
         ),
         "smoke": CorrectionSizes(
             n_seeds=2,
+            tuning_seeds=(3,),
             base_env_steps=4_096,
             base_eval_every=2_048,
+            base_eval_tasks=16,
             small_env_steps=512,
             small_eval_every=256,
             large_env_steps=512,
