@@ -7,20 +7,26 @@ contain ``field``. Files (corrupt models, results, checkpoints) are in ``test_fi
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from dronelib.assign.ga import GAConfig, fitness
 from dronelib.assign.scenario import random_scenarios
 from dronelib.common.checks import check_bool
-from dronelib.env.adapters import DeliveryGymEnv, DeliveryParallelEnv
+from dronelib.env.adapters import DeliveryGymEnv, DeliveryParallelEnv, DeliveryVectorEnv
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.maps import parse_map
+from dronelib.env.rollout import RandomPolicy, rollout
+from dronelib.env.tabular import GridWorld, Rendezvous
 from dronelib.learn.curriculum import CurriculumConfig
 from dronelib.learn.dqn import DQNConfig
-from dronelib.solve.exact import exact_value_matrix, task_values
+from dronelib.solve.exact import exact_value_matrix, optimal_assignment, task_values
 from dronelib.solve.single_drone import solve_single_agent
 from dronelib.solve.table_policy import exact_policy
+from dronelib.solve.taskset import TaskSet
+from dronelib.solve.value_iteration import value_iteration
 from dronelib.study.pipeline import StudyRunError, main
 from dronelib.study.profiles import sizes
 from dronelib.study.rendezvous import RendezvousConfig
@@ -122,6 +128,31 @@ CASES = [
     ("study run verdict", lambda: claim("C1", verdict="yes"), "verdict"),
     ("INTERACTIVE 'no'", lambda: check_bool("INTERACTIVE", "no"), "INTERACTIVE"),
     ("INTERACTIVE 1", lambda: check_bool("INTERACTIVE", 1), "INTERACTIVE"),
+    # The boundaries of issue #32's held-out list.
+    ("taskset-n-tasks-0", lambda: TaskSet(CFG, n_tasks=0), "n_tasks"),
+    ("vector-env-num-envs-0", lambda: DeliveryVectorEnv(num_envs=0), "num_envs"),
+    ("gridworld-step-reward-nan", lambda: GridWorld(step_reward=float("nan")), "step_reward"),
+    (
+        "rendezvous-goal-reward-inf",
+        lambda: Rendezvous(goal_reward=float("inf")),
+        "goal_reward",
+    ),
+    (
+        "assignment-nan",
+        lambda: optimal_assignment(np.array([[1.0, np.nan], [0.0, 1.0]])),
+        "values",
+    ),
+    ("assignment-not-square", lambda: optimal_assignment(np.ones((2, 3))), "values"),
+    (
+        "rollout-gamma-1.5",
+        lambda: rollout(DeliveryEnv(CFG, 2, 0), RandomPolicy(0), gamma=1.5),
+        "gamma",
+    ),
+    ("value-iteration-tol-negative", lambda: value_iteration(GridWorld().table(), tol=-1), "tol"),
+    ("p-act-string", lambda: DeliveryConfig(p_act="0.8"), "p_act"),
+    ("gamma-string", lambda: DeliveryConfig(gamma="0.9"), "gamma"),
+    ("per-alpha-1.5", lambda: DQNConfig(per_alpha=1.5), "per_alpha"),
+    ("study-run-seed-negative", lambda: StudyRun("01_mdp", "smoke", ".", [-1]), "seed"),
 ]
 
 
@@ -157,3 +188,23 @@ def test_good_input_still_passes():
     policy = exact_policy(DeliveryEnv(CFG, batch_size=2, seed=1))
     assert policy.table.dtype == np.int8
     GAConfig(population=3, elite=2)
+
+
+def test_a_bad_seed_stops_a_notebook_before_any_figure(tmp_path):
+    """``papermill 01_mdp -p seed -1``: the first cell that uses the seed names it, and nothing
+    is written."""
+    import papermill
+    from papermill.exceptions import PapermillExecutionError
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "out"
+    with pytest.raises(PapermillExecutionError) as error:
+        papermill.execute_notebook(
+            str(root / "notebooks" / "01_mdp.ipynb"),
+            str(tmp_path / "01.ipynb"),
+            parameters={"seed": -1, "out_dir": str(out), "INTERACTIVE": False},
+            cwd=str(root / "notebooks"),
+            progress_bar=False,
+        )
+    assert "seed" in str(error.value) and "ValueError" in str(error.value)
+    assert not list(out.rglob("*.png"))

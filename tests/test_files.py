@@ -405,3 +405,49 @@ def test_the_committed_results_make_a_complete_report(tmp_path):
     results = tmp_path / "results"
     shutil.copytree(REPO_ROOT / "results", results)
     assert update_readme(readme, results) == []
+
+
+def test_a_model_file_of_another_learner_stops_the_run_and_is_kept(tmp_path):
+    """A DQN file where PPO's actor belongs, and a PPO file where 03's DQN belongs: each run
+    stops naming the path, and the user's file is never retrained over."""
+    from dronelib.solve.taskset import TaskSet
+    from dronelib.study import per
+    from dronelib.study.drone_policy import load_or_train_ppo
+    from dronelib.study.profiles import ppo_config
+
+    root = Path(__file__).resolve().parents[1] / "models"
+    cases = [
+        (
+            root / "dqn_curriculum_seed0.pt",
+            "curriculum DQN",
+            lambda p: load_or_train_ppo(ppo_config("smoke", 0), p),
+        ),
+        (
+            root / "ppo_seed0.pt",
+            "ppo",
+            lambda p: per.load_or_train_single_agent(
+                DQNConfig(total_env_steps=64), DeliveryConfig(), TaskSet(DeliveryConfig(), 2), p
+            ),
+        ),
+    ]
+    for source, kind, run in cases:
+        path = tmp_path / source.name
+        shutil.copy(source, path)
+        before = path.read_bytes()
+        with pytest.raises(CorruptFileError, match=f"holds a {kind} network") as error:
+            run(path)
+        assert str(path) in str(error.value)
+        assert path.read_bytes() == before
+
+
+def test_a_results_file_in_place_of_the_benchmarks_stops_the_report(tmp_path):
+    results = tmp_path / "results"
+    results.mkdir()
+    shutil.copy(
+        Path(__file__).resolve().parents[1] / "results" / "01_mdp.json", results / "benchmarks.json"
+    )
+    before = (results / "benchmarks.json").read_bytes()
+    with pytest.raises(CorruptFileError, match="none of the benchmark keys") as error:
+        render_benchmarks(results)
+    assert "benchmarks.json" in str(error.value)
+    assert (results / "benchmarks.json").read_bytes() == before

@@ -14,6 +14,8 @@ def check_int(name: str, value, low: int) -> int:
 
 def check_gamma(value, name: str = "gamma") -> float:
     """A discount factor in (0, 1]."""
+    if isinstance(value, bool | str | bytes):
+        raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
     try:
         gamma = float(value)
     except (TypeError, ValueError):

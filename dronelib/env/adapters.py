@@ -71,7 +71,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from pettingzoo import ParallelEnv
 
-from dronelib.common.checks import check_choice
+from dronelib.common.checks import check_choice, check_int
 from dronelib.env.delivery import REWARD_TERMS, DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import OBS_KINDS, encode, obs_size
 from dronelib.env.moves import N_ACTIONS, NOOP
@@ -310,7 +310,7 @@ class DeliveryVectorEnv(VectorEnv):
             )
         self.autoreset_mode = mode
         self.metadata = dict(type(self).metadata, autoreset_mode=mode)
-        self.core = DeliveryEnv(self.config, batch_size=num_envs)
+        self.core = DeliveryEnv(self.config, batch_size=check_int("num_envs", num_envs, 1))
         self.num_envs = self.core.batch_size
         self.single_action_space = spaces.Discrete(N_ACTIONS)
         self.action_space = batch_space(self.single_action_space, self.num_envs)

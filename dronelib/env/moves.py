@@ -31,6 +31,8 @@ OUTCOMES = np.array(
 
 def check_p_act(p_act: float) -> float:
     """Return ``p_act`` as a float, or raise a ValueError naming the field and its range."""
+    if isinstance(p_act, bool | str | bytes):
+        raise ValueError(f"p_act must be a number in [0, 1], got {p_act!r}")
     try:
         value = float(p_act)
     except (TypeError, ValueError):

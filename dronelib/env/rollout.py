@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dronelib.common.checks import check_gamma
 from dronelib.env.delivery import DeliveryEnv
 from dronelib.env.moves import NOOP
 
@@ -87,7 +88,7 @@ def rollout(
     ``noise[t, streams[b]]`` at step t instead of the env's generator (common random numbers:
     the GA compares assignments on the same streams). ``record`` keeps every state and reward.
     """
-    gamma = env.gamma if gamma is None else gamma
+    gamma = env.gamma if gamma is None else check_gamma(gamma)
     horizon = env.horizon
     if noise is not None:
         streams = np.asarray(streams, np.int64)

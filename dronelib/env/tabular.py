@@ -27,7 +27,7 @@ from itertools import product
 
 import numpy as np
 
-from dronelib.common.checks import check_gamma, check_int
+from dronelib.common.checks import check_finite, check_gamma, check_int
 from dronelib.env.maps import GridMap, as_map
 from dronelib.env.moves import N_ACTIONS, OUTCOMES, check_p_act, outcome_probs, realized_action
 
@@ -94,7 +94,8 @@ class GridWorld:
     def __init__(self, map="aima_4x3", p_act=0.8, gamma=1.0, step_reward=-0.04, start=None):
         self.grid = as_map(map, symbols=".#GP")
         self.p_act = check_p_act(p_act)
-        self.gamma, self.step_reward = check_gamma(gamma), float(step_reward)
+        self.gamma = check_gamma(gamma)
+        self.step_reward = check_finite("step_reward", step_reward)
         goals, penalties = self.grid.marks.get("G", ()), self.grid.marks.get("P", ())
         if not goals:
             raise ValueError("grid world map needs at least one goal cell 'G'")
@@ -150,11 +151,9 @@ class Rendezvous:
         self.grid = as_map(map, symbols=".#R")
         self.n_agents = check_int("n_agents", n_agents, 1)
         self.p_act = check_p_act(p_act)
-        self.gamma, self.step_reward, self.goal_reward = (
-            check_gamma(gamma),
-            step_reward,
-            goal_reward,
-        )
+        self.gamma = check_gamma(gamma)
+        self.step_reward = check_finite("step_reward", step_reward)
+        self.goal_reward = check_finite("goal_reward", goal_reward)
         self.horizon = check_int("horizon", horizon, 1)
         marks = self.grid.marks.get("R", ())
         if len(marks) != 1:

@@ -32,7 +32,6 @@ from tqdm.auto import tqdm
 
 from dronelib.common.checks import (
     check_bool,
-    check_finite,
     check_float,
     check_int,
     check_positive,
@@ -111,7 +110,7 @@ class DQNConfig:
     prioritized: bool = False
     """Proportional prioritized replay instead of uniform."""
     per_alpha: float = 0.6
-    """PER priority exponent (0: uniform)."""
+    """PER priority exponent in [0, 1] (0: uniform, 1: fully proportional)."""
     per_beta0: float = 0.4
     """PER importance-weight exponent at the start, annealed to 1 over the run."""
     per_eps: float = 1e-6
@@ -145,8 +144,7 @@ class DQNConfig:
             check_float(name, getattr(self, name), 0.0, 1.0)
         for name in ("lr", "huber_delta", "max_grad_norm", "per_eps"):
             check_positive(name, getattr(self, name))
-        check_float("per_alpha", self.per_alpha, 0.0, float("inf"))
-        check_finite("per_alpha", self.per_alpha)
+        check_float("per_alpha", self.per_alpha, 0.0, 1.0)
         for name in ("double_dqn", "prioritized"):
             check_bool(name, getattr(self, name))
         if not isinstance(self.device, str):

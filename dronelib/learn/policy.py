@@ -300,6 +300,27 @@ def save_q_network(
     return meta
 
 
+def learner_of(meta: dict) -> str:
+    """The learner a ``save_q_network`` file says made it: its ``learner`` field ("ppo"), a
+    curriculum DQN (``curriculum_hash``), or a plain DQN."""
+    if "learner" in meta:
+        return str(meta["learner"])
+    return "curriculum DQN" if "curriculum_hash" in meta else "DQN"
+
+
+def check_learner(path, meta: dict, wanted: str, what: str) -> None:
+    """Stop with ``CorruptFileError`` naming ``path`` when its file holds another learner's
+    network than ``wanted`` (a retrain would overwrite the user's file)."""
+    found = learner_of(meta)
+    if found != wanted:
+        raise CorruptFileError(
+            path,
+            what,
+            f"it holds a {found} network, not a {wanted} one",
+            "it was left as it is; move it away, or point the run at the right file",
+        )
+
+
 def load_q_network(
     path, what: str = "saved Q-network (save_q_network file)", hint: str | None = None
 ) -> tuple[nn.Module, DeliveryConfig, dict]:

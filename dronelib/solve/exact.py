@@ -68,6 +68,10 @@ def optimal_assignment(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     values = np.asarray(values, np.float64)
     if values.ndim == 2:
         values = values[None]
+    if values.ndim != 3 or values.shape[1] != values.shape[2]:
+        raise ValueError(f"values must be (n, n) or (B, n, n), got shape {values.shape}")
+    if not np.isfinite(values).all():
+        raise ValueError("values must be finite: the value matrix holds NaN or infinity")
     perms = np.empty(values.shape[:2], np.int64)
     for b, matrix in enumerate(values):  # one small LAP per scenario
         rows, cols = linear_sum_assignment(matrix, maximize=True)

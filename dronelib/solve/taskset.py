@@ -3,6 +3,7 @@ scored on them, next to their exact optimum."""
 
 from __future__ import annotations
 
+from dronelib.common.checks import check_int
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.rollout import Rollout, rollout
@@ -30,7 +31,7 @@ class TaskSet:
 
     def __init__(self, config: DeliveryConfig, n_tasks: int = 1000, seed=0):
         self.config, self.seed = config, seed
-        self.env = DeliveryEnv(config, n_tasks, seed)
+        self.env = DeliveryEnv(config, check_int("n_tasks", n_tasks, 1), seed)
         self._start = self.env.get_state()
         env = self.env
         self.values = task_values(config, env.cell, env.task_packet, env.task_dest).sum(axis=1)

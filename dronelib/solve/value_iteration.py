@@ -7,6 +7,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import linalg as splinalg
 
+from dronelib.common.checks import check_int, check_positive
 from dronelib.env.tabular import TabularMDP
 
 
@@ -16,6 +17,8 @@ def value_iteration(mdp: TabularMDP, tol: float = 1e-10, max_iter: int = 100_000
     Stops when the largest change is below ``tol``; raises RuntimeError after ``max_iter``
     sweeps (e.g. gamma = 1 on a problem where some policy never terminates and rewards are 0).
     """
+    check_positive("tol", tol)
+    check_int("max_iter", max_iter, 1)
     v = np.zeros(mdp.n_states)
     live = ~mdp.terminal
     for _ in range(max_iter):

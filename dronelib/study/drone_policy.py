@@ -30,7 +30,13 @@ from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.learn.bench import BenchConfig, BenchTargets, exact_targets, fit_exact
 from dronelib.learn.curriculum import EVAL_SEED
 from dronelib.learn.diagnostics import exact_scorer
-from dronelib.learn.policy import greedy_table, load_q_network, network_hash, save_q_network
+from dronelib.learn.policy import (
+    check_learner,
+    greedy_table,
+    load_q_network,
+    network_hash,
+    save_q_network,
+)
 from dronelib.learn.ppo import PPOConfig, train_ppo
 from dronelib.solve.analysis import regret_report
 from dronelib.solve.single_drone import SingleDroneModel
@@ -54,13 +60,15 @@ class PPORun:
 def load_or_train_ppo(
     config: PPOConfig, path, delivery: DeliveryConfig | None = None, scorer=None, progress=False
 ) -> PPORun:
-    """The actor saved in ``path`` when its stored hash is this run's; else train and save."""
+    """The actor saved in ``path`` when its stored hash is this run's; else train and save.
+    A file of another learner (a DQN's) stops with ``CorruptFileError`` and is left as it is."""
     delivery = DeliveryConfig() if delivery is None else delivery.with_(n_agents=1)
     path = Path(path)
     wanted = network_hash(config, delivery)
     if path.exists():
         actor, _, meta = load_q_network(path)
-        if meta.get("learner") == "ppo" and meta["config_hash"] == wanted:
+        check_learner(path, meta, "ppo", "PPO actor file")
+        if meta["config_hash"] == wanted:
             return PPORun(config, actor, meta["log"], float(meta["train_wall_s"]), True)
         log.warning("%s holds another run's network: training it again and replacing it", path)
     result = train_ppo(config, delivery, eval_fn=scorer, progress=progress)

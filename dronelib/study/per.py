@@ -25,7 +25,13 @@ from scipy import stats
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.learn.dqn import DQNConfig, TrainResult, train
-from dronelib.learn.policy import QPolicy, load_q_network, network_hash, save_q_network
+from dronelib.learn.policy import (
+    QPolicy,
+    check_learner,
+    load_q_network,
+    network_hash,
+    save_q_network,
+)
 from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
 
@@ -116,12 +122,14 @@ def load_or_train_single_agent(
 ) -> tuple[TrainResult, bool]:
     """``(train_single_agent(...), False)``, saved to ``path`` with its log and training time;
     or ``(the saved run, True)`` when ``path`` holds a run of this very config, problem and
-    evaluation tasks. A readable file of another run is retrained and replaced (logged); a
-    corrupt one stops with ``CorruptFileError`` naming it and is left as it is."""
+    evaluation tasks. A readable file of another run of this learner is retrained and replaced
+    (logged); a corrupt one, or one of another learner (PPO's), stops with ``CorruptFileError``
+    naming it and is left as it is."""
     path = Path(path)
     tasks = [eval_tasks.n_tasks, eval_tasks.seed]
     if path.exists():
         net, _, meta = load_q_network(path)
+        check_learner(path, meta, "DQN", "single-agent DQN file")
         if (
             meta["config_hash"] == network_hash(config, delivery)
             and meta.get("eval_tasks") == tasks

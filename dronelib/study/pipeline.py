@@ -408,6 +408,10 @@ def render_benchmarks(results_dir) -> str:
     if not path.exists():
         return "No benchmark has been run yet (`make bench`)."
     data = read_json(path, "benchmarks file (JSON object)", hint=BENCH_HINT)
+    if not any(key in data for key in BENCHMARK_ROWS):
+        # Another file in its place (a notebook's results, say) would give an empty table.
+        reason = f"it has none of the benchmark keys ({', '.join(sorted(BENCHMARK_ROWS)[:3])}, ...)"
+        raise CorruptFileError(path, "benchmarks file (JSON object)", reason, BENCH_HINT)
     lines = ["| benchmark | figure | unit |", "|---|---|---|"]
     for key, (label, unit, fmt) in BENCHMARK_ROWS.items():
         if isinstance(data.get(key), int | float):

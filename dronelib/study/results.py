@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from dronelib.common.checks import check_int
 from dronelib.common.io import to_jsonable, write_json_atomically
 
 PROFILES = ("smoke", "full")
@@ -42,7 +43,9 @@ class StudyRun:
         self.prefix = match.group(1)
         self.profile = profile
         self.out_dir = Path(out_dir)
-        self.seeds = [int(seed) for seed in seeds]
+        # The notebooks' ``seed`` parameter arrives here first: refuse a bad one before any cell
+        # computes with it.
+        self.seeds = [check_int(f"seed (seeds[{i}])", s, 0) for i, s in enumerate(seeds)]
         self.metrics: dict[str, Any] = {}
         self.claims: dict[str, dict[str, Any]] = {}
         self._started = time.perf_counter()
