@@ -451,3 +451,15 @@ def test_a_results_file_in_place_of_the_benchmarks_stops_the_report(tmp_path):
         render_benchmarks(results)
     assert "benchmarks.json" in str(error.value)
     assert (results / "benchmarks.json").read_bytes() == before
+
+
+def test_training_costs_refuse_another_notebooks_results(tmp_path):
+    from dronelib.study.scaling import training_costs
+
+    results = Path(__file__).resolve().parents[1] / "results"
+    shutil.copy(results / "01_mdp.json", tmp_path / "05_curriculum.json")
+    with pytest.raises(CorruptFileError, match="holds the results of '01_mdp'") as error:
+        training_costs(tmp_path)
+    assert "05_curriculum.json" in str(error.value)
+    rows = training_costs(results)  # the committed files are each their own notebook's
+    assert all(r["status"] in ("ok", "not run yet") for r in rows)

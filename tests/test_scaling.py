@@ -60,9 +60,16 @@ def test_space_rows_count_from_the_definitions():
 
 def test_training_costs_read_the_results_files_and_say_what_is_missing(tmp_path):
     assert {r["status"] for r in scaling.training_costs(tmp_path)} == {"not run yet"}
-    payload = {"profile": "full", "metrics": {"settings": {"10x10_n3": {"wall_s": {"mean": 12.5}}}}}
+    payload = {
+        "notebook": "04_correction",
+        "profile": "full",
+        "metrics": {"settings": {"10x10_n3": {"wall_s": {"mean": 12.5}}}},
+    }
     (tmp_path / "04_correction.json").write_text(json.dumps(payload))
-    five = {"metrics": {"policy": {"train_wall_s": 3.0}, "dqn_policy": {"train_wall_s": 2.0}}}
+    five = {
+        "notebook": "05_curriculum",
+        "metrics": {"policy": {"train_wall_s": 3.0}, "dqn_policy": {"train_wall_s": 2.0}},
+    }
     (tmp_path / "05_curriculum.json").write_text(json.dumps(five))
     rows = {r["key"]: r for r in scaling.training_costs(tmp_path)}
     assert rows["10x10_n3"]["wall_s"] == 12.5 and rows["10x10_n3"]["profile"] == "full"

@@ -53,7 +53,7 @@ from dronelib.assign.dispatch import ExactTables, simulate
 from dronelib.assign.ga import GAConfig, GAResult, evolve, search
 from dronelib.assign.scenario import Scenario
 from dronelib.common.checks import check_int
-from dronelib.common.io import read_json
+from dronelib.common.io import CorruptFileError, read_json
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import drone_states
@@ -139,14 +139,19 @@ def _wall_s(data: dict, notebook: str, key: str):
 def training_costs(results_dir) -> list[dict]:
     """Training wall time of every run in ``TRAINING_RUNS``, read from ``results_dir``'s
     results files: rows ``{key, label, notebook, wall_s, profile, status}``; ``wall_s`` is None
-    and ``status`` "not run yet" where the file (or the setting in it) is missing."""
+    and ``status`` "not run yet" where the file (or the setting in it) is missing. A file that
+    holds another notebook's results stops with ``CorruptFileError`` naming it."""
     results_dir = Path(results_dir)
     rows = []
     for key, (notebook, label) in TRAINING_RUNS.items():
         path = results_dir / f"{notebook}.json"
         wall_s, profile = None, None
         if path.is_file():
-            data = read_json(path, f"the results of notebook {notebook}")
+            what = f"the results of notebook {notebook}"
+            data = read_json(path, what)
+            if data.get("notebook") != notebook:
+                reason = f"it holds the results of {data.get('notebook')!r}"
+                raise CorruptFileError(path, what, reason)
             wall_s, profile = _wall_s(data, notebook, key), data.get("profile")
         rows.append(
             {
