@@ -15,6 +15,7 @@ import pytest
 from dronelib.common.stats import mean_ci95
 from dronelib.study import claims, per
 from dronelib.study.claims import Verdict
+from dronelib.study.correction import corrected_ratio_at, other_bases, triple
 from dronelib.study.results import VERDICTS
 
 ONE_SEED = "; one seed: no 95% interval, so the verdict is at most partly"
@@ -737,34 +738,12 @@ def test_results_04_correction(results_dir):
     metrics, recorded = data["metrics"], data["claims"]
     settings, base = metrics["settings"], metrics["base_5x5"]
 
-    def triple(entry):
-        return (entry["mean"], *entry["ci95"])
-
     def curve_at(key, x):
-        """The corrected ratio at x: each seed's exact decomposition plus its paired gain."""
-        curve = metrics["curves"][key]
-        if min(xs[-1] for xs in curve["bellman_updates"]) < x:
-            return None
         exact = settings[key]["decomposition"]["exact_ratio"]["values"]
-        values = [
-            e + float(np.interp(x, xs, ys)) - ys[0]
-            for e, xs, ys in zip(
-                exact, curve["bellman_updates"], curve["ratio_to_optimum"], strict=True
-            )
-        ]
-        return mean_ci95(values)
-
-    labels = {"_oracle": "exact Q* (oracle)", "_ppo": "PPO's Q^pi"}
+        return corrected_ratio_at(metrics["curves"][key], exact, x)
 
     def others(prefix):
-        return {
-            label: (
-                triple(settings[prefix + s]["corrected_ratio"]),
-                triple(settings[prefix + s]["gain"]),
-            )
-            for s, label in labels.items()
-            if prefix + s in settings
-        }
+        return other_bases(settings, prefix)
 
     n_seeds = len(data["seeds"])
     v = claims.c4_verdict(

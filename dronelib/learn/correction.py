@@ -39,8 +39,8 @@ Choices, against Bouton et al. (AAMAS 2018) and their DeepCorrections.jl
       the gradient's scale, so the hidden layers move at about lr whatever the weight; a small
       weight with their lr 1e-4 collapses fastest here. Notebook 04 keeps an lr 1e-4 curve as
       an ablation.
-    - **The last network is scored**, not the best evaluated one (they keep the best): the
-      evaluation tasks would otherwise choose the model they score.
+    - **The last network is scored**, not the best evaluated one: the evaluation tasks would
+      otherwise choose the model they score.
 
 Why it can only repair: the drones do not interact and rewards add up, so for fixed tasks the
 exact joint ``Q*`` is exactly ``sum_i Q_i*``; the sum fusion is exact when each ``Q_i`` is. What

@@ -487,6 +487,9 @@ class _Run(RunData):
         # Only what requires a gradient learns: a network_fn may hold frozen parts (the
         # decomposition under a deep correction).
         self.learned = [p for p in self.q.parameters() if p.requires_grad]
+        # A network may add a regularizer of its own outputs to the loss (deep correction's
+        # L2 on delta): ``q_and_penalty(obs) -> (Q, penalty or None)``.
+        self.q_and_penalty = getattr(self.q, "q_and_penalty", None) or self._unpenalized
         if not self.learned:
             raise ValueError("the Q-network has no parameter that requires a gradient")
         # The fused kernel: about twice as fast as the per-tensor loop for small MLPs.
@@ -498,6 +501,9 @@ class _Run(RunData):
         self.counters["next_checkpoint"] = cfg.checkpoint_every
         self.wall_before = 0.0  # seconds spent before a resume
         self.started = time.perf_counter()
+
+    def _unpenalized(self, obs: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return self.q(obs), None
 
     def collect(self) -> None:
         """One batched env step with the online network's Q-values."""
@@ -516,10 +522,7 @@ class _Run(RunData):
         b = {
             k: torch.from_numpy(np.ascontiguousarray(v)).to(self.device) for k, v in sample.items()
         }
-        # A network may add a regularizer of its own outputs to the loss (deep correction's
-        # L2 on delta): ``q_and_penalty(obs) -> (Q, penalty or None)``.
-        penalized = getattr(self.q, "q_and_penalty", None)
-        q_all, penalty = penalized(b["obs"]) if penalized else (self.q(b["obs"]), None)
+        q_all, penalty = self.q_and_penalty(b["obs"])
         q = q_all.gather(1, b["action"][:, None])[:, 0]
         with torch.no_grad():
             online_next = self.q(b["next_obs"]) if cfg.double_dqn else None

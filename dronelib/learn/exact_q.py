@@ -103,15 +103,16 @@ class TabularQ(nn.Module):
     def _learn_tasks(self, packets: np.ndarray, dests: np.ndarray, carrying: np.ndarray):
         n_cells = self.config.grid.n_cells
         keys = packets * n_cells + dests
-        new_pick = np.unique(keys[~carrying & (self._pick_row[np.where(carrying, 0, keys)] < 0)])
-        new_dest = np.setdiff1d(np.unique(dests[carrying]), dests[self._carry_row[dests] >= 0])
-        new_dest = np.setdiff1d(new_dest, new_pick % n_cells)  # those come with a pick task
+        unseen_pick = ~carrying & (self._pick_row[keys] < 0)
+        unseen_carry = carrying & (self._carry_row[dests] < 0)
+        if not (unseen_pick.any() or unseen_carry.any()):  # the common case once warm
+            return
+        new_pick = np.unique(keys[unseen_pick])
+        new_dest = np.setdiff1d(dests[unseen_carry], new_pick % n_cells)  # those come with one
         # A delivery point seen only while carrying: any other free cell stands for the packet.
         stand_in = np.where(self._free[0] == new_dest, self._free[1], self._free[0])
         new_packets = np.concatenate([new_pick // n_cells, stand_in])
         new_dests = np.concatenate([new_pick % n_cells, new_dest])
-        if not len(new_packets):
-            return
         q = self._solve(new_packets, new_dests)
         start = self._n_pick
         self._pick = _grown(self._pick, start + len(q))

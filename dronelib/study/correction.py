@@ -306,7 +306,12 @@ def tuning_record(configs: list[CorrectionRunConfig], rows: list[dict], seeds) -
         gain = log[-1]["ratio_to_optimum"] - log[0]["ratio_to_optimum"]
         trials.append(
             {
-                "settings": {"delta_l2": l2, "base": run.base_kind, "n_agents": 3, "map": "5x5"},
+                "settings": {
+                    "delta_l2": l2,
+                    "base": run.base_kind,
+                    "n_agents": run.correction.n_agents,
+                    "map": run.correction.map.removeprefix("delivery_"),
+                },
                 "seed": int(row["seed"]),
                 "score": float(gain),
                 "final_ratio": float(log[-1]["ratio_to_optimum"]),
@@ -326,12 +331,42 @@ def tuning_record(configs: list[CorrectionRunConfig], rows: list[dict], seeds) -
 
 
 # ---------------------------------------------------------------------------- summaries
-def value_at(log: list[dict], x: float, x_key="bellman_updates", y_key="ratio_to_optimum"):
-    """``y_key`` interpolated at ``x`` along a run's log; None when the run stopped before."""
-    xs = np.array([row[x_key] for row in log], np.float64)
-    if xs[-1] < x:
-        return None
-    return float(np.interp(x, xs, [row[y_key] for row in log]))
+def curves_of(rows: list[dict]) -> dict:
+    """One setting's learning curves as the results file keeps them (``metrics.curves``):
+    ``bellman_updates`` and ``ratio_to_optimum``, one list per run."""
+    return {
+        key: [[row[key] for row in r["log"]] for r in rows]
+        for key in ("bellman_updates", "ratio_to_optimum")
+    }
+
+
+def corrected_ratio_at(curves: dict, exact: list[float], x: float):
+    """(mean, lo, hi) over runs of the corrected ratio at ``x`` Bellman updates: each run's
+    exact decomposition ratio (``exact``) plus its paired gain by then (its rollout curve at
+    ``x`` minus its step 0). None when a run stopped before ``x``."""
+    values = []
+    runs = zip(curves["bellman_updates"], curves["ratio_to_optimum"], exact, strict=True)
+    for xs, ys, start_exact in runs:
+        if xs[-1] < x:
+            return None
+        values.append(start_exact + float(np.interp(x, xs, ys)) - ys[0])
+    return mean_ci95(values)
+
+
+def triple(entry: dict) -> tuple[float, float, float]:
+    """``(mean, lo, hi)`` of a ``{"mean", "ci95"}`` summary, as the verdict rules take it."""
+    return (entry["mean"], *entry["ci95"])
+
+
+def other_bases(summaries: dict, prefix: str) -> dict:
+    """``{base label: (corrected ratio, gain)}`` of the oracle and PPO settings of ``prefix``
+    (a DQN-base setting's key) among ``summaries``: the verdict notes' other bases."""
+    out = {}
+    for suffix, kind in (("_oracle", "exact"), ("_ppo", "ppo")):
+        if prefix + suffix in summaries:
+            s = summaries[prefix + suffix]
+            out[BASE_LABELS[kind]] = (triple(s["corrected_ratio"]), triple(s["gain"]))
+    return out
 
 
 def updates_to_final_level(log: list[dict], fraction=0.95, y_key="ratio_to_optimum"):
