@@ -521,3 +521,43 @@ def test_action_masks_agree_with_the_observation():
             done = terminated or truncated
             assert terminated == (obs[5] == -1 or obs[2] == 0)
         np.testing.assert_array_equal(info["action_mask"], DONE if terminated else MOVING)
+
+
+# ------------------------------------------------------------------------------ rendezvous
+def test_rendezvous_gym_env_passes_the_checker_and_observes_like_the_study():
+    from dronelib.env.tabular import Rendezvous
+    from dronelib.learn.tasks import RendezvousTask
+
+    env = gym.make("dronelib/Rendezvous-v0").unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env)
+    problem = Rendezvous(n_agents=2)
+    task = RendezvousTask(problem, batch_size=1, seed=0)
+    obs, _ = env.reset(seed=3)
+    assert env.observation_space.shape == (50,) and env.action_space.n == 25
+    np.testing.assert_array_equal(obs, task.encode_cells(env.core.cells)[0])
+    a, b = adapters.RendezvousGymEnv(), adapters.RendezvousGymEnv()
+    a.reset(seed=7), b.reset(seed=7)
+    for action in np.random.default_rng(0).integers(0, 25, size=60):
+        out_a, out_b = a.step(int(action)), b.step(int(action))
+        np.testing.assert_array_equal(out_a[0], out_b[0])
+        assert out_a[1:] == out_b[1:]
+        if out_a[2] or out_a[3]:
+            a.reset(), b.reset()
+
+
+def test_rendezvous_gym_env_terminates_on_the_meeting_cell_and_rejects_bad_input():
+    env = adapters.RendezvousGymEnv(n_agents=1, p_act=1.0)
+    env.reset(seed=0)
+    m = env.problem.meeting_cell
+    env.core.cells[:] = m - 1 if m % 5 else m + 1  # beside it, in the same row
+    move = 4 if m % 5 else 3  # right onto it, or left
+    _, reward, terminated, truncated, _ = env.step(move)
+    assert terminated and not truncated and reward == pytest.approx(1.0 - 0.04)
+    with pytest.raises(ValueError, match=r"action must be one integer in 0\.\.4"):
+        env.step(5)
+    with pytest.raises(ValueError, match="takes no options"):
+        env.reset(options={"start": 1})
+    with pytest.raises(ValueError, match="not both"):
+        adapters.RendezvousGymEnv(env.problem, n_agents=2)

@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 
 from dronelib.common.stats import mean_ci95
-from dronelib.study import claims, per
+from dronelib.study import claims, per, tuning
 from dronelib.study.claims import Verdict
 from dronelib.study.correction import corrected_ratio_at, other_bases, triple
+from dronelib.study.rendezvous import HAND_SET_02
 from dronelib.study.results import VERDICTS
+from dronelib.study.tuning import trial_label
 
 ONE_SEED = "; one seed: no 95% interval, so the verdict is at most partly"
 ONE_SCENARIO = "; one scenario: no 95% interval, so the verdict is at most partly"
@@ -52,43 +54,52 @@ def test_rules_take_keyword_arguments_only():
 SHARES = dict(large_share=0.579136, small_share=0.1488)
 
 
-def c1(large, small, final=(0.5, 0.4, 0.6)):
+def c1(large, small, final=(0.5, 0.4, 0.6), budget=1000):
     return claims.c1_verdict(
-        large_steps=large, small_steps=small, small_final=final, optimum=0.62, **SHARES
+        large_steps=large,
+        small_steps=small,
+        budget=budget,
+        small_final=final,
+        optimum=0.62,
+        **SHARES,
     )
 
 
 def test_c1_reproduced_when_every_seed_learns_and_the_small_one_later():
-    v = c1([100, 200], [300, 400])
+    v = c1([100, 200, 150], [300, 400, 350])
     assert v.verdict == "reproduced"
     assert v.note == (
-        "final greedy return of the 15% network; 95% of the optimum reached by 2/2 (58%) and "
-        "2/2 (15%) seeds; smaller later: True"
+        "final greedy return of the 15% network; 95% of the optimum reached by 3/3 (58%) and "
+        "3/3 (15%) seeds; smaller later: True (env steps to 95%, small minus large, not reached "
+        "= budget: +200 [+87, +313])"
     )
     assert (v.ours, v.ci95, v.optimum) == (0.5, (0.4, 0.6), 0.62)
+    assert v.details["later_by"] == pytest.approx((200, 86.7, 313.3), abs=0.1)
+
+
+def test_c1_later_needs_the_interval_above_zero():
+    v = c1([100, 200, 300], [150, 250, 350])  # later in mean, within the noise
+    assert v.verdict == "partly" and v.details["later"] is False
+    v = c1([300, 400], [100, 200])  # both learn, the small one earlier
+    assert v.verdict == "partly" and "smaller later: False" in v.note
 
 
 def test_c1_partly_and_not_reproduced():
-    v = c1([300, 400], [100, 200])  # both learn, the small one earlier
-    assert v.verdict == "partly" and v.note.endswith("smaller later: False")
-    assert c1([100, 300], [200, 200]).verdict == "partly"  # equal means: not later
     v = c1([100, None], [300, 400])  # one large seed never gets there
     assert v.verdict == "partly" and "reached by 1/2 (58%) and 2/2 (15%)" in v.note
     v = c1([None, None], [300, 400])  # the large network never learns
-    assert v.verdict == "not reproduced" and v.note.endswith("smaller later: None")
+    assert v.verdict == "not reproduced" and "smaller later: None" in v.note
     assert c1([100, 200], [None, None]).verdict == "not reproduced"
 
 
-def test_c1_compares_means_over_the_seeds_that_reached():
-    # The small network's unreached seed is left out, not counted as late.
-    v = c1([100, 100], [50, None])
-    assert v.verdict == "partly" and v.note.endswith("smaller later: False")
-    assert c1([100, 100], [150, None]).note.endswith("smaller later: True")
+def test_c1_counts_unreached_seeds_as_the_budget():
+    v = c1([100, 100, 100], [100, None, None], budget=1000)
+    assert v.details["later_by"][0] == pytest.approx(600)
 
 
 def test_c1_one_seed():
     v = c1([100], [300], final=(0.5, 0.5, 0.5))
-    assert v.verdict == "partly" and v.note.endswith("smaller later: True" + ONE_SEED)
+    assert v.verdict == "partly" and "smaller later: True" in v.note and v.note.endswith(ONE_SEED)
     assert c1([None], [300]).verdict == "not reproduced"
 
 
@@ -101,12 +112,15 @@ def test_c1_checks_its_inputs():
         c1([100, 200], [300, -1])
     with pytest.raises(ValueError, match=r"large_steps\[0\] must be a finite number"):
         c1([True, 200], [300, 400])
+    with pytest.raises(ValueError, match="must be <= budget"):
+        c1([100, 2000], [300, 400])
     with pytest.raises(ValueError, match="small_final must have lo <= mean <= hi"):
         c1([100], [200], final=(0.5, 0.6, 0.7))
     with pytest.raises(ValueError, match="small_share must be > 0"):
         claims.c1_verdict(
             large_steps=[1],
             small_steps=[2],
+            budget=10,
             small_final=(0, 0, 0),
             optimum=1,
             large_share=0.5,
@@ -673,16 +687,32 @@ def assert_same(v: Verdict, claim: dict, optimum: bool = True):
 def test_results_02_dqn(results_dir):
     data = load(results_dir, "02_dqn")
     metrics, recorded = data["metrics"], data["claims"]
-    sizes = metrics["c1_network_sizes"]
-    v = claims.c1_verdict(
-        large_steps=sizes["large"]["steps_to_95pct"],
-        small_steps=sizes["small"]["steps_to_95pct"],
-        small_final=sizes["small"]["final_return"],
-        optimum=load(results_dir, "01_mdp")["metrics"]["rendezvous_mean_optimal_value"],
-        large_share=sizes["large"]["share_of_tabular"],
-        small_share=sizes["small"]["share_of_tabular"],
-    )
-    assert_same(v, recorded["C1"])
+    record = tuning.check_record(metrics["tuning"]["C1"])
+    arms = metrics["c1_network_sizes"]
+    assert arms["chosen"]["settings"] == record["chosen"]
+    assert arms["chosen"]["small"]["seeds"] == record["seeds"]
+    optimum = load(results_dir, "01_mdp")["metrics"]["rendezvous_mean_optimal_value"]
+
+    def verdict(sizes):
+        return claims.c1_verdict(
+            large_steps=sizes["large"]["steps_to_95pct"],
+            small_steps=sizes["small"]["steps_to_95pct"],
+            budget=sizes["small"]["budget_env_steps"],
+            small_final=sizes["small"]["final_return"],
+            optimum=optimum,
+            large_share=sizes["large"]["share_of_tabular"],
+            small_share=sizes["small"]["share_of_tabular"],
+        )
+
+    v, claim = verdict(arms["chosen"]), recorded["C1"]
+    prefix = "settings chosen by the tuning protocol (metrics.tuning.C1): "
+    assert claim["note"] == f"{prefix}{trial_label(record['chosen'])}; {v.note}"
+    assert_same(dataclasses.replace(v, note=claim["note"]), claim)
+    if "hand-set" in arms:
+        old = verdict(arms["hand-set"])
+        assert (claim["earlier"]["verdict"], claim["earlier"]["note"]) == (old.verdict, old.note)
+    else:
+        assert record["chosen"] == HAND_SET_02 and "earlier" not in claim
     table2, rank = metrics["table2"], metrics["table2_paper_best_rank"]
     paper_row = table2[rank - 1]
     assert {k: paper_row[k] for k in claims.PAPER_C2_BEST} == claims.PAPER_C2_BEST
@@ -705,7 +735,13 @@ def test_results_03_per(results_dir):
         for key, entry in metrics["per_steps_to_95pct"].items()
     }
     budget = metrics["per_trend"]["budget_bellman_updates"]
-    assert_same(claims.c3_verdict(steps_by_alpha=steps, budget=budget), recorded["C3"])
+    record = tuning.check_record(metrics["tuning"]["C3"])
+    assert metrics["per_config"]["settings"] == record["chosen"]
+    assert record["seeds"] == data["seeds"]
+    v, claim = claims.c3_verdict(steps_by_alpha=steps, budget=budget), recorded["C3"]
+    prefix = "settings chosen by the tuning protocol at alpha 0 (metrics.tuning.C3): "
+    assert claim["note"] == f"{prefix}{trial_label(record['chosen'])}; {v.note}"
+    assert_same(dataclasses.replace(v, note=claim["note"]), claim)
 
     s = metrics["single_agent_10x10"]
     # The random policy's upper bound is not in the file, only its mean, which is below it:

@@ -175,6 +175,70 @@ def test_render_table_has_all_twelve_rows(tmp_path):
     assert "benchmarks" not in table
 
 
+def test_render_table_shows_an_earlier_verdict_one_line_below_when_it_differs(tmp_path):
+    earlier = {
+        "settings": "under notebook 02's earlier hand-set settings",
+        "ours": 0.45,
+        "ci95": [0.3, 0.6],
+        "verdict": "not reproduced",
+        "note": "0/10 seeds",
+    }
+    claims = {
+        "C1": CLAIM | {"verdict": "partly", "earlier": earlier},
+        "C3": CLAIM | {"verdict": "partly", "earlier": earlier | {"verdict": "partly"}},
+    }
+    write_results(tmp_path, "02_dqn", claims)
+    lines = render_table(tmp_path).splitlines()
+    c1 = next(i for i, line in enumerate(lines) if line.startswith("| C1 "))
+    below = lines[c1 + 1]
+    assert below.startswith("|  | under notebook 02's earlier hand-set settings: | 0.45 (95% CI")
+    assert "not reproduced: 0/10 seeds" in below
+    c3 = next(i for i, line in enumerate(lines) if line.startswith("| C3 "))
+    assert lines[c3 + 1].startswith("| C4 ")  # the same verdict: no second line
+
+
+def test_study_run_checks_an_earlier_verdict(tmp_path):
+    from dronelib.study.results import StudyRun
+
+    run = StudyRun("02_dqn", "smoke", tmp_path, seeds=[0])
+    with pytest.raises(ValueError, match="lacks \\['note'\\]"):
+        run.claim(
+            "C1",
+            "p",
+            1,
+            None,
+            None,
+            "partly",
+            earlier={"settings": "s", "ours": 1, "ci95": None, "verdict": "partly"},
+        )
+    with pytest.raises(ValueError, match="earlier's verdict must be one of"):
+        run.claim(
+            "C1",
+            "p",
+            1,
+            None,
+            None,
+            "partly",
+            earlier={"settings": "s", "ours": 1, "ci95": None, "verdict": "maybe", "note": ""},
+        )
+    claim = run.claim(
+        "C1",
+        "p",
+        1,
+        None,
+        None,
+        "partly",
+        earlier={"settings": "s", "ours": 1, "ci95": None, "verdict": "partly", "note": "", "x": 2},
+    )
+    assert claim["earlier"] == {
+        "settings": "s",
+        "ours": 1,
+        "ci95": None,
+        "verdict": "partly",
+        "note": "",
+    }
+
+
 def test_render_table_rejects_a_claim_in_two_files(tmp_path):
     write_results(tmp_path, "01_a", {"C1": CLAIM | {"verdict": "partly"}})
     write_results(tmp_path, "02_b", {"C1": CLAIM | {"verdict": "partly"}})

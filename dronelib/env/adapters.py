@@ -40,6 +40,16 @@ drawn from ``dronelib.env.tabular.GridWorld.table()``, so their returns are the 
     ``GridWorld.table()``; *terminated* on the goal or the penalty cell, *truncated* after
     ``max_episode_steps`` (default 100; None for no limit).
 
+``RendezvousGymEnv`` (``gymnasium.Env``, id ``"dronelib/Rendezvous-v0"``)
+    The n-agent rendezvous of Fig. 3b, the agents as one joint agent (as the paper's DQN sees
+    it). Observation: the concatenated one-hot codes of each agent's free cell (float32,
+    ``n * C``; agent i's block first at ``i * C``), the study's DQN's own input. Actions:
+    ``Discrete(5**n)``, joint action ``a = sum_i a_i 5**i``, all allowed. Transitions by
+    ``RendezvousEnv``; *terminated* when every agent stands on the rendezvous cell, *truncated*
+    at the horizon. Starts are uniform over the non-terminal joint states, the start
+    distribution of ``study.rendezvous``'s exact score, so a client's greedy Q-network can be
+    scored by ``learn.policy.rendezvous_greedy_values`` like the study's own.
+
 Invalid actions
     Gymnasium's convention is that every action of the declared space can be stepped, so by
     default (``invalid_action="random"``) an action the mask forbids (in a running episode,
@@ -75,7 +85,7 @@ from dronelib.common.checks import check_choice, check_int
 from dronelib.env.delivery import REWARD_TERMS, DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import OBS_KINDS, encode, obs_size
 from dronelib.env.moves import N_ACTIONS, NOOP
-from dronelib.env.tabular import GridWorld
+from dronelib.env.tabular import GridWorld, Rendezvous, RendezvousEnv
 from dronelib.env.text import text_delivery
 
 __all__ = [
@@ -83,6 +93,7 @@ __all__ = [
     "DeliveryParallelEnv",
     "DeliveryVectorEnv",
     "GridWorldGymEnv",
+    "RendezvousGymEnv",
     "register_envs",
 ]
 
@@ -624,7 +635,64 @@ _SPECS = {
         "kwargs": {"map": "delivery_5x5"},
     },
     "dronelib/GridWorld-v0": {"entry_point": "dronelib.env.adapters:GridWorldGymEnv"},
+    "dronelib/Rendezvous-v0": {"entry_point": "dronelib.env.adapters:RendezvousGymEnv"},
 }
+
+
+class RendezvousGymEnv(gymnasium.Env):
+    """The n-agent rendezvous as a ``gymnasium.Env`` (see the module docstring).
+
+    Args:
+        problem: a ``Rendezvous``, or None to build one from ``**kwargs`` (``n_agents``,
+            ``map``, ``p_act``, ``gamma``, ``step_reward``, ``goal_reward``, ``horizon``;
+            default the two-agent 5x5 rendezvous).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, problem: Rendezvous | None = None, **kwargs):
+        if problem is not None and kwargs:
+            raise ValueError("give a Rendezvous or its keyword arguments, not both")
+        if problem is not None and not isinstance(problem, Rendezvous):
+            raise ValueError(f"problem must be a Rendezvous, got {type(problem).__name__}")
+        self.problem = problem if problem is not None else Rendezvous(**kwargs)
+        self.core = RendezvousEnv(self.problem, batch_size=1)
+        n, cells = self.problem.n_agents, self.problem.n_cells
+        self._offsets = np.arange(n) * cells
+        self.observation_space = spaces.Box(0.0, 1.0, (n * cells,), np.float32)
+        self.action_space = spaces.Discrete(self.problem.n_joint_actions)
+
+    def _obs(self) -> np.ndarray:
+        obs = np.zeros(self.observation_space.shape, np.float32)
+        obs[self._offsets + self.core.cells[0]] = 1.0
+        return obs
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start from a uniformly random non-terminal joint state; returns ``(obs, {})``.
+        Takes no options."""
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"RendezvousGymEnv.reset takes no options, got {sorted(options)}")
+        self.core.rng = self.np_random
+        self.core.reset()
+        return self._obs(), {}
+
+    def step(self, action):
+        """One joint step; returns ``(obs, reward, terminated, truncated, {})``."""
+        a = np.asarray(action)
+        if (
+            a.shape != ()
+            or not np.issubdtype(a.dtype, np.integer)
+            or not 0 <= int(a) < self.problem.n_joint_actions
+        ):
+            raise ValueError(
+                f"action must be one integer in 0..{self.problem.n_joint_actions - 1}, "
+                f"got {action!r}"
+            )
+        self.core.rng = self.np_random
+        joint = self.problem.decode_action(a.reshape(1))
+        reward, terminated, truncated, _ = self.core.step(joint)
+        return self._obs(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), {}
 
 
 def register_envs() -> None:

@@ -9,8 +9,9 @@ before (but for the one-sample sentence below).
 The rules, one line each ("interval" is a 95% t-interval of the mean unless said otherwise):
 
 - C1 (02): reproduced when every seed of both networks reaches 95% of the optimum and the small
-  network's mean env steps to it (over the seeds that reached it) is larger; partly when at least
-  one seed of each reaches it; not reproduced when a network has no seed that does.
+  network is later: the difference of mean env steps to 95% (small minus large, a seed that never
+  gets there counted as the budget) has its 95% Welch interval above 0; partly when at least one
+  seed of each reaches it; not reproduced when a network has no seed that does.
 - C2 (02): the paper's best configuration ranked by mean final MSE: rank 1 reproduced, ranks 2-6
   partly, lower not reproduced.
 - C3 (03): ``per.trend_verdict`` (re-used, not re-expressed) on the Bellman updates to 95% of V*
@@ -45,8 +46,8 @@ Edges, decided once for every rule:
   the other's (or equals 0) separates nothing. Closeness tests are inclusive: C10's interval
   contains +15% when a bound is exactly 0.15, C12's counts may be exactly 1 away, C5's ratio
   may be exactly 0.9.
-- Runs that never reach a threshold are None: C1 compares means over the runs that did reach
-  it (the notebook's rule), C3 counts them as the budget (a lower bound on their steps).
+- Runs that never reach a threshold are None: C1 and C3 count them as the budget (a lower bound
+  on their steps).
 - One sample (one seed, or for C5 one task, for C9-C12 one scenario) gives no interval: the
   rule is applied to the point values, the verdict is capped at "partly", and the note says so
   (``one_sample_note``). Notebook 02's smoke grid search (one seed per configuration) is such a
@@ -61,6 +62,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import stats
 
 from dronelib.common.checks import check_int
 from dronelib.study.per import trend_verdict
@@ -177,14 +179,16 @@ def _by_rule(reproduced: bool, partly: bool) -> str:
 
 # -------------------------------------------------------------------------- 02: C1, C2
 def c1_verdict(
-    *, large_steps, small_steps, small_final, optimum, large_share, small_share
+    *, large_steps, small_steps, budget, small_final, optimum, large_share, small_share
 ) -> Verdict:
     """C1: both networks learn the 5x5 rendezvous; the smaller one later.
 
     ``large_steps`` / ``small_steps``: per seed, env steps to 95% of the optimum (None where a
-    seed never got there), the same seeds for both; ``small_final``: (mean, lo, hi) of the small
-    network's final greedy return (``ours``); ``optimum``: the exact optimum (mean V*);
-    ``large_share`` / ``small_share``: parameters as a fraction of the tabular count.
+    seed never got there), the same seeds for both; ``budget``: the env steps of a run (what an
+    unreached seed counts as); ``small_final``: (mean, lo, hi) of the small network's final
+    greedy return (``ours``); ``optimum``: the exact optimum (mean V*); ``large_share`` /
+    ``small_share``: parameters as a fraction of the tabular count. ``details``: ``later``
+    (None when a network never learns) and ``later_by`` (mean, lo, hi) of the difference.
     """
     large = _steps("large_steps", large_steps)
     small = _steps("small_steps", small_steps)
@@ -193,6 +197,9 @@ def c1_verdict(
             f"large_steps and small_steps must have one entry per seed each, got "
             f"{len(large)} and {len(small)}"
         )
+    budget = _real("budget", budget)
+    if any(v > budget for v in large + small if v is not None):
+        raise ValueError(f"steps to 95% must be <= budget ({budget:g})")
     final = _mean_interval("small_final", small_final)
     optimum = _real("optimum", optimum)
     shares = [
@@ -201,23 +208,45 @@ def c1_verdict(
     for name, share in zip(("large_share", "small_share"), shares, strict=True):
         if share <= 0:
             raise ValueError(f"{name} must be > 0, got {share!r}")
-    large_reached = [v for v in large if v is not None]
-    small_reached = [v for v in small if v is not None]
     n = len(large)
-    both_learn = len(large_reached) == n and len(small_reached) == n
-    if large_reached and small_reached:
-        later = bool(np.mean(small_reached) > np.mean(large_reached))
+    n_large = sum(v is not None for v in large)
+    n_small = sum(v is not None for v in small)
+    both_learn = n_large == n and n_small == n
+    later_by = welch_difference(
+        [budget if v is None else v for v in small], [budget if v is None else v for v in large]
+    )
+    if n_large and n_small:
+        later = bool(later_by[1] > 0) if n > 1 else bool(later_by[0] > 0)
         verdict = _by_rule(both_learn and later, True)
     else:
         later, verdict = None, "not reproduced"
     large_pct, small_pct = (f"{share:.0%}" for share in shares)
     note = (
         f"final greedy return of the {small_pct} network; 95% of the optimum reached by "
-        f"{len(large_reached)}/{n} ({large_pct}) and {len(small_reached)}/{n} ({small_pct}) "
-        f"seeds; smaller later: {later}"
+        f"{n_large}/{n} ({large_pct}) and {n_small}/{n} ({small_pct}) seeds; smaller later: "
+        f"{later} (env steps to 95%, small minus large, not reached = budget: "
+        f"{later_by[0]:+,.0f} [{later_by[1]:+,.0f}, {later_by[2]:+,.0f}])"
     )
     verdict, note = one_sample_note(verdict, note, n, "seed")
-    return Verdict(verdict, note, final[0], final[1:], optimum, {"later": later})
+    return Verdict(
+        verdict, note, final[0], final[1:], optimum, {"later": later, "later_by": later_by}
+    )
+
+
+def welch_difference(a, b) -> tuple[float, float, float]:
+    """(mean, lo, hi): ``mean(a) - mean(b)`` with its 95% Welch t-interval (a point when either
+    side has one value or neither varies)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    diff = float(a.mean() - b.mean())
+    if a.size < 2 or b.size < 2:
+        return diff, diff, diff
+    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+    se = math.sqrt(va + vb)
+    if se == 0:
+        return diff, diff, diff
+    dof = (va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1))
+    half = float(stats.t.ppf(0.975, dof)) * se
+    return diff, diff - half, diff + half
 
 
 def c2_verdict(*, paper_rank, n_configs, best, paper_mse_ci95, n_seeds) -> Verdict:

@@ -5,6 +5,8 @@ The rendezvous runs are ``dronelib.study.rendezvous.sweep_rendezvous`` (scored e
 ``exact_return``) and their curves and steps to 95% of the optimum
 come from ``dronelib.study.curves``; this module adds:
 
+- ``alpha_configs``: Fig. 10's runs of one setting of ``rendezvous.TUNING_SPACE``, one per
+  alpha, and ``alpha_summary``: their steps to 95% of V* and the trend verdict.
 - ``trend_verdict``: the rule that turns steps-to-threshold by alpha into a verdict on C3.
 - ``train_single_agent``: DQN on one-drone delivery, scored during training by ``QPolicy`` on
   a fixed ``TaskSet`` against the exact optimum of those tasks; ``load_or_train_single_agent``
@@ -34,11 +36,63 @@ from dronelib.learn.policy import (
 )
 from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
+from dronelib.study.curves import summarize_steps
+from dronelib.study.rendezvous import RendezvousConfig, dqn_changes
 
 LOG = logging.getLogger(__name__)
 
 
 # ------------------------------------------------------------------------------ rendezvous
+ALPHAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+"""The PER exponents of Fig. 10."""
+
+
+def alpha_configs(settings: dict, alphas, total_env_steps: int, eval_every: int) -> list:
+    """Fig. 10's runs of one setting of ``rendezvous.TUNING_SPACE``: one ``RendezvousConfig``
+    per alpha, in order. Every run uses the prioritized buffer (alpha 0, every priority 1, is
+    uniform replay through the same code path) with beta annealed from 0.4 to 1; 32 episodes
+    stepped together, one hidden layer of 64, double DQN, scored exactly every ``eval_every``
+    env steps."""
+    base = RendezvousConfig().with_(
+        dqn=dict(
+            total_env_steps=total_env_steps,
+            num_envs=32,
+            hidden=(64,),
+            lr=1e-3,
+            learning_starts=500,
+            double_dqn=True,
+            prioritized=True,
+            per_beta0=0.4,
+            eval_every=eval_every,
+            eval_episodes=0,  # scored exactly instead (exact_return)
+            **dqn_changes(settings),
+        )
+    )
+    return [base.with_(dqn={"per_alpha": float(alpha)}) for alpha in alphas]
+
+
+def alpha_summary(rows: list[dict], alphas) -> dict:
+    """A Fig. 10 sweep's numbers (config ``i`` is ``alphas[i]``): ``logs`` by alpha, ``v_star``
+    (mean V* over the starts), ``threshold`` (95% of it), ``steps`` (``summarize_steps`` of
+    ``exact_return``), ``budget`` (Bellman updates of a run) and ``trend``
+    (``trend_verdict`` on the Bellman updates, not reached = budget)."""
+    failed = [r["error"] for r in rows if r["status"] != "ok"]
+    if failed:
+        raise RuntimeError(f"a PER run failed:\n{failed[0]}")
+    logs = {a: [r["log"] for r in rows if r["config_index"] == i] for i, a in enumerate(alphas)}
+    v_star = rows[0]["optimum"]
+    steps = summarize_steps(logs, 0.95 * v_star, "exact_return")
+    budget = logs[alphas[0]][0][-1]["bellman_updates"]
+    return {
+        "logs": logs,
+        "v_star": v_star,
+        "threshold": 0.95 * v_star,
+        "steps": steps,
+        "budget": budget,
+        "trend": trend_verdict(steps, "bellman_updates", budget=budget),
+    }
+
+
 def trend_verdict(summary: dict, counter: str, budget: float) -> dict:
     """The C3 rule: does the number of steps to the threshold fall as alpha goes 0 -> 1?
 

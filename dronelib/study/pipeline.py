@@ -315,7 +315,16 @@ def claim_row(cid: str, claim: dict | None, source: str) -> str:
         if claim.get("note"):
             verdict += f": {claim['note']}"
         cells = [cid, paper, ours, format_value(claim.get("optimum")), verdict, source]
-    return "| " + " | ".join(table_cell(cell) for cell in cells) + " |"
+    row = "| " + " | ".join(table_cell(cell) for cell in cells) + " |"
+    earlier = (claim or {}).get("earlier")
+    if earlier and earlier.get("verdict") != claim["verdict"]:
+        ours = format_value(earlier.get("ours"))
+        if earlier.get("ci95") is not None:
+            ours += f" (95% CI {format_value(earlier['ci95'])})"
+        verdict = earlier["verdict"] + (f": {earlier['note']}" if earlier.get("note") else "")
+        cells = ["", f"{earlier['settings']}:", ours, "", verdict, ""]
+        row += "\n| " + " | ".join(table_cell(cell) for cell in cells) + " |"
+    return row
 
 
 def render_table(results_dir) -> str:

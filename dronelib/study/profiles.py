@@ -50,6 +50,10 @@ class DQNSizes(Sizes):
     """Seeds per network size."""
     c1_every: int
     """Env steps between log rows of the network-size runs."""
+    c1_tuning_seeds: int
+    """Tuning seeds of the C1 settings' protocol (``study.tuning``)."""
+    anchor_seeds: int
+    """Seeds of SB3's DQN on the chosen C1 settings (``study.sb3_anchor``)."""
     grid_steps: int
     """Env steps of each grid-search run."""
     grid_seeds: int
@@ -68,6 +72,8 @@ class PERSizes(Sizes):
     """Env steps of each PER run."""
     per_eval_every: int
     """Env steps between log rows of the PER runs."""
+    per_tuning_seeds: int
+    """Tuning seeds of the C3 settings' protocol (``study.tuning``), run at alpha 0."""
     d10_env_steps: int
     """Env steps of the single-drone 10x10 run."""
     d10_eval_every: int
@@ -185,6 +191,8 @@ PROFILES = {
             c1_steps=40_000,
             c1_seeds=10,
             c1_every=1000,
+            c1_tuning_seeds=2,
+            anchor_seeds=3,
             grid_steps=5_000,
             grid_seeds=5,
             grid_every=250,
@@ -193,6 +201,8 @@ PROFILES = {
             c1_steps=600,
             c1_seeds=2,
             c1_every=200,
+            c1_tuning_seeds=1,
+            anchor_seeds=1,
             grid_steps=200,
             grid_seeds=2,
             grid_every=100,
@@ -203,6 +213,7 @@ PROFILES = {
             per_seeds=10,
             per_env_steps=48_000,
             per_eval_every=1_000,
+            per_tuning_seeds=2,
             d10_env_steps=5_632_000,
             d10_eval_every=512_000,
             d10_tasks=1000,
@@ -211,6 +222,7 @@ PROFILES = {
             per_seeds=2,
             per_env_steps=1_024,
             per_eval_every=256,
+            per_tuning_seeds=1,
             d10_env_steps=10_240,
             d10_eval_every=5_120,
             d10_tasks=50,

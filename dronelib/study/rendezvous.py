@@ -15,6 +15,9 @@ cluster. Every log row of a run holds, next to the DQN's own columns:
 - ``greedy_return``: greedy rollouts from a fixed set of starts, the same starts and slip draws
   in every run of a sweep (``eval_tasks`` of them, only when > 0).
 
+``TUNING_SPACE`` holds the DQN knobs the paper leaves open for Figs. 8 and 10, and
+``tune_rendezvous`` runs a ``study.tuning`` protocol over them (C1 in notebook 02, C3 in 03).
+
 ``sweep_rendezvous(configs, seeds)`` trains the same runs as
 ``run_sweep(configs, seeds, run_rendezvous_dqn)``, with the same rows (bit for bit on CPU but
 ``wall_s``), as stacks of many small DQNs in lockstep (``dronelib.learn.stacked``): runs that
@@ -34,13 +37,17 @@ import numpy as np
 import torch
 
 from dronelib.common.checks import check_int, check_type
+from dronelib.common.io import to_jsonable
+from dronelib.common.stats import mean_ci95
 from dronelib.env.tabular import Rendezvous
 from dronelib.learn.dqn import DQNConfig, greedy_returns, train
 from dronelib.learn.policy import rendezvous_greedy_values
 from dronelib.learn.stacked import SHARED, train_stacked
 from dronelib.learn.tasks import RendezvousTask
 from dronelib.solve.value_iteration import value_iteration
+from dronelib.study.curves import curve_band, settle_point, summarize_steps
 from dronelib.study.sweeps import config_fields, run_sweep
+from dronelib.study.tuning import TuningProtocol
 
 RENDEZVOUS_EVAL_SEED = 1_000_003
 """Seed of the fixed evaluation starts (the same for every run of a sweep)."""
@@ -352,3 +359,139 @@ def sweep_rendezvous(
         for i, c in enumerate(configs)
         for s in seeds
     ]
+
+
+# ------------------------------------------------------------------------------- tuning
+TUNING_SPACE = {
+    "replay_ratio": (2.0, 0.25),
+    "target_update_every": (500, 200),
+    "epsilon": ((0.3, 0.05), (0.2, 0.02)),
+    "batch_buffer": ((32, 4096), (64, 10_000)),
+}
+"""The DQN knobs the paper leaves open for its rendezvous figures (Figs. 8 and 10), and the
+values the tuning protocol tries: gradient steps per env step, gradient steps between target
+updates, epsilon's (decay fraction of the run, final value), and (batch, replay capacity).
+The first value of each is notebook 02's former hand-set choice, the last notebook 03's; the
+grid's 16 trials hold both (``HAND_SET_02`` is trial 0, ``HAND_SET_03`` trial 15)."""
+
+HAND_SET_02 = to_jsonable({k: v[0] for k, v in TUNING_SPACE.items()})
+"""Notebook 02's former C1 settings, set by hand (kept to show what the choice does), in the
+form a tuning record holds them (lists, not tuples), so that it compares equal to a trial."""
+HAND_SET_03 = to_jsonable({k: v[-1] for k, v in TUNING_SPACE.items()})
+"""Notebook 03's former C3 settings, set by hand (kept to show what the choice does)."""
+
+
+def dqn_changes(settings: dict) -> dict:
+    """The ``DQNConfig`` changes of one tuning trial's ``settings`` (``TUNING_SPACE``'s knobs):
+    a replay ratio r >= 1 is r gradient steps every env step, r < 1 one every 1/r env steps."""
+    unknown = sorted(set(settings) - set(TUNING_SPACE))
+    if unknown:
+        raise ValueError(f"settings hold unknown knob(s) {unknown}; known: {list(TUNING_SPACE)}")
+    changes = {}
+    if "replay_ratio" in settings:
+        ratio = float(settings["replay_ratio"])
+        if not ratio > 0:
+            raise ValueError(f"replay_ratio must be > 0, got {settings['replay_ratio']!r}")
+        if ratio >= 1:
+            changes.update(train_every=1, gradient_steps=round(ratio))
+        else:
+            changes.update(train_every=round(1 / ratio), gradient_steps=1)
+    if "target_update_every" in settings:
+        changes["target_update_every"] = int(settings["target_update_every"])
+    if "epsilon" in settings:
+        fraction, end = settings["epsilon"]
+        changes.update(eps_decay_fraction=float(fraction), eps_end=float(end))
+    if "batch_buffer" in settings:
+        batch, buffer = settings["batch_buffer"]
+        changes.update(batch_size=int(batch), buffer_size=int(buffer))
+    return changes
+
+
+def tuning_protocol(claim: str, budget: str, metric: str, tuning_seeds, seeds) -> TuningProtocol:
+    """The rendezvous tuning protocol of ``claim`` over ``TUNING_SPACE``."""
+    return TuningProtocol(claim, TUNING_SPACE, budget, metric, tuple(tuning_seeds), tuple(seeds))
+
+
+def final_ratio(row: dict) -> float:
+    """A run's last exact greedy return over the optimum (C1's selection score)."""
+    return row["final_exact_return"] / row["optimum"]
+
+
+def mean_curve_ratio(row: dict) -> float:
+    """A run's exact greedy return over the optimum, averaged over its log rows: the area under
+    its learning curve, which rewards learning early as well as well (C3's selection score)."""
+    return float(np.mean([r["exact_return"] for r in row["log"]]) / row["optimum"])
+
+
+def tune_rendezvous(protocol: TuningProtocol, configs_of, score, **sweep) -> tuple[dict, list]:
+    """Run ``protocol``'s trials on its tuning seeds and choose: ``configs_of(settings)`` gives
+    a trial's runs (the same number for every trial, e.g. one per network size), ``score(row)``
+    a run's score; a trial's score on a seed is the mean over its runs. Returns the tuning
+    record (``TuningProtocol.record``) and the sweep's rows (``sweep`` goes to
+    ``sweep_rendezvous``). A failed run stops with its traceback."""
+    trials = protocol.trials()
+    per_trial = [list(configs_of(settings)) for settings in trials]
+    if len({len(c) for c in per_trial}) != 1 or not per_trial[0]:
+        raise ValueError("configs_of must give every trial the same, non-zero number of runs")
+    configs = [c for runs in per_trial for c in runs]
+    rows = sweep_rendezvous(configs, protocol.tuning_seeds, **sweep)
+    failed = [r["error"] for r in rows if r["status"] != "ok"]
+    if failed:
+        raise RuntimeError(f"a tuning run failed:\n{failed[0]}")
+    n_runs, n_seeds = len(per_trial[0]), len(protocol.tuning_seeds)
+    # rows run config by config, each over the seeds: trial k's runs are configs k*n_runs...
+    by_config = np.array([score(r) for r in rows]).reshape(len(trials), n_runs, n_seeds)
+    return protocol.record(by_config.mean(axis=1).tolist()), rows
+
+
+# ---------------------------------------------------------------------- C1's summary
+NETWORK_SIZES = {"large": (64, 64), "small": (23, 23)}
+"""C1's two Q-networks (Fig. 8): 58% and 15% of the tabular parameter count on the two-agent
+5x5 rendezvous (the paper's 56% and 15%)."""
+
+
+def network_size_configs(settings: dict, total_env_steps: int, eval_every: int) -> list:
+    """C1's runs of one setting of ``TUNING_SPACE``: one ``RendezvousConfig`` per network of
+    ``NETWORK_SIZES``, in its order, with double DQN on 4 episodes stepped together, scored
+    exactly every ``eval_every`` env steps (no rollouts)."""
+    return [
+        RendezvousConfig().with_(
+            dqn=dict(
+                hidden=hidden,
+                num_envs=4,
+                double_dqn=True,
+                total_env_steps=total_env_steps,
+                eval_every=eval_every,
+                eval_episodes=0,  # scored exactly instead (exact_return)
+                **dqn_changes(settings),
+            )
+        )
+        for hidden in NETWORK_SIZES.values()
+    ]
+
+
+def network_size_summary(rows: list[dict], names: list[str], reference) -> dict:
+    """C1's numbers per network size from a sweep's rows (config ``i`` is network ``names[i]``,
+    every row over the same seeds): parameters and their share of the tabular count, the final
+    exact return and MSE (mean, lo, hi), each seed's env steps to 95% of the optimum (None where
+    never), how many seeds got there, where the mean MSE curve settles, and the seeds."""
+    by_name = {name: [r for r in rows if r["config_index"] == i] for i, name in enumerate(names)}
+    logs = {name: [r["log"] for r in runs] for name, runs in by_name.items()}
+    reach = summarize_steps(logs, 0.95 * reference.optimum, "exact_return", keys=("env_steps",))
+    out = {}
+    for name, runs in by_name.items():
+        band = curve_band(logs[name], "bellman_updates", "mse", log=True)
+        steps = reach[name]["env_steps"]
+        out[name] = {
+            "parameters": runs[0]["parameters"],
+            "share_of_tabular": runs[0]["parameters"] / reference.tabular_parameters,
+            "final_return": mean_ci95([r["final_exact_return"] for r in runs]),
+            "final_mse": mean_ci95([r["final_mse"] for r in runs]),
+            "steps_to_95pct": steps["values"],
+            "seeds_reaching_95pct": steps["n_reached"],
+            "mse_settles_at_bellman_updates": settle_point(band["x"], band["mean"]),
+            "budget_env_steps": runs[0]["log"][-1]["env_steps"],
+            "n_seeds": len(runs),
+            "seeds": [r["seed"] for r in runs],
+        }
+    return out

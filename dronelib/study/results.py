@@ -23,6 +23,8 @@ from dronelib.common.io import to_jsonable, write_json_atomically
 PROFILES = ("smoke", "full")
 VERDICTS = ("reproduced", "partly", "not reproduced")
 CLAIM_IDS = tuple(f"C{i}" for i in range(1, 13))
+EARLIER_KEYS = ("settings", "ours", "ci95", "verdict", "note")
+"""The fields of a claim's ``earlier`` verdict (``StudyRun.claim``)."""
 NOTEBOOK_NAME = re.compile(r"^(\d{2})_\w+$")
 FIGURE_NAME = re.compile(r"^[\w.-]+$")
 
@@ -74,24 +76,39 @@ class StudyRun:
         self.metrics[name] = to_jsonable(value)
         return self.metrics[name]
 
-    def claim(self, cid, paper, ours, ci95, optimum, verdict, note: str = "") -> dict[str, Any]:
-        """Record the verdict on one of STUDY.md's claims C1..C12."""
+    def claim(
+        self, cid, paper, ours, ci95, optimum, verdict, note: str = "", earlier=None
+    ) -> dict[str, Any]:
+        """Record the verdict on one of STUDY.md's claims C1..C12.
+
+        ``earlier``: the same claim judged under other settings, measured in this run (a dict
+        with ``settings``, a phrase such as "under notebook 02's earlier hand-set settings",
+        and ``ours``, ``ci95``, ``verdict``, ``note``); the README shows it one line below
+        when its verdict differs."""
         if cid not in CLAIM_IDS:
             raise ValueError(f"cid must be one of C1..C12, got {cid!r}")
         if verdict not in VERDICTS:
             raise ValueError(f"verdict must be one of {list(VERDICTS)}, got {verdict!r}")
         if ci95 is not None and len(ci95) != 2:
             raise ValueError(f"ci95 must be (lo, hi) or None, got {ci95!r}")
-        self.claims[cid] = to_jsonable(
-            {
-                "paper": paper,
-                "ours": ours,
-                "ci95": None if ci95 is None else list(ci95),
-                "optimum": optimum,
-                "verdict": verdict,
-                "note": note,
-            }
-        )
+        record = {
+            "paper": paper,
+            "ours": ours,
+            "ci95": None if ci95 is None else list(ci95),
+            "optimum": optimum,
+            "verdict": verdict,
+            "note": note,
+        }
+        if earlier is not None:
+            missing = [k for k in EARLIER_KEYS if k not in earlier]
+            if missing:
+                raise ValueError(f"earlier must hold {list(EARLIER_KEYS)}; it lacks {missing}")
+            if earlier["verdict"] not in VERDICTS:
+                raise ValueError(
+                    f"earlier's verdict must be one of {list(VERDICTS)}, got {earlier['verdict']!r}"
+                )
+            record["earlier"] = {k: earlier[k] for k in EARLIER_KEYS}
+        self.claims[cid] = to_jsonable(record)
         return self.claims[cid]
 
     def write(self) -> Path:

@@ -18,6 +18,7 @@ Text: ``dronelib.env.text.text_delivery`` (Gymnasium's ``ansi`` render mode uses
 
 from __future__ import annotations
 
+import textwrap
 from collections import defaultdict
 from collections.abc import Sequence
 
@@ -31,9 +32,11 @@ from matplotlib.patches import Circle, Patch, PathPatch, Rectangle
 from matplotlib.path import Path
 from matplotlib.transforms import Affine2D
 
+from dronelib.common.io import to_jsonable
 from dronelib.env.delivery import DeliveryEnv
 from dronelib.env.moves import DELTAS
 from dronelib.env.text import episode_view
+from dronelib.study.tuning import check_record, trial_label
 
 BLOCKED_COLOR = "#3b3b3b"
 FUEL_COLOR = "#fff0a0"
@@ -659,4 +662,42 @@ def plot_tuning(ax, record: dict, knob: str, group: str | None = None):
     ax.set_xticks(range(len(values)), [f"{v:g}" for v in values])
     ax.set(xlabel=knob, ylabel="score")
     ax.legend(fontsize=8)
+    return ax
+
+
+def plot_trials(ax, record: dict, labels=None, marks: dict | None = None):
+    """Every trial of a tuning record (``study.tuning``), best first: its mean score as a bar
+    (the chosen trial in green), each tuning seed's score as a point, and ``marks`` (a dict
+    label -> settings, e.g. a former hand-set choice) written above the bars of those
+    trials. ``labels(settings) -> str`` names the trials on the x-axis (default
+    ``tuning.trial_label``). Returns ``ax``."""
+    record = check_record(record)
+    marks = to_jsonable(marks or {})
+    labels = labels or trial_label
+    trials = sorted(record["trials"], key=lambda t: -t["score"])
+    x = np.arange(len(trials))
+    colors = ["tab:green" if t["settings"] == record["chosen"] else "0.75" for t in trials]
+    ax.bar(x, [t["score"] for t in trials], color=colors, width=0.75, zorder=1)
+    for i, trial in enumerate(trials):
+        ax.scatter([i] * len(trial["scores"]), trial["scores"], color="k", s=10, zorder=3)
+    for name, settings in marks.items():
+        for i, trial in enumerate(trials):
+            if trial["settings"] == settings:
+                ax.annotate(
+                    name,
+                    (i, max(trial["scores"] + [trial["score"]])),
+                    textcoords="offset points",
+                    xytext=(0, 6),
+                    ha="center",
+                    fontsize=7,
+                    color="tab:red",
+                    rotation=90,
+                )
+    ax.set_xticks(x, [labels(t["settings"]) for t in trials], rotation=75, ha="right", fontsize=7)
+    ax.set_ylabel(textwrap.fill(record["metric"], 40), fontsize=8)
+    ax.set_title(
+        f"{record['claim']}: {len(trials)} trials on tuning seeds {record['tuning_seeds']} "
+        f"(chosen in green; dots: seeds)",
+        fontsize=9,
+    )
     return ax
