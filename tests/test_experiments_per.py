@@ -129,3 +129,85 @@ def test_the_single_drone_run_is_kept_and_read_back(tmp_path, caplog):
     with pytest.raises(CorruptFileError, match="run.pt"):
         per.load_or_train_single_agent(config, delivery, tasks, path)
     assert path.read_bytes() == b"garbage"
+
+
+# ---------------------------------------------------------------- C5's tuning and seeds
+def test_d10_config_is_the_hand_set_run_at_the_first_trial():
+    dqn = per.d10_config(per.C5_HAND_SET, 5_632_000, 512_000)
+    assert (dqn.lr, dqn.target_update_every, dqn.train_every, dqn.batch_size) == (
+        5e-4,
+        1000,
+        64,
+        256,
+    )
+    assert per.d10_config({"lr": 1.5e-3}, 1000, 500).lr == 1.5e-3
+    with pytest.raises(ValueError, match=r"unknown knob\(s\) \['batch_size'\]"):
+        per.d10_config({"batch_size": 32}, 1000, 500)
+    name = per.model_name(per.C5_HAND_SET, 0)
+    assert name == "03_per_c5_lr0.0005_target_update_every1000_seed0.pt"
+    from dronelib.study.pipeline import REPO_ROOT
+
+    assert (REPO_ROOT / "models" / name).is_file()  # the committed hand-set run, seed 0
+
+
+def _row(ratio, values=(0.1, 0.2), optimum=(0.3, 0.3), seed=0):
+    return {
+        "values": list(values),
+        "optimum": list(optimum),
+        "exact_ratio": ratio,
+        "optimum_mean": float(np.mean(optimum)),
+        "rollout": {
+            "return_mean": 0.1,
+            "return_ci95": [0.05, 0.15],
+            "success_rate": 0.5,
+            "optimal_success_rate": 0.7,
+        },
+        "bellman_updates": 100,
+        "wall_s": 2.0,
+        "seed": seed,
+    }
+
+
+def test_pool_seeds_takes_the_interval_over_seeds_and_over_tasks_for_one():
+    rows = [_row(0.3, (0.1, 0.1)), _row(0.5, (0.2, 0.2)), _row(0.4, (0.15, 0.15))]
+    pooled = per.pool_seeds(rows)
+    assert pooled["ratio"][0] == pytest.approx(0.4) and pooled["n_seeds"] == 3
+    assert pooled["ratio"][1] < 0.4 < pooled["ratio"][2]
+    assert pooled["value"][0] == pytest.approx(0.15)
+    one = per.pool_seeds([_row(0.5, (0.1, 0.2))])
+    assert one["ratio"] == list(per.ratio_ci95([0.1, 0.2], [0.3, 0.3]))
+    assert one["rollout_return"] == [0.1, 0.05, 0.15]
+
+
+def test_the_c5_tuning_record_is_kept_and_read_back(tmp_path, caplog):
+    from dronelib.study.tuning import TuningProtocol
+
+    delivery = DeliveryConfig("delivery_5x5", n_agents=1)
+    calls = []
+
+    def fake_sweep(runs, seeds, fn):
+        calls.append(len(runs))
+        return [
+            {"status": "ok", "error": None, "exact_ratio": r.dqn.lr * 1000 + s / 100}
+            for r in runs
+            for s in seeds
+        ]
+
+    def make_run(settings):
+        return per.SingleAgentRun(per.d10_config(settings, 1000, 500), delivery, 10, 3)
+
+    protocol = TuningProtocol("C5", per.C5_SPACE, "b", "m", (10_000, 10_001), (0,))
+    path = tmp_path / "tuning.json"
+    record, loaded = per.load_or_tune_single_agent(protocol, make_run, path, fake_sweep)
+    assert not loaded and record["chosen"]["lr"] == 1.5e-3 and calls == [4]
+    assert record["trials"][0]["scores"] == pytest.approx([0.5 + 100, 0.5 + 100.01])
+    again, loaded = per.load_or_tune_single_agent(protocol, make_run, path, fake_sweep)
+    assert loaded and again == record and calls == [4]
+    other = TuningProtocol("C5", per.C5_SPACE, "b", "m", (10_002, 10_003), (0,))
+    with caplog.at_level("WARNING"):
+        per.load_or_tune_single_agent(other, make_run, path, fake_sweep)
+    assert calls == [4, 4] and "another protocol's record" in caplog.text
+    path.write_text('{"key": "x", "record": {"claim": "C5"}}')
+    with pytest.raises(CorruptFileError, match="tuning.json"):
+        per.load_or_tune_single_agent(protocol, make_run, path, fake_sweep)
+    assert path.read_text() == '{"key": "x", "record": {"claim": "C5"}}'  # left as it is

@@ -260,3 +260,23 @@ def test_regret_histogram_draws_one_histogram_and_mean_per_policy():
     with pytest.raises(ValueError, match="non-empty"):
         render.plot_regret_histogram(ax, {"a": []})
     plt.close(fig)
+
+
+def test_plot_trials_draws_every_trial_best_first_and_marks_the_chosen_one():
+    from matplotlib.colors import to_rgba
+
+    from dronelib.study.tuning import TuningProtocol
+
+    protocol = TuningProtocol("C1", {"a": (1, 2), "b": ((0.1, 1), (0.2, 2))}, "b", "m", (9,), (0,))
+    record = protocol.record([[0.2], [0.9], [0.5], [0.1]])
+    fig, ax = plt.subplots()
+    render.plot_trials(ax, record, marks={"former": {"a": 1, "b": (0.1, 1)}})
+    bars = ax.patches
+    assert [b.get_height() for b in bars] == [0.9, 0.5, 0.2, 0.1]
+    assert bars[0].get_facecolor() == to_rgba("tab:green")
+    assert [t.get_text() for t in ax.texts] == ["former"]
+    labels = [t.get_text() for t in ax.get_xticklabels()]
+    assert labels[0] == "a1 b0.2/2"
+    with pytest.raises(ValueError, match="lacks the key"):
+        render.plot_trials(ax, {"trials": []})
+    plt.close(fig)

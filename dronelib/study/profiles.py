@@ -80,6 +80,10 @@ class PERSizes(Sizes):
     """Env steps between its log rows."""
     d10_tasks: int
     """Fixed 10x10 tasks that score it."""
+    d10_seeds: int
+    """Seeds of the single-drone 10x10 run with the chosen settings."""
+    d10_tuning_seeds: int
+    """Tuning seeds of each C5 trial (``per.C5_SPACE``)."""
 
 
 @dataclass(frozen=True)
@@ -217,6 +221,8 @@ PROFILES = {
             d10_env_steps=5_632_000,
             d10_eval_every=512_000,
             d10_tasks=1000,
+            d10_seeds=3,
+            d10_tuning_seeds=2,
         ),
         "smoke": PERSizes(
             per_seeds=2,
@@ -226,6 +232,8 @@ PROFILES = {
             d10_env_steps=10_240,
             d10_eval_every=5_120,
             d10_tasks=50,
+            d10_seeds=1,
+            d10_tuning_seeds=1,
         ),
     },
     "05_curriculum": {

@@ -668,7 +668,7 @@ def plot_tuning(ax, record: dict, knob: str, group: str | None = None):
 def plot_trials(ax, record: dict, labels=None, marks: dict | None = None):
     """Every trial of a tuning record (``study.tuning``), best first: its mean score as a bar
     (the chosen trial in green), each tuning seed's score as a point, and ``marks`` (a dict
-    label -> settings, e.g. a former hand-set choice) written above the bars of those
+    label -> settings, e.g. a former hand-set choice) written inside the bars of those
     trials. ``labels(settings) -> str`` names the trials on the x-axis (default
     ``tuning.trial_label``). Returns ``ax``."""
     record = check_record(record)
@@ -683,12 +683,14 @@ def plot_trials(ax, record: dict, labels=None, marks: dict | None = None):
     for name, settings in marks.items():
         for i, trial in enumerate(trials):
             if trial["settings"] == settings:
-                ax.annotate(
+                # Inside the bar, from its foot up: clear of the title whatever the scores.
+                ax.text(
+                    i,
+                    0.03,
                     name,
-                    (i, max(trial["scores"] + [trial["score"]])),
-                    textcoords="offset points",
-                    xytext=(0, 6),
+                    transform=ax.get_xaxis_transform(),
                     ha="center",
+                    va="bottom",
                     fontsize=7,
                     color="tab:red",
                     rotation=90,
