@@ -201,42 +201,17 @@ def test_study_run_checks_an_earlier_verdict(tmp_path):
     from dronelib.study.results import StudyRun
 
     run = StudyRun("02_dqn", "smoke", tmp_path, seeds=[0])
+    earlier = {"settings": "s", "ours": 1, "ci95": None, "verdict": "partly", "note": ""}
+
+    def claim(**changes):
+        given = {k: v for k, v in (earlier | changes).items() if v is not ...}
+        return run.claim("C1", "p", 1, None, None, "partly", earlier=given)
+
     with pytest.raises(ValueError, match="lacks \\['note'\\]"):
-        run.claim(
-            "C1",
-            "p",
-            1,
-            None,
-            None,
-            "partly",
-            earlier={"settings": "s", "ours": 1, "ci95": None, "verdict": "partly"},
-        )
+        claim(note=...)
     with pytest.raises(ValueError, match="earlier's verdict must be one of"):
-        run.claim(
-            "C1",
-            "p",
-            1,
-            None,
-            None,
-            "partly",
-            earlier={"settings": "s", "ours": 1, "ci95": None, "verdict": "maybe", "note": ""},
-        )
-    claim = run.claim(
-        "C1",
-        "p",
-        1,
-        None,
-        None,
-        "partly",
-        earlier={"settings": "s", "ours": 1, "ci95": None, "verdict": "partly", "note": "", "x": 2},
-    )
-    assert claim["earlier"] == {
-        "settings": "s",
-        "ours": 1,
-        "ci95": None,
-        "verdict": "partly",
-        "note": "",
-    }
+        claim(verdict="maybe")
+    assert claim(x=2)["earlier"] == earlier
 
 
 def test_render_table_rejects_a_claim_in_two_files(tmp_path):

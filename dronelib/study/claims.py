@@ -61,10 +61,8 @@ import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-import numpy as np
-from scipy import stats
-
 from dronelib.common.checks import check_int
+from dronelib.common.stats import welch_difference
 from dronelib.study.per import trend_verdict
 from dronelib.study.results import VERDICTS
 
@@ -231,22 +229,6 @@ def c1_verdict(
     return Verdict(
         verdict, note, final[0], final[1:], optimum, {"later": later, "later_by": later_by}
     )
-
-
-def welch_difference(a, b) -> tuple[float, float, float]:
-    """(mean, lo, hi): ``mean(a) - mean(b)`` with its 95% Welch t-interval (a point when either
-    side has one value or neither varies)."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    diff = float(a.mean() - b.mean())
-    if a.size < 2 or b.size < 2:
-        return diff, diff, diff
-    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
-    se = math.sqrt(va + vb)
-    if se == 0:
-        return diff, diff, diff
-    dof = (va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1))
-    half = float(stats.t.ppf(0.975, dof)) * se
-    return diff, diff - half, diff + half
 
 
 def c2_verdict(*, paper_rank, n_configs, best, paper_mse_ci95, n_seeds) -> Verdict:
