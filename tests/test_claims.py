@@ -735,19 +735,22 @@ def test_results_03_per(results_dir):
         for key, entry in metrics["per_steps_to_95pct"].items()
     }
     budget = metrics["per_trend"]["budget_bellman_updates"]
-    assert_same(claims.c3_verdict(steps_by_alpha=steps, budget=budget), recorded["C3"])
+    record = tuning.check_record(metrics["tuning"]["C3"])
+    assert metrics["per_config"]["settings"] == record["chosen"]
+    assert record["seeds"] == data["seeds"]
+    v, claim = claims.c3_verdict(steps_by_alpha=steps, budget=budget), recorded["C3"]
+    prefix = "settings chosen by the tuning protocol at alpha 0 (metrics.tuning.C3): "
+    assert claim["note"] == f"{prefix}{trial_label(record['chosen'])}; {v.note}"
+    assert_same(dataclasses.replace(v, note=claim["note"]), claim)
 
     s = metrics["single_agent_10x10"]
-    # The random policy's upper bound is not in the file, only its mean, which is below it:
-    # where the learned policy is not above that mean, it is not above the bound either, and
-    # the verdict is decided; otherwise only the note and numbers are compared.
-    value_lo, rollout_lo = s["exact_value_ci95"][0], s["return_ci95"][0]
-    random_mean = s["random_return_mean"]
+    record = tuning.check_record(metrics["tuning"]["C5"])
+    assert s["settings"] == record["chosen"] and s["seeds"] == record["seeds"]
     v = claims.c5_verdict(
         value=(s["exact_value_mean"], *s["exact_value_ci95"]),
         ratio=(s["exact_ratio_to_optimum"], *s["exact_ratio_ci95"]),
-        rollout_return_lo=rollout_lo,
-        random_return_hi=random_mean,
+        rollout_return_lo=s["return_ci95"][0],
+        random_return_hi=s["random_return_ci95"][1],
         optimum=s["optimum_mean"],
         n_tasks=s["n_tasks"],
         success_rate=s["success_rate"],
@@ -755,12 +758,12 @@ def test_results_03_per(results_dir):
         bellman_updates=s["bellman_updates"],
         train_wall_s=s["wall_s"],
     )
-    decided = s["exact_ratio_to_optimum"] >= 0.9 or not (
-        value_lo > random_mean and rollout_lo > random_mean
-    )
-    if not decided:
-        v = dataclasses.replace(v, verdict=recorded["C5"]["verdict"])
-    assert_same(v, recorded["C5"])
+    claim = recorded["C5"]
+    prefix = "settings chosen by the tuning protocol (metrics.tuning.C5): "
+    n_seeds = len(s["seeds"])
+    seeds = f"{n_seeds} seed{'s' if n_seeds > 1 else ''}"
+    assert claim["note"] == f"{prefix}{trial_label(record['chosen'])}; {seeds}; {v.note}"
+    assert_same(dataclasses.replace(v, note=claim["note"]), claim)
 
 
 def test_results_04_correction(results_dir):

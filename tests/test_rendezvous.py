@@ -234,3 +234,18 @@ def test_stack_checks():
         RendezvousStack((TINY, TINY.with_(dqn={"hidden": (8,)})), (0, 1))
     with pytest.raises(ValueError, match="max_stack must be an integer >= 1"):
         rendezvous_stacks([TINY], [0], max_stack=0)
+
+
+def test_a_sweep_of_one_group_is_split_so_every_worker_gets_a_stack():
+    configs = [TINY, TINY.with_(dqn={"lr": 3e-3})]
+    seeds = [0, 1, 2]
+    stacks, pairs = rendezvous_stacks(configs, seeds, max_stack=36, min_stacks=4)
+    assert sorted(len(p) for p in pairs) == [1, 1, 2, 2]  # 6 runs over 4 workers
+    assert sorted(p for chunk in pairs for p in chunk) == [(i, s) for i in range(2) for s in seeds]
+    # Two groups (two hidden sizes) on two workers already fill them: no split.
+    two = [TINY, TINY.with_(dqn={"hidden": (8, 8)})]
+    assert len(rendezvous_stacks(two, seeds, min_stacks=2)[0]) == 2
+    # Never more stacks than runs.
+    assert len(rendezvous_stacks([TINY], [0], min_stacks=8)[0]) == 1
+    with pytest.raises(ValueError, match="min_stacks"):
+        rendezvous_stacks(configs, seeds, min_stacks=0)

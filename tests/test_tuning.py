@@ -5,6 +5,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
+from dronelib.common.io import CorruptFileError
 from dronelib.learn.dqn import DQNConfig
 from dronelib.study import tuning
 from dronelib.study.rendezvous import (
@@ -163,3 +164,38 @@ def test_tune_rendezvous_scores_each_trial_over_its_runs_and_seeds():
     assert mean_curve_ratio(rows[0]) == pytest.approx(
         sum(r["exact_return"] for r in rows[0]["log"]) / len(rows[0]["log"]) / rows[0]["optimum"]
     )
+
+
+def test_load_or_tune_reads_back_its_own_record_and_retunes_on_any_change(tmp_path):
+    path = tmp_path / "models" / "c1_tuning.json"
+    calls = []
+
+    def tune_with(p):
+        def tune():
+            calls.append(p.claim)
+            return p.record([[1.0, 2.0]] * len(p.trials()))
+
+        return tune
+
+    p = protocol()
+    runs = {"runs": [{"hidden": [8]}]}
+    record, loaded = tuning.load_or_tune(p, runs, path, tune_with(p))
+    assert not loaded and calls == ["C1"] and tuning.check_record(record) == record
+    again, loaded = tuning.load_or_tune(p, runs, path, tune_with(p))
+    assert loaded and again == record and calls == ["C1"]
+    # Another budget, or other runs, are another protocol: tuned again and replaced.
+    other = protocol(budget="200 env steps")
+    _, loaded = tuning.load_or_tune(other, runs, path, tune_with(other))
+    assert not loaded and len(calls) == 2
+    _, loaded = tuning.load_or_tune(other, {"runs": [{"hidden": [16]}]}, path, tune_with(other))
+    assert not loaded and len(calls) == 3
+
+
+def test_load_or_tune_stops_on_a_corrupt_record_naming_the_file(tmp_path):
+    path = tmp_path / "c1_tuning.json"
+    p = protocol()
+    for text in ("{not json", json.dumps({"key": "x", "record": {"claim": "C1"}})):
+        path.write_text(text)
+        with pytest.raises(CorruptFileError, match="c1_tuning.json"):
+            tuning.load_or_tune(p, {}, path, lambda: pytest.fail("must not tune"))
+        assert path.read_text() == text  # the user's file is left as it was

@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from dronelib.common.io import CorruptFileError, read_json, write_json_atomically
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.learn.curriculum import STUDY_DQN
@@ -39,7 +38,6 @@ from dronelib.learn.dqn import DQNConfig, TrainResult, train
 from dronelib.learn.policy import (
     QPolicy,
     check_learner,
-    config_hash,
     greedy_policy_values,
     load_q_network,
     network_hash,
@@ -49,7 +47,7 @@ from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
 from dronelib.study.curves import summarize_steps
 from dronelib.study.rendezvous import RendezvousConfig, dqn_changes
-from dronelib.study.tuning import TuningProtocol, check_record
+from dronelib.study.tuning import TuningProtocol, load_or_tune
 
 LOG = logging.getLogger(__name__)
 
@@ -324,46 +322,35 @@ def run_single_agent(run: SingleAgentRun, seed: int) -> dict:
 
 
 def load_or_tune_single_agent(protocol: TuningProtocol, make_run, path, run_sweep_fn):
-    """``(record, loaded)``: C5's tuning record, read from ``path`` when it holds the record of
-    this very protocol and these trial runs, else made (``run_sweep_fn(runs, tuning_seeds,
-    run_single_agent)``'s rows scored by ``exact_ratio``) and written there. ``make_run(settings)``
-    gives a trial's ``SingleAgentRun``. A readable record of another protocol is made again and
-    replaced (logged); a corrupt file stops with ``CorruptFileError`` naming it."""
-    path = Path(path)
+    """``(record, loaded)``: C5's tuning record through ``tuning.load_or_tune`` at ``path``:
+    ``run_sweep_fn(runs, tuning_seeds, run_single_agent)``'s rows scored by ``exact_ratio``,
+    unless ``path`` holds the record of this very protocol and these trial runs.
+    ``make_run(settings)`` gives a trial's ``SingleAgentRun``."""
     trials = protocol.trials()
     runs = [make_run(settings) for settings in trials]
-    key = config_hash(
-        {
-            "protocol": dataclasses.asdict(protocol),
-            "runs": [
-                {"dqn": dataclasses.asdict(r.dqn), "n_tasks": r.n_tasks, "tasks": r.tasks_seed}
-                for r in runs
-            ],
-            "delivery": {
-                f.name: getattr(runs[0].delivery, f.name)
-                for f in dataclasses.fields(runs[0].delivery)
-                if f.init
-            },
-        }
-    )
-    if path.exists():
-        saved = read_json(path, "C5 tuning record (JSON object)")
-        try:
-            record = check_record(saved.get("record"), f"{path}'s record")
-        except ValueError as error:
-            raise CorruptFileError(path, "C5 tuning record", str(error)) from error
-        if saved.get("key") == key:
-            return record, True
-        LOG.warning("%s holds another protocol's record: tuning again and replacing it", path)
-    rows = run_sweep_fn(runs, list(protocol.tuning_seeds), run_single_agent)
-    failed = [r["error"] for r in rows if r["status"] != "ok"]
-    if failed:
-        raise RuntimeError(f"a C5 tuning run failed:\n{failed[0]}")
-    n = len(protocol.tuning_seeds)
-    scores = [[rows[k * n + j]["exact_ratio"] for j in range(n)] for k in range(len(trials))]
-    record = protocol.record(scores)
-    write_json_atomically(path, {"key": key, "record": record})
-    return record, False
+    described = {
+        "runs": [
+            {"dqn": dataclasses.asdict(r.dqn), "n_tasks": r.n_tasks, "tasks": r.tasks_seed}
+            for r in runs
+        ],
+        "delivery": {
+            f.name: getattr(runs[0].delivery, f.name)
+            for f in dataclasses.fields(runs[0].delivery)
+            if f.init
+        },
+    }
+
+    def tune():
+        rows = run_sweep_fn(runs, list(protocol.tuning_seeds), run_single_agent)
+        failed = [r["error"] for r in rows if r["status"] != "ok"]
+        if failed:
+            raise RuntimeError(f"a C5 tuning run failed:\n{failed[0]}")
+        n = len(protocol.tuning_seeds)
+        return protocol.record(
+            [[rows[k * n + j]["exact_ratio"] for j in range(n)] for k in range(len(trials))]
+        )
+
+    return load_or_tune(protocol, described, path, tune)
 
 
 def pool_seeds(per_seed: list[dict]) -> dict:

@@ -31,6 +31,7 @@ import dataclasses
 import functools
 import itertools
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +48,7 @@ from dronelib.learn.tasks import RendezvousTask
 from dronelib.solve.value_iteration import value_iteration
 from dronelib.study.curves import curve_band, settle_point, summarize_steps
 from dronelib.study.sweeps import config_fields, run_sweep
-from dronelib.study.tuning import TuningProtocol
+from dronelib.study.tuning import TuningProtocol, load_or_tune
 
 RENDEZVOUS_EVAL_SEED = 1_000_003
 """Seed of the fixed evaluation starts (the same for every run of a sweep)."""
@@ -254,12 +255,16 @@ def run_rendezvous_stack(stack: RendezvousStack, seed: int = 0) -> dict:
     }
 
 
-def rendezvous_stacks(configs, seeds, max_stack: int = 36) -> tuple[list, list]:
+def rendezvous_stacks(
+    configs, seeds, max_stack: int = 36, min_stacks: int = 1
+) -> tuple[list, list]:
     """The stacks of a sweep: ``(stacks, pairs)``, where ``pairs[k]`` lists the (config index,
     seed) of each run of ``stacks[k]``. Runs that can share a stack are split into stacks of
     nearly equal size, at most ``max_stack`` each, runs with the same gradient-step schedule
-    side by side."""
+    side by side; a sweep of fewer groups than ``min_stacks`` (the workers) splits each group
+    into enough stacks that every worker gets one."""
     check_int("max_stack", max_stack, 1)
+    check_int("min_stacks", min_stacks, 1)
     groups: dict[tuple, list[tuple[int, int]]] = {}
     for i, config in enumerate(configs):
         check_type(f"configs[{i}]", config, RendezvousConfig)
@@ -275,7 +280,10 @@ def rendezvous_stacks(configs, seeds, max_stack: int = 36) -> tuple[list, list]:
         # Runs that take their gradient steps in the same rounds go together: a stack whose
         # runs are all due in every round does the most work per batched step.
         members = sorted(members, key=schedule)
-        n_stacks = math.ceil(len(members) / max_stack)
+        n_stacks = max(
+            math.ceil(len(members) / max_stack),
+            min(math.ceil(min_stacks / len(groups)), len(members)),
+        )
         bounds = np.linspace(0, len(members), n_stacks + 1).round().astype(int)
         for k in range(n_stacks):
             chunk = members[bounds[k] : bounds[k + 1]]
@@ -336,14 +344,21 @@ def stack_cost(stack: RendezvousStack) -> float:
 
 
 def sweep_rendezvous(
-    configs, seeds, max_stack: int = 36, executor=None, progress: bool = True
+    configs,
+    seeds,
+    max_stack: int = 36,
+    executor=None,
+    progress: bool = True,
+    workers: int | None = None,
 ) -> list[dict]:
     """``run_sweep(configs, seeds, run_rendezvous_dqn)``'s rows, in its order, trained as
-    stacks (``rendezvous_stacks``) on ``executor`` (default: a process pool, one stack per
-    worker), the costliest first (``stack_cost``). A stack that fails marks each of its runs
-    ``status="error"`` with its traceback."""
+    stacks (``rendezvous_stacks``, at least ``workers`` of them: default ``os.cpu_count()``)
+    on ``executor`` (default: a process pool, one stack per worker), the costliest first
+    (``stack_cost``). The stacking changes a row at most by float32 rounding. A stack that
+    fails marks each of its runs ``status="error"`` with its traceback."""
     configs = list(configs)
-    stacks, pairs = rendezvous_stacks(configs, seeds, max_stack)
+    workers = (os.cpu_count() or 1) if workers is None else check_int("workers", workers, 1)
+    stacks, pairs = rendezvous_stacks(configs, seeds, max_stack, min_stacks=workers)
     done = run_sweep(
         stacks, [0], run_rendezvous_stack, executor=executor, progress=progress, cost=stack_cost
     )
@@ -442,6 +457,18 @@ def tune_rendezvous(protocol: TuningProtocol, configs_of, score, **sweep) -> tup
     # rows run config by config, each over the seeds: trial k's runs are configs k*n_runs...
     by_config = np.array([score(r) for r in rows]).reshape(len(trials), n_runs, n_seeds)
     return protocol.record(by_config.mean(axis=1).tolist()), rows
+
+
+def load_or_tune_rendezvous(
+    protocol: TuningProtocol, configs_of, score, path, **sweep
+) -> tuple[dict, bool]:
+    """``(record, loaded)``: ``tune_rendezvous``'s record through ``tuning.load_or_tune`` at
+    ``path``, read back when the file holds this very protocol, trial runs and score."""
+    runs = [[dataclasses.asdict(c) for c in configs_of(settings)] for settings in protocol.trials()]
+    described = {"runs": runs, "score": f"{score.__module__}.{score.__qualname__}"}
+    return load_or_tune(
+        protocol, described, path, lambda: tune_rendezvous(protocol, configs_of, score, **sweep)[0]
+    )
 
 
 # ---------------------------------------------------------------------- C1's summary

@@ -24,13 +24,19 @@ order, so that the choice never depends on float noise in a sort.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from dronelib.common.checks import check_int
-from dronelib.common.io import to_jsonable
+from dronelib.common.io import CorruptFileError, read_json, to_jsonable, write_json_atomically
+from dronelib.learn.policy import config_hash
+
+LOG = logging.getLogger(__name__)
 
 TUNING_SEED_OFFSET = 10_000
 """Tuning seeds start here above a notebook's ``seed``: disjoint from its reported seeds
@@ -175,3 +181,28 @@ def trial_label(settings: Mapping, short: Mapping[str, str] | None = None) -> st
         return str(value)
 
     return " ".join(f"{short.get(k, k)}{text(v)}" for k, v in settings.items())
+
+
+def load_or_tune(
+    protocol: TuningProtocol, runs, path, tune: Callable[[], dict]
+) -> tuple[dict, bool]:
+    """``(record, loaded)``: ``protocol``'s tuning record, read back from ``path`` when the file
+    holds the record of this very protocol and these trial runs, else ``tune()``'s record,
+    written there. ``runs`` describes every trial's runs (any JSON-able value: their configs,
+    the tasks they are scored on); it is hashed with the protocol into the file's ``key``, so a
+    changed knob, budget or seed tunes again. A readable file of another key is replaced
+    (logged); a corrupt one stops with ``CorruptFileError`` naming it."""
+    path = Path(path)
+    key = config_hash({"protocol": dataclasses.asdict(protocol), **dict(runs)})
+    if path.exists():
+        saved = read_json(path, f"{protocol.claim} tuning record (JSON object)")
+        try:
+            record = check_record(saved.get("record"), f"{path}'s record")
+        except ValueError as error:
+            raise CorruptFileError(path, f"{protocol.claim} tuning record", str(error)) from error
+        if saved.get("key") == key:
+            return record, True
+        LOG.warning("%s holds another protocol's record: tuning again and replacing it", path)
+    record = check_record(tune())
+    write_json_atomically(path, {"key": key, "record": record})
+    return record, False
