@@ -153,6 +153,11 @@ CASES = [
     ("gamma-string", lambda: DeliveryConfig(gamma="0.9"), "gamma"),
     ("per-alpha-1.5", lambda: DQNConfig(per_alpha=1.5), "per_alpha"),
     ("study-run-seed-negative", lambda: StudyRun("01_mdp", "smoke", ".", [-1]), "seed"),
+    (
+        "parallel-reset-misspelled-option",
+        lambda: DeliveryParallelEnv(n_agents=2).reset(seed=0, options={"start": [(0, 0)]}),
+        "starts",
+    ),
 ]
 
 

@@ -464,9 +464,9 @@ class DeliveryParallelEnv(ParallelEnv):
         """Start an episode (seeded with ``seed``); returns ``(observations, infos)``.
 
         ``options`` may hold an explicit task: ``starts``, ``packets``, ``destinations``, each
-        (n, 2) (x, y) cells.
+        (n, 2) (x, y) cells; any other key is refused (ValueError naming the allowed ones).
         """
-        task = {k: options[k] for k in TASK_KEYS if options and options.get(k) is not None}
+        task = _task_options(options, type(self).__name__, single=False)
         self.core.reset(seed=seed, **task)
         self.agents = self.possible_agents[:]
         mask = _mask_int8(self.core)[0]
