@@ -379,10 +379,15 @@ def test_render_models_reads_each_network_s_training_time(tmp_path):
     log = [{"env_steps": 0}, {"env_steps": 48_000_000}]
     meta = {"learner": "ppo", "log": log, "train_wall_s": 811.0}
     torch.save({"meta": meta, "state_dict": {}}, models / "ppo_seed2.pt")
+    torch.save(
+        {"meta": {**meta, "train_wall_s": 1168.0}, "state_dict": {}}, models / "ppo_seed0.pt"
+    )
     torch.save({"meta": {"train_wall_s": 332.0}, "state_dict": {}}, models / "dqn.pt")
     text = render_models(models)
-    assert "| `models/ppo_seed2.pt` | PPO | 48,000,000 | 811 s |" in text
+    # One line per run, its seeds' files together, each seed's time in seed order.
+    assert "| `models/ppo_seed{0,2}.pt` | PPO | 48,000,000 | 1168, 811 s |" in text
     assert "| `models/dqn.pt` | DQN |  | 332 s |" in text
+    assert len(text.splitlines()) == 4
     (models / "broken.pt").write_bytes(b"x")
     with pytest.raises(CorruptFileError, match="broken.pt"):
         render_models(models)
@@ -454,3 +459,19 @@ def test_the_kernel_environment_creates_its_config_folders_under_build(tmp_path,
     # A folder the user chose outside build/ is theirs: left to the tool that uses it.
     assert not elsewhere.exists()
     assert "MPLCONFIGDIR" not in os.environ
+
+
+def test_the_kernel_talks_over_ipc_so_ipykernel_warns_of_no_plain_tcp(tmp_path, capfd):
+    transport = (
+        "import json\nfrom ipykernel.connect import get_connection_info\n"
+        "print('transport:', json.loads(get_connection_info())['transport'])"
+    )
+    make_notebook(
+        tmp_path / "notebooks" / "01_alpha.ipynb",
+        RECORDING_CELL.format(stem="01_alpha", cid="C1"),
+        transport,
+    )
+    run_notebooks("smoke", repo_root=tmp_path)
+    executed = nbformat.read(tmp_path / "build" / "smoke" / "notebooks" / "01_alpha.ipynb", 4)
+    assert executed.cells[-1].outputs[0]["text"].strip() == "transport: ipc"
+    assert "without encryption" not in capfd.readouterr().err

@@ -22,6 +22,7 @@ import contextlib
 import os
 import re
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -139,6 +140,24 @@ def output_root(profile: str, repo_root: Path) -> Path:
     return repo_root if profile == "full" else repo_root / "build" / "smoke"
 
 
+def kernel_config():
+    """The kernel manager's config for one notebook: IPC sockets, not TCP. The kernel and
+    papermill then talk over socket files in Jupyter's runtime folder (this user's, 0700), so
+    ipykernel has no plain-TCP traffic to warn about on every notebook; a fresh prefix per
+    kernel keeps parallel runs (pytest's workers) apart."""
+    import uuid
+
+    from jupyter_core.paths import jupyter_runtime_dir
+    from traitlets.config import Config
+
+    runtime = Path(jupyter_runtime_dir())
+    if len(str(runtime)) > 70:  # a socket path must stay under the OS's ~107 characters
+        runtime = Path(tempfile.gettempdir()) / f"dronelib-{os.getuid()}"
+    runtime.mkdir(mode=0o700, parents=True, exist_ok=True)
+    prefix = runtime / f"dronelib-kernel-{uuid.uuid4().hex[:12]}"
+    return Config({"KernelManager": {"transport": "ipc", "ip": str(prefix)}})
+
+
 def run_one(notebook: Path, profile: str, out_dir: Path, executed: Path) -> None:
     import papermill  # deferred: `report` and the tests of it need no Jupyter stack
 
@@ -159,6 +178,7 @@ def run_one(notebook: Path, profile: str, out_dir: Path, executed: Path) -> None
             language="python",  # notebooks saved without kernel metadata run too
             cwd=str(notebook.parent),
             progress_bar=True,
+            config=kernel_config(),
         )
     except papermill.PapermillExecutionError as error:
         raise StudyRunError(
@@ -633,27 +653,47 @@ MODELS_START, MODELS_END = "<!-- models:start -->", "<!-- models:end -->"
 
 
 def render_models(models_dir) -> str:
-    """One line per trained network under ``models_dir`` (``*.pt``): its learner, the env
-    steps it trained for and its training wall time, read from the metadata the file keeps
-    (what retraining it costs on the machine that trained it)."""
+    """One line per run under ``models_dir`` (``*.pt``; the files of one run's seeds,
+    ``..._seed<k>.pt``, share a line): its learner, the env steps it trained for and each
+    seed's training wall time, read from the metadata the files keep (what retraining costs on
+    the machine that trained it)."""
     from dronelib.common.io import load_torch  # torch only for this table
 
     models_dir = Path(models_dir)
+    runs: dict[str, list] = {}
+    for path in sorted(models_dir.glob("*.pt")):
+        meta = load_torch(path, "trained network", keys=("meta",))["meta"]
+        log = meta.get("log") or [{}]
+        match = SEED_FILE.fullmatch(path.name)
+        family = path.name if match is None else f"{match['run']}_seed*.pt"
+        seed = None if match is None else int(match["seed"])
+        runs.setdefault(family, []).append(
+            (seed, str(meta.get("learner", "dqn")).upper(), log[-1].get("env_steps"), meta)
+        )
     lines = [
         "| file | learner | env steps | training wall time |",
         "|---|---|---|---|",
     ]
-    for path in sorted(models_dir.glob("*.pt")):
-        meta = load_torch(path, "trained network", keys=("meta",))["meta"]
-        log = meta.get("log") or [{}]
-        steps = log[-1].get("env_steps")
-        wall = meta.get("train_wall_s")
+    for family, members in runs.items():
+        members.sort(key=lambda m: -1 if m[0] is None else m[0])
+        seeds = [m[0] for m in members]
+        name = (
+            family
+            if seeds == [None]
+            else family.replace("*", "{" + ",".join(map(str, seeds)) + "}")
+        )
+        learners = ", ".join(dict.fromkeys(m[1] for m in members))
+        steps = ", ".join(dict.fromkeys("" if m[2] is None else f"{m[2]:,}" for m in members))
+        walls = [m[3].get("train_wall_s") for m in members]
+        wall = ", ".join(format_value(w) for w in walls if w is not None)
         lines.append(
-            f"| `{models_dir.name}/{path.name}` | {str(meta.get('learner', 'dqn')).upper()} | "
-            f"{'' if steps is None else f'{steps:,}'} | "
-            f"{'' if wall is None else format_value(wall) + ' s'} |"
+            f"| `{models_dir.name}/{name}` | {learners} | {steps} | {wall + ' s' if wall else ''} |"
         )
     return "\n".join(lines)
+
+
+SEED_FILE = re.compile(r"(?P<run>.+)_seed(?P<seed>\d+)\.pt")
+"""A model file of one seed of a run: ``<run>_seed<k>.pt``."""
 
 
 def _replace_between(text: str, start_marker: str, end_marker: str, body: str, where) -> str:
