@@ -247,5 +247,11 @@ def test_a_sweep_of_one_group_is_split_so_every_worker_gets_a_stack():
     assert len(rendezvous_stacks(two, seeds, min_stacks=2)[0]) == 2
     # Never more stacks than runs.
     assert len(rendezvous_stacks([TINY], [0], min_stacks=8)[0]) == 1
+    # Each worker's stack gets its share of every gradient-step schedule, so that the stack of
+    # the busiest runs does not end long after the other.
+    mixed = [TINY, TINY.with_(dqn={"train_every": 1, "gradient_steps": 2})]
+    stacks, _ = rendezvous_stacks(mixed, [0, 1, 2, 3], min_stacks=2)
+    for stack in stacks:
+        assert sorted(c.dqn.train_every for c in stack.configs) == [1, 1, 8, 8]
     with pytest.raises(ValueError, match="min_stacks"):
         rendezvous_stacks(configs, seeds, min_stacks=0)

@@ -262,7 +262,7 @@ def rendezvous_stacks(
     seed) of each run of ``stacks[k]``. Runs that can share a stack are split into stacks of
     nearly equal size, at most ``max_stack`` each, runs with the same gradient-step schedule
     side by side; a sweep of fewer groups than ``min_stacks`` (the workers) splits each group
-    into enough stacks that every worker gets one."""
+    into enough stacks that every worker gets one, each with its share of every schedule."""
     check_int("max_stack", max_stack, 1)
     check_int("min_stacks", min_stacks, 1)
     groups: dict[tuple, list[tuple[int, int]]] = {}
@@ -280,13 +280,16 @@ def rendezvous_stacks(
         # Runs that take their gradient steps in the same rounds go together: a stack whose
         # runs are all due in every round does the most work per batched step.
         members = sorted(members, key=schedule)
-        n_stacks = max(
-            math.ceil(len(members) / max_stack),
-            min(math.ceil(min_stacks / len(groups)), len(members)),
-        )
-        bounds = np.linspace(0, len(members), n_stacks + 1).round().astype(int)
-        for k in range(n_stacks):
-            chunk = members[bounds[k] : bounds[k + 1]]
+        by_size = math.ceil(len(members) / max_stack)
+        n_stacks = max(by_size, min(math.ceil(min_stacks / len(groups)), len(members)))
+        if n_stacks > by_size:
+            # Split for the workers, which train the stacks side by side: each stack gets its
+            # share of every schedule (dealt in turn), so that none ends long after the others.
+            chunks = [members[k::n_stacks] for k in range(n_stacks)]
+        else:
+            bounds = np.linspace(0, len(members), n_stacks + 1).round().astype(int)
+            chunks = [members[bounds[k] : bounds[k + 1]] for k in range(n_stacks)]
+        for chunk in chunks:
             stacks.append(
                 RendezvousStack(tuple(configs[i] for i, _ in chunk), tuple(s for _, s in chunk))
             )
@@ -320,9 +323,8 @@ def grid_search_configs(total_env_steps: int, eval_every: int) -> list[Rendezvou
     ]
 
 
-# Per run-step time of a stack ~ overhead + parameters: 127/171/243 us at hidden 16/32/64
-# (1513/3513/9049 parameters; benchmarks/stacked_dqn.py, 36 runs, 2026-12-16) fit 0.0154 us
-# per parameter plus 104 us, i.e. an overhead worth about 6750 parameters.
+# A stack's per run-step time is about a fixed overhead plus a cost per parameter; the
+# overhead is worth about this many parameters (the fit is in docs/performance.md).
 _STEP_OVERHEAD_PARAMETERS = 6750
 
 
