@@ -645,15 +645,14 @@ def deterministic(device: torch.device):
     # Deterministic mode also writes NaN into every new tensor (torch.empty and what it
     # allocates for an op's output), so that a read of memory no op wrote shows. No op here
     # reads such memory (the weights and logs are the same bit for bit either way,
-    # tests/test_dqn.py), and the fill was 3-13% of a small network's gradient step.
+    # tests/test_dqn.py), and the fill costs a measurable share of a small network's step.
     fill = torch.utils.deterministic.fill_uninitialized_memory
     torch.utils.deterministic.fill_uninitialized_memory = FILL_NEW_TENSORS
     # Adam's moments of a weight whose gradient stays zero (an input weight of a one-hot
     # feature absent from the batches) decay geometrically into subnormals, which x86 cores
-    # compute about 25x slower: fused Adam on 172k moments took 7.1 ms subnormal, 0.29 ms
-    # normal (2026-12-18). A subnormal moment moves no weight (its update is below a float's
-    # resolution), so flushing it leaves the runs' weights and logs unchanged; checked bit for
-    # bit in tests/test_dqn.py and benchmarks/flush_denormal.py.
+    # compute many times slower (docs/performance.md). A subnormal moment moves no weight (its
+    # update is below a float's resolution), so flushing it leaves the runs' weights and logs
+    # unchanged; checked bit for bit in tests/test_dqn.py and benchmarks/flush_denormal.py.
     flush = device.type == "cpu" and torch.set_flush_denormal(True)
     try:
         yield

@@ -10,8 +10,7 @@ or ``$TORCH_EXTENSIONS_DIR/torch_extensions``). It calls the same ATen ops autog
 backward does, in the same order and layouts, so its losses and gradients are the reference's
 bit for bit
 (``tests/test_fused_round.py``); what it saves is the ~5-10 us of Python and dispatch around
-each of a round's ~30 ops and the autograd graph (a round of 18 runs of hidden (64, 64) at
-batch 32: 446 against 621 us, single thread, 2026-12-19).
+each of a round's ~30 ops and the autograd graph (figures in ``docs/performance.md``).
 
 The extension also runs ``replay.LockstepIntegers``' draws (``fused_lemire_draw``, its
 ``kernel``). ``kernels()`` says which the stack uses: ``FUSED`` where the extension builds,

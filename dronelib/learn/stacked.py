@@ -33,11 +33,10 @@ with each.
 
 Exactness: on CPU a stack reproduces ``dqn.train`` of each of its configs bit for bit (same
 final weights, Adam state and log rows but ``wall_s``; ``tests/test_stacked.py``) wherever MKL
-runs the stack's gemms with the rounding of F.linear's. That held for every test on the
-machines of 2026-12-16/18 (their CPU model was not recorded). On an AMD EPYC with AVX-512
-(2026-12-19) it held for the study's networks (``benchmarks/stacked_dqn.py`` checks their
-bits), but three tests of small layers (4-12 outputs, or 4-8 inputs at batch 8-16) came out
-within float32 rounding only; they end as xfails that say so. Where it holds, it is because
+runs the stack's gemms with the rounding of F.linear's. On some CPUs (an AMD EPYC with
+AVX-512) it holds for the study's networks (``benchmarks/stacked_dqn.py`` checks their bits)
+but small layers come out within float32 rounding only; those tests end as xfails that say
+so (``docs/performance.md`` lists where each held). Where it holds, it is because
 
 - the products are ``torch.baddbmm`` over the run axis: MKL runs each run's gemm with the very
   shapes ``F.linear`` gives it alone. A weight whose per-run slice is a whole number of
@@ -75,83 +74,7 @@ within float32 rounding only; they end as xfails that say so. Where it holds, it
   take other elements of a W^T). ``tests/test_stacked.py`` fails if every tensor is shared,
   and if every weight is kept as W^T.
 
-Measured choices (single thread, busy 2-core machine, one gradient step of a (64, 64) MLP on
-batch 32, 36 runs): ``baddbmm`` 1.5 ms, ``torch.func.vmap(functional_call)`` 2.8 ms (about
-0.7 ms of fixed overhead: at R = 1 it takes 1.0 ms against baddbmm's 0.35 ms), 36 separate
-``QNetwork`` steps 13 ms. Adam for 36 runs: the fused kernel on the runs' slices 0.34 ms, on the
-whole stacked tensors 0.21 ms, a hand-written stacked Adam with per-run bias corrections 1.6 ms
-(not bit-exact). Replay: each group's buffers keep their transitions in one stacked store
-(``ReplayBuffer.adopt_storage``) and a round gathers the group's batches with one 1-d take
-per field, from each run's own draws (``ReplayBuffer.draw``): 3-23% more run-gradient-steps per
-second than a gather per run and a stack (A/B, 36 runs, 2026-12-18).
-
-Three later levers (2026-12-18, A/B on notebook 02's grid, 36 runs, the same weights bit for
-bit): one forward group for every batch size (padded), not one per batch size; Adam's aligned
-tensors in one call per range of runs in step; and leaves per round. Autograd on slices of the
-whole stacked tensors ran a slice backward (zeros of the whole stack, then a copy) and clipped
-the inactive rows' zero gradients: 17% of a round. With ``dqn.deterministic`` flushing
-subnormals (late in training fused Adam took 2.3 ms a round at hidden (64, 64) from subnormal
-moments; ``benchmarks/flush_denormal.py``), run-gradient-steps per second rose 20% at hidden
-(16, 16) and 45% at (64, 64). Four more (2026-12-18, later): torch's deterministic mode left
-without its NaN fill of new tensors (``dqn.deterministic``), the lockstep replay draws, the
-W^T layout (A/B at hidden (64, 64): +6% and +11%) and one clipping copy instead of a reshape
-copy and a strided mul. Two more (2026-12-18, evening; alternated A/B at hidden (64, 64), 36
-runs, the same weights bit for bit): skipping the clip in rounds far below max_grad_norm
-(every round of notebook 02's grid, whose norms stay under 0.32 against 10) +20% (median of
-five pairs, -7% to +30%), then the target table +15% (median of four pairs, +8% to +36%).
-Whole training runs (``benchmarks/stacked_dqn.py``, notebook 02's grid, 36 runs, 2026-12-18,
-evening): 12.17x the run-gradient-steps per second of the runs one at a time for hidden
-(16, 16), 15.03x for (32, 32), 10.41x for (64, 64) (before the two levers 12.1x, 10.05x,
-6.70x; earlier that day 8.14x, 9.16x, 6.62x; before the three levers 6.97x, 5.81x, 4.33x).
-The one-at-a-time rate drifts with this machine within a benchmark run: at (64, 64) it was 321
-at R = 36 but 343 at R = 1 and 401 at R = 12, so the 10x there is narrow (two repeats of
-``--hidden 64 --runs 36`` right after: x12.66 and x10.05, one at a time 297 and 283). On an
-AMD EPYC (2026-12-19, the same benchmark, bits identical) both sides ran faster, the runs one
-at a time most (1370-1558 against 321-419 at R = 36, stacked 8612-11835 against 3340-5461), so
-the ratio fell to 8.64x, 7.81x and 5.53x. Later that day, the same CPU model in a faster
-phase (``make all`` 46.9 min against 79.1): 10.82x, 11.19x and 7.48x (one at a time
-1681-1933, stacked 12568-20905), and two repeats of ``--hidden 64 --runs 36`` gave 9.16x and
-7.39x. A profile of that (64, 64) stack there (36 runs, 400 env steps): 1.67 ms a round, of
-which the backward's five ``bmm`` 0.37 ms and the forward's three ``baddbmm`` 0.22 ms
-(torch.profiler). Those gemms are compute-bound: ``baddbmm`` of 18 runs' (32, 64) x (64, 64)
-products took 60 us, 3.4 us a run, against 5.7 us for the one ``F.linear`` of a run alone
-(single thread, 2000 calls each), while a run alone spends about 0.6 ms a gradient step, most
-of it fixed costs (about 2.5-3 ms on the machines of 2026-12-18), so a stack has less to
-amortize there. cProfile put 0.13 ms of a round in the lockstep draw and 0.07 ms in the seven
-takes, but drawing and gathering all rounds' batches of an env step at once (the same bits)
-gave no gain in two alternated pairs (14266 and 13597 against 14345 and 14024
-run-gradient-steps per second), so that share was mostly the profiler's own. What remains at
-(64, 64): MKL's batched small gemms (the online forward's ``baddbmm`` and the backward's
-``bmm``: the backward is about a quarter of a round), fused Adam (about a tenth) and the many
-small ops of a round, each 20-150 us on this machine. A
-hand-written backward (no autograd) and a sparse first layer (the input is one-hot) were both
-tried in Python, and neither was faster. Nor is giving up bit-identity the lever it looked like
-(``benchmarks/stacked_inexact.py``, 2026-12-18, alternated A/B, hidden (64, 64), 36 runs):
-norms over the W^T memory, without the copies, gave +2%, +4% and +4%; every tensor in one Adam
-call (the output bias too) -6%, +12% and -2%, within this machine's noise; ``torch.compile`` of
-a round's forward, TD target and loss (inductor, gcc; with their backward) took 2.2-2.7 ms
-against 2.2-2.8 ms eager in three runs, as the gemms stay library calls. At R = 1 the stack
-was 0.88-1.05x a single run (the lockstep draw's array operations cost more than one numpy
-call).
-
-The hand-written backward in C++ (``fused_round``, 2026-12-19, late; the same AMD EPYC, single
-thread, the same weights bit for bit) is what moved (64, 64). A round of 18 runs at batch 32,
-forward to gradients: 446 us against autograd's 621 (a microbenchmark, 2000 calls); of the
-C++ call's time the eight gemms are about three quarters (torch.profiler: bmm 58 us and
-baddbmm 56 us a call). Whole stacks (36 runs of notebook 02's grid, 600 env steps, alternated):
-17979 and 15312 run-gradient-steps per second against autograd's 13163 and 13104; with the
-lockstep draw's arithmetic in C++ (``LockstepIntegers``' kernel: 37 to 21 us a draw of 18
-runs) and Adam's call lists planned once per pattern of active rows, 15615 and 14286 against
-10060 and 9867 in a slower hour; then each group's per-rows layout kept across rounds. By
-wrapped timers a round then took about 950 us: the C++ call 565, fused Adam 117 (its kernel
-about 76), the draw 60, the TD targets 49, acting 78 (its share of a loop iteration). Tried
-and left out: gathering the batches in C++ (row copies: 31 us against numpy's 19.5 for the
-seven takes), one forward per batch size instead of padding (455 against 478 us, but the
-gradients then need a cat: no gain), and rounds in chunks of 6 or 9 runs to keep their
-tensors in L2 (10600-13700 against 14100-16600: the calls' fixed costs win).
-``benchmarks/stacked_dqn.py`` then: 19.89x (hidden (16, 16)), 17.31x (32, 32) and 11.33x
-(64, 64) at R = 36 (one at a time 1812-1949), 2.58-2.83x at R = 1; three repeats of
-``--hidden 64 --runs 36``: 10.43x, 12.00x, 10.49x.
+The measured choices behind this design, with their A/B figures, are in `docs/performance.md`.
 """
 
 from __future__ import annotations
