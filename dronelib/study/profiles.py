@@ -93,6 +93,8 @@ class CurriculumSizes(Sizes):
 
     n_seeds: int
     """Seeds per method."""
+    c8_tuning_seeds: int
+    """Tuning seeds of C8's protocol (``study.curriculum``), the same for both arms."""
     policy_tasks: int
     """Random 10x10 tasks that score the drone policy."""
     total_env_steps: int
@@ -239,6 +241,7 @@ PROFILES = {
     "05_curriculum": {
         "full": CurriculumSizes(
             n_seeds=3,
+            c8_tuning_seeds=2,
             policy_tasks=1000,
             total_env_steps=4_000_000,
             level_steps=(300_000, 800_000),
@@ -258,6 +261,7 @@ PROFILES = {
         ),
         "smoke": CurriculumSizes(
             n_seeds=2,
+            c8_tuning_seeds=1,
             policy_tasks=100,
             total_env_steps=5_120,
             level_steps=(1_024, 1_536),

@@ -107,9 +107,7 @@ class TuningProtocol:
     def trials(self) -> list[dict]:
         """Every setting of the grid, in order: one dict of knob -> value per trial, in the JSON
         form a record keeps (lists for tuples), so a trial compares equal to its record."""
-        knobs = list(self.space)
-        grid = itertools.product(*self.space.values())
-        return [to_jsonable(dict(zip(knobs, values, strict=True))) for values in grid]
+        return grid(self.space)
 
     def record(self, scores) -> dict:
         """The tuning record: ``scores[k]`` holds trial k's score on each tuning seed, in the
@@ -146,6 +144,15 @@ class TuningProtocol:
                 "seeds": list(self.seeds),
             }
         )
+
+
+def grid(space: Mapping[str, Sequence]) -> list[dict]:
+    """Every setting of ``space`` (knob -> values) in product order, in JSON form."""
+    knobs = list(space)
+    return [
+        to_jsonable(dict(zip(knobs, values, strict=True)))
+        for values in itertools.product(*space.values())
+    ]
 
 
 def tuning_seeds(seed: int, n: int) -> list[int]:
