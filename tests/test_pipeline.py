@@ -171,7 +171,8 @@ def test_render_table_has_all_twelve_rows(tmp_path):
     assert "`" + tmp_path.name + "/03_ga.json` from `notebooks/03_ga.ipynb`" in c10
     assert "paper: 5.74 min" in c10 and "Fig. 16" in c10
     assert sum("not run yet" in row for row in rows) == 11
-    assert "03_ga.json`: profile full, wall time 1.5 s" in table
+    assert "Results files (profile, wall time, seeds): `" + tmp_path.name in table
+    assert "03_ga.json` (full, 1.5 s, seeds [0])." in table
     assert "benchmarks" not in table
 
 

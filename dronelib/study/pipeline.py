@@ -371,15 +371,20 @@ def render_table(results_dir) -> str:
             notebook = Path(sources[cid]).stem
             source = f"`{results_dir.name}/{sources[cid]}` from `notebooks/{notebook}.ipynb`"
         lines.append(claim_row(cid, claims.get(cid), source))
-    lines += ["", "Results files:", ""]
-    for path, data in results:
-        lines.append(
-            f"- `{results_dir.name}/{path.name}`: profile {data.get('profile')}, "
-            f"wall time {format_value(data.get('wall_s'))} s, seeds {data.get('seeds')}"
-        )
-    if not results:
-        lines.append("- none yet")
+    files = [
+        f"`{results_dir.name}/{path.name}` ({data.get('profile')}, "
+        f"{format_value(data.get('wall_s'))} s, seeds {_seed_range(data.get('seeds'))})"
+        for path, data in results
+    ]
+    lines += ["", f"Results files (profile, wall time, seeds): {'; '.join(files) or 'none yet'}."]
     return "\n".join(lines)
+
+
+def _seed_range(seeds) -> str:
+    """``0-9`` for consecutive seeds, else the list as it is."""
+    if isinstance(seeds, list) and len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return str(seeds)
 
 
 BENCH_START, BENCH_END = "<!-- benchmarks:start -->", "<!-- benchmarks:end -->"
