@@ -72,6 +72,7 @@ Seeding
 
 from __future__ import annotations
 
+import difflib
 from typing import Any
 
 import gymnasium
@@ -464,9 +465,19 @@ class DeliveryParallelEnv(ParallelEnv):
         """Start an episode (seeded with ``seed``); returns ``(observations, infos)``.
 
         ``options`` may hold an explicit task: ``starts``, ``packets``, ``destinations``, each
-        (n, 2) (x, y) cells; any other key is refused (ValueError naming the allowed ones).
+        (n, 2) (x, y) cells. A key that looks like a misspelling of one of them (``start``) is
+        refused, naming the allowed ones; any other key is left alone, as PettingZoo's API
+        test expects of ``reset`` (it passes ``{"options": 1}``).
         """
-        task = _task_options(options, type(self).__name__, single=False)
+        options = {} if options is None else dict(options)
+        for key in options:
+            if key not in TASK_KEYS and difflib.get_close_matches(str(key), TASK_KEYS, 1, 0.7):
+                raise ValueError(
+                    f"{type(self).__name__}.reset options: {key!r} is not one of {TASK_KEYS}"
+                )
+        task = _task_options(
+            {k: v for k, v in options.items() if k in TASK_KEYS}, type(self).__name__, False
+        )
         self.core.reset(seed=seed, **task)
         self.agents = self.possible_agents[:]
         mask = _mask_int8(self.core)[0]
