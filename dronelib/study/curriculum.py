@@ -25,7 +25,7 @@ from dronelib.learn.curriculum import (
     CurriculumRunConfig,
     run_curriculum,
 )
-from dronelib.study.tuning import TuningProtocol, grid, load_or_tune
+from dronelib.study.tuning import TuningProtocol, check_knobs, grid, load_or_tune, trial_scores
 
 C8_SPACE = {
     "lr": (STUDY_DQN.lr, 1.5e-3),
@@ -51,9 +51,7 @@ def arm_config(base: CurriculumConfig, arm: str, settings: dict) -> CurriculumCo
     check_type("base", base, CurriculumConfig)
     if arm not in ARMS:
         raise ValueError(f"arm must be one of {list(ARMS)}, got {arm!r}")
-    unknown = sorted(set(settings) - set(C8_SPACE))
-    if unknown:
-        raise ValueError(f"settings hold unknown knob(s) {unknown}; known: {list(C8_SPACE)}")
+    check_knobs(settings, C8_SPACE)
     changes = {
         "lr": float(settings["lr"]),
         "target_update_every": int(settings["target_update_every"]),
@@ -111,16 +109,15 @@ def tune_c8(
         if not records:  # the first arm that needs tuning runs both arms' trials at once
             flat = [run for arm_runs in runs.values() for run in arm_runs]
             rows = run_sweep_fn(flat, list(tuning_seeds), run_curriculum)
-            failed = [r["error"] for r in rows if r["status"] != "ok"]
-            if failed:
-                raise RuntimeError(f"a C8 tuning run failed:\n{failed[0]}")
-            n = len(tuning_seeds)
+            n, per_arm = len(tuning_seeds), len(trials) * len(tuning_seeds)
             for a, name in enumerate(ARMS):
-                first = a * len(trials) * n
-                scores = [
-                    [rows[first + k * n + j]["final"]["exact_ratio_to_optimum"] for j in range(n)]
-                    for k in range(len(trials))
-                ]
+                scores = trial_scores(
+                    rows[a * per_arm : (a + 1) * per_arm],
+                    len(trials),
+                    n,
+                    lambda r: r["final"]["exact_ratio_to_optimum"],
+                    "C8",
+                )
                 records[name] = protocols[name].record(scores)
         return records[arm]
 

@@ -47,7 +47,7 @@ from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
 from dronelib.study.curves import summarize_steps
 from dronelib.study.rendezvous import RendezvousConfig, dqn_changes
-from dronelib.study.tuning import TuningProtocol, load_or_tune
+from dronelib.study.tuning import TuningProtocol, check_knobs, load_or_tune, trial_scores
 
 LOG = logging.getLogger(__name__)
 
@@ -246,9 +246,7 @@ def d10_config(settings: dict, total_env_steps: int, eval_every: int) -> DQNConf
     0.4, double DQN, one-step targets, 256 episodes stepped together, one gradient step per 64
     env steps, epsilon 1 -> 0.05 over 30% of the run) with one setting of ``C5_SPACE``, scored
     by the caller's evaluation (no default episodes). Seed 0; runs replace it."""
-    unknown = sorted(set(settings) - set(C5_SPACE))
-    if unknown:
-        raise ValueError(f"settings hold unknown knob(s) {unknown}; known: {list(C5_SPACE)}")
+    check_knobs(settings, C5_SPACE)
     return dataclasses.replace(
         STUDY_DQN,
         total_env_steps=total_env_steps,
@@ -342,12 +340,9 @@ def load_or_tune_single_agent(protocol: TuningProtocol, make_run, path, run_swee
 
     def tune():
         rows = run_sweep_fn(runs, list(protocol.tuning_seeds), run_single_agent)
-        failed = [r["error"] for r in rows if r["status"] != "ok"]
-        if failed:
-            raise RuntimeError(f"a C5 tuning run failed:\n{failed[0]}")
         n = len(protocol.tuning_seeds)
         return protocol.record(
-            [[rows[k * n + j]["exact_ratio"] for j in range(n)] for k in range(len(trials))]
+            trial_scores(rows, len(trials), n, lambda r: r["exact_ratio"], protocol.claim)
         )
 
     return load_or_tune(protocol, described, path, tune)

@@ -48,7 +48,7 @@ from dronelib.learn.tasks import RendezvousTask
 from dronelib.solve.value_iteration import value_iteration
 from dronelib.study.curves import curve_band, settle_point, summarize_steps
 from dronelib.study.sweeps import config_fields, run_sweep
-from dronelib.study.tuning import TuningProtocol, load_or_tune
+from dronelib.study.tuning import TuningProtocol, check_knobs, load_or_tune, trial_scores
 
 RENDEZVOUS_EVAL_SEED = 1_000_003
 """Seed of the fixed evaluation starts (the same for every run of a sweep)."""
@@ -401,9 +401,7 @@ HAND_SET_03 = to_jsonable({k: v[-1] for k, v in TUNING_SPACE.items()})
 def dqn_changes(settings: dict) -> dict:
     """The ``DQNConfig`` changes of one tuning trial's ``settings`` (``TUNING_SPACE``'s knobs):
     a replay ratio r >= 1 is r gradient steps every env step, r < 1 one every 1/r env steps."""
-    unknown = sorted(set(settings) - set(TUNING_SPACE))
-    if unknown:
-        raise ValueError(f"settings hold unknown knob(s) {unknown}; known: {list(TUNING_SPACE)}")
+    check_knobs(settings, TUNING_SPACE)
     changes = {}
     if "replay_ratio" in settings:
         ratio = float(settings["replay_ratio"])
@@ -452,13 +450,8 @@ def tune_rendezvous(protocol: TuningProtocol, configs_of, score, **sweep) -> tup
         raise ValueError("configs_of must give every trial the same, non-zero number of runs")
     configs = [c for runs in per_trial for c in runs]
     rows = sweep_rendezvous(configs, protocol.tuning_seeds, **sweep)
-    failed = [r["error"] for r in rows if r["status"] != "ok"]
-    if failed:
-        raise RuntimeError(f"a tuning run failed:\n{failed[0]}")
-    n_runs, n_seeds = len(per_trial[0]), len(protocol.tuning_seeds)
-    # rows run config by config, each over the seeds: trial k's runs are configs k*n_runs...
-    by_config = np.array([score(r) for r in rows]).reshape(len(trials), n_runs, n_seeds)
-    return protocol.record(by_config.mean(axis=1).tolist()), rows
+    n_seeds = len(protocol.tuning_seeds)
+    return protocol.record(trial_scores(rows, len(trials), n_seeds, score, protocol.claim)), rows
 
 
 def load_or_tune_rendezvous(

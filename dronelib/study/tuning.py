@@ -32,6 +32,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from dronelib.common.checks import check_int
 from dronelib.common.io import CorruptFileError, read_json, to_jsonable, write_json_atomically
 from dronelib.learn.policy import config_hash
@@ -153,6 +155,25 @@ def grid(space: Mapping[str, Sequence]) -> list[dict]:
         to_jsonable(dict(zip(knobs, values, strict=True)))
         for values in itertools.product(*space.values())
     ]
+
+
+def check_knobs(settings: Mapping, space: Mapping) -> None:
+    """ValueError naming any knob of ``settings`` that ``space`` does not hold."""
+    unknown = sorted(set(settings) - set(space))
+    if unknown:
+        raise ValueError(f"settings hold unknown knob(s) {unknown}; known: {list(space)}")
+
+
+def trial_scores(rows, n_trials: int, n_seeds: int, score, claim: str) -> list[list[float]]:
+    """Each trial's score on each tuning seed, for ``TuningProtocol.record``, from a sweep's
+    rows in ``run_sweep``'s order (config by config, each over the tuning seeds): a trial's runs
+    are consecutive configs, and its score on a seed is the mean of ``score(row)`` over them.
+    A failed run stops with its traceback (RuntimeError naming ``claim``)."""
+    failed = [r["error"] for r in rows if r["status"] != "ok"]
+    if failed:
+        raise RuntimeError(f"a {claim} tuning run failed:\n{failed[0]}")
+    values = np.array([score(r) for r in rows], np.float64).reshape(n_trials, -1, n_seeds)
+    return values.mean(axis=1).tolist()
 
 
 def tuning_seeds(seed: int, n: int) -> list[int]:
