@@ -323,9 +323,9 @@ def test_c8_branches():
     v = c8((0.2, 0.15, 0.25), (0.0, -0.05, 0.05))
     assert v.verdict == "reproduced"
     assert v.note == (
-        "final greedy return on 300 level-3 tasks after 4,000,000 env steps, 3 seeds; plain DQN "
-        "0.0000 [-0.0500, 0.0500]; mean over the curve -0.2854 (curriculum) vs -0.1924 "
-        "(plain DQN)"
+        "final greedy policy's exact value on 300 level-3 tasks after 4,000,000 env steps, "
+        "3 seeds; plain DQN 0.0000 [-0.0500, 0.0500]; mean rollout return over the curve "
+        "-0.2854 (curriculum) vs -0.1924 (plain DQN)"
     )
     assert (v.ours, v.ci95, v.optimum) == (0.2, (0.15, 0.25), 0.135)
     assert c8((0.2, 0.0, 0.4), (0.0, -0.1, 0.1)).verdict == "partly"  # overlapping
@@ -834,8 +834,8 @@ def test_results_05_curriculum(results_dir):
         re.search(r"after ([\d,]+) env steps", recorded["C8"]["note"])[1].replace(",", "")
     )
     v = claims.c8_verdict(
-        curriculum=c8["curriculum"]["final_return"],
-        plain=c8["plain DQN"]["final_return"],
+        curriculum=c8["curriculum"]["final_exact_value"],
+        plain=c8["plain DQN"]["final_exact_value"],
         n_seeds=len(c8["curriculum"]["seeds"]),
         curve_mean_curriculum=c8["curriculum"]["curve_mean_return"],
         curve_mean_plain=c8["plain DQN"]["curve_mean_return"],
@@ -843,7 +843,18 @@ def test_results_05_curriculum(results_dir):
         eval_tasks=level3["tasks"],
         env_steps=env_steps,
     )
-    assert_same(v, recorded["C8"])
+    records = {arm: tuning.check_record(r) for arm, r in metrics["tuning"]["C8"].items()}
+    assert list(records) == ["curriculum", "plain"]
+    # Equal tuning: the same space, budget, metric and seeds for both arms.
+    for key in ("space", "budget", "metric", "tuning_seeds", "seeds"):
+        assert records["curriculum"][key] == records["plain"][key], key
+    for arm, name in (("curriculum", "curriculum"), ("plain", "plain DQN")):
+        assert c8[name]["settings"] == records[arm]["chosen"]
+        assert c8[name]["seeds"] == records[arm]["seeds"]
+    chosen = "; ".join(f"{arm} {trial_label(r['chosen'])}" for arm, r in records.items())
+    prefix = f"settings chosen by each arm's tuning protocol (metrics.tuning.C8): {chosen}; "
+    assert recorded["C8"]["note"] == prefix + v.note
+    assert_same(dataclasses.replace(v, note=recorded["C8"]["note"]), recorded["C8"])
 
 
 def test_results_06_ga(results_dir):

@@ -527,8 +527,9 @@ def c8_verdict(
     """C8: curriculum learning beats plain DQN.
 
     ``curriculum`` / ``plain``: (mean, lo, hi) over ``n_seeds`` seeds of the final greedy
-    return on the ``eval_tasks`` level-3 tasks after ``env_steps`` env steps; the curve means
-    (mean return over the whole learning curve) and the exact ``optimum`` go into the note.
+    policy's exact value (backward induction, no rollouts) on the ``eval_tasks`` level-3 tasks
+    after ``env_steps`` env steps; the curve means (mean rollout return over the whole learning
+    curve) and the exact ``optimum`` go into the note.
     """
     cur = _mean_interval("curriculum", curriculum)
     dqn = _mean_interval("plain", plain)
@@ -541,9 +542,10 @@ def c8_verdict(
     above = cur[0] > dqn[0]
     verdict = _by_rule(above and cur[1] > dqn[2], above)
     note = (
-        f"final greedy return on {eval_tasks} level-3 tasks after {env_steps:,} env steps, "
-        f"{n_seeds} seeds; plain DQN {dqn[0]:.4f} [{dqn[1]:.4f}, {dqn[2]:.4f}]; mean over the "
-        f"curve {area_cur:.4f} (curriculum) vs {area_dqn:.4f} (plain DQN)"
+        f"final greedy policy's exact value on {eval_tasks} level-3 tasks after {env_steps:,} "
+        f"env steps, {n_seeds} seeds; plain DQN {dqn[0]:.4f} [{dqn[1]:.4f}, {dqn[2]:.4f}]; "
+        f"mean rollout return over the curve {area_cur:.4f} (curriculum) vs {area_dqn:.4f} "
+        "(plain DQN)"
     )
     verdict, note = one_sample_note(verdict, note, n_seeds, "seed per method")
     return Verdict(verdict, note, cur[0], cur[1:], optimum)
