@@ -30,34 +30,26 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.optimize import linear_sum_assignment
 
 from dronelib.assign.baselines import (
     as_given,
     exact_values,
     greedy_nearest,
-    hungarian_on_values,
     random_assignment,
 )
 from dronelib.assign.ga import GAConfig, evolve
-from dronelib.assign.scenario import exact_policy_for, random_scenarios
+from dronelib.assign.scenario import exact_policy_for, flat_cells, random_scenarios
+from dronelib.assign.values import policy_value_matrix, q_value_matrix
 from dronelib.common.io import update_json
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.learn.policy import greedy_table_policy, load_q_network
-from dronelib.study.assignment import (
-    decision_latency_ms,
-    policy_value_matrices,
-    q_estimate_matrices,
-)
+from dronelib.solve.exact import assignment_value, optimal_assignment
+from dronelib.study.assignment import decision_latency_ms
 from dronelib.study.drone_policy import ppo_model_path
 
 N_AGENTS = 10
 MAP = "delivery_10x10"
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _value(values: np.ndarray, perm: np.ndarray) -> float:
-    return float(values[np.arange(len(perm)), perm].sum())
 
 
 def measure_exact_policy(
@@ -79,23 +71,23 @@ def measure_exact_policy(
         result = evolve(scenario, policy, replace(ga, seed=ga.seed + k), cfg)
         t0 = time.perf_counter()
         values = exact_values(scenario, cfg)
-        optimal = hungarian_on_values(values)
+        optimal = optimal_assignment(values)[0]
         exact_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        linear_sum_assignment(values, maximize=True)
+        optimal_assignment(values)
         lap_s = time.perf_counter() - t0
-        best = _value(values, optimal)
+        best = assignment_value(values, optimal)
         rows.append(
             {
                 "ga_s": result.wall_s,
                 "generations": len(result.history) - 1,
                 "evaluations": result.n_evaluations,
                 "rollouts": result.n_rollouts,
-                "ga": _value(values, result.perm) / best,
+                "ga": assignment_value(values, result.perm) / best,
                 "ga_fitness": result.fitness / best,
-                "as_given": _value(values, as_given(scenario)) / best,
-                "random": _value(values, random_assignment(scenario, rng)) / best,
-                "greedy": _value(values, greedy_nearest(scenario, cfg)) / best,
+                "as_given": assignment_value(values, as_given(scenario)) / best,
+                "random": assignment_value(values, random_assignment(scenario, rng)) / best,
+                "greedy": assignment_value(values, greedy_nearest(scenario, cfg)) / best,
                 "optimum": best,
                 "exact_s": exact_s,
                 "lap_s": lap_s,
@@ -150,7 +142,7 @@ def measure_learned(
     ga = ga if ga is not None else GAConfig()
     cfg = DeliveryConfig(MAP, n_agents=N_AGENTS)
     drawn = random_scenarios(cfg, scenarios, [seed, 1])
-    policy_m = policy_value_matrices(q_network, cfg, drawn, obs)
+    policy_m = policy_value_matrix(q_network, cfg, *flat_cells(drawn, cfg.grid.width), obs)
     rows = []
     for k, scenario in enumerate(drawn):
         _, packets, dests = scenario.flat(cfg.grid.width)
@@ -159,24 +151,26 @@ def measure_learned(
         table_s = time.perf_counter() - t0
         result = evolve(scenario, table, replace(ga, seed=ga.seed + k), cfg)
         t0 = time.perf_counter()
-        q_perm = hungarian_on_values(q_estimate_matrices(q_network, cfg, [scenario], obs)[0])
+        q_perm = optimal_assignment(
+            q_value_matrix(q_network, cfg, *scenario.flat(cfg.grid.width), obs)
+        )[0]
         hungarian_q_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         exact_m = exact_values(scenario, cfg)
-        exact_perm = hungarian_on_values(exact_m)
+        exact_perm = optimal_assignment(exact_m)[0]
         hungarian_s = time.perf_counter() - t0
         values = policy_m[k]
-        best = _value(values, hungarian_on_values(values))
-        optimum = _value(exact_m, exact_perm)
+        best = optimal_assignment(values)[1]
+        optimum = assignment_value(exact_m, exact_perm)
         rows.append(
             {
                 "table_s": table_s,
                 "search_s": result.wall_s,
                 "ga_s": table_s + result.wall_s,
                 "generations": len(result.history) - 1,
-                "ga": _value(values, result.perm),
-                "as_given": _value(values, as_given(scenario)),
-                "hungarian_q": _value(values, q_perm),
+                "ga": assignment_value(values, result.perm),
+                "as_given": assignment_value(values, as_given(scenario)),
+                "hungarian_q": assignment_value(values, q_perm),
                 "policy_optimal": best,
                 "optimum": optimum,
                 "hungarian_s": hungarian_s,

@@ -10,7 +10,7 @@ only 30 drones on distinct cells), the study's drone network being PPO's actor
    one episode (target <= 30 ms), on ``--threads`` torch threads (default: every core; the key
    ``inference_10000_agents_ms``) and on one (``inference_10000_agents_1_thread_ms``).
 2. **Hungarian on Q, 1000 drones and 1000 packets**: the network's ``max_a Q(s0, a)`` matrix
-   (``study.scaling.q_value_matrix``: one batched forward pass over the distinct (start cell,
+   (``assign.values.q_value_matrix``: one batched forward pass over the distinct (start cell,
    task) pairs) plus ``linear_sum_assignment``; the median over ``--fleets`` random fleets, and
    its two parts (target <= 2 s).
 3. **Env throughput at 10,000 drones**: agent-steps per second of ``DeliveryEnv`` with random
@@ -40,13 +40,14 @@ import torch
 # A script beside this one (python benchmarks/scaling.py puts benchmarks/ on the path).
 from env_throughput import REPEATS, bench_core
 
-from dronelib.assign.baselines import hungarian_on_values
+from dronelib.assign.values import q_value_matrix
 from dronelib.common.io import update_json
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.learn.policy import load_q_network
+from dronelib.solve.exact import optimal_assignment
 from dronelib.study.assignment import decision_latency_ms
 from dronelib.study.drone_policy import ppo_model_path
-from dronelib.study.scaling import draw_fleet, q_value_matrix
+from dronelib.study.scaling import draw_fleet
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "benchmarks.json"
@@ -74,7 +75,7 @@ def measure_hungarian_q(q_network, obs: str, fleets: int, seed: int) -> dict:
         t0 = time.perf_counter()
         q = q_value_matrix(q_network, cfg, starts, packets, dests, obs)
         t1 = time.perf_counter()
-        hungarian_on_values(q)
+        optimal_assignment(q)
         t2 = time.perf_counter()
         matrix_s.append(t1 - t0)
         lap_s.append(t2 - t1)

@@ -472,7 +472,7 @@ def test_assignment_against_all_permutations(map_name, n, seed):
     assert np.array_equal(env.task_dest, np.take_along_axis(dests, perms, axis=1))
     assert np.allclose(joint_optimum(env), totals)
     single_perm, single_total = optimal_assignment(M[0])
-    assert np.array_equal(single_perm[0], perms[0]) and np.isclose(single_total[0], totals[0])
+    assert np.array_equal(single_perm, perms[0]) and np.isclose(single_total, totals[0])
 
 
 @pytest.mark.parametrize("perm", [[[0, 0, 1]], [[0, 1, 3]], [[0, 1]], [[0, 1, 2, 3]], [[-1, 0, 1]]])

@@ -11,19 +11,18 @@ import torch
 
 from dronelib.assign.baselines import exact_values
 from dronelib.assign.ga import GAConfig
-from dronelib.assign.scenario import assigned_env, random_scenarios
+from dronelib.assign.scenario import assigned_env, flat_cells, random_scenarios
+from dronelib.assign.values import policy_value_matrix
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import obs_size
 from dronelib.env.rollout import rollout
 from dronelib.learn.dqn import QNetwork
 from dronelib.learn.policy import QPolicy
+from dronelib.solve.exact import assignment_value, exact_value_matrix
 from dronelib.study.assignment import (
     METHODS,
-    assignment_totals,
     compare_methods,
     counts_at,
-    exact_value_matrices,
-    policy_value_matrices,
     scenario_episodes,
     summary,
 )
@@ -47,7 +46,7 @@ def three_drones():
 
 def test_exact_value_matrices_match_per_scenario_values():
     scenarios = random_scenarios(BASE.with_(n_agents=3), 4, seed=0)
-    m = exact_value_matrices(BASE.with_(n_agents=3), scenarios)
+    m = exact_value_matrix(BASE.with_(n_agents=3), *flat_cells(scenarios, BASE.grid.width))
     for k, s in enumerate(scenarios):
         assert np.allclose(m[k], exact_values(s, BASE.with_(n_agents=3)))
 
@@ -55,13 +54,14 @@ def test_exact_value_matrices_match_per_scenario_values():
 def test_methods_are_permutations_and_bounded_by_the_references(three_drones):
     q, scenarios, result = three_drones
     n = 3
-    policy_m = policy_value_matrices(q, BASE.with_(n_agents=n), scenarios)
-    exact_m = exact_value_matrices(BASE.with_(n_agents=n), scenarios)
+    cells = flat_cells(scenarios, BASE.grid.width)
+    policy_m = policy_value_matrix(q, BASE.with_(n_agents=n), *cells)
+    exact_m = exact_value_matrix(BASE.with_(n_agents=n), *cells)
     every = np.array(list(permutations(range(n))))
     for method, perms in result["perms"].items():
         assert perms.shape == (len(scenarios), n)
         assert (np.sort(perms, axis=1) == np.arange(n)).all(), method
-        assert np.allclose(result["returns"][method], assignment_totals(policy_m, perms))
+        assert np.allclose(result["returns"][method], assignment_value(policy_m, perms))
     for k in range(len(scenarios)):
         # Brute force over all 3! assignments: the two Hungarian references are the best ones.
         by_perm = [policy_m[k][np.arange(n), p].sum() for p in every]

@@ -24,7 +24,6 @@ from dronelib.assign.baselines import (
     exact_values,
     greedy_nearest,
     grid_distances,
-    hungarian_on_values,
     random_assignment,
 )
 from dronelib.assign.ga import (
@@ -384,15 +383,6 @@ def test_exact_optimal_equals_brute_force(map_name, n):
         best = max(values[np.arange(n), list(p)].sum() for p in permutations(range(n)))
         perm = exact_optimal(scenario, cfg)
         assert valid(perm, n) and values[np.arange(n), perm].sum() == pytest.approx(best)
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.integers(1, 7), st.integers(0, 2**32 - 1))
-def test_hungarian_on_values_brute_force(n, seed):
-    values = np.random.default_rng(seed).normal(size=(n, n))
-    perm = hungarian_on_values(values)
-    best = max(values[np.arange(n), list(p)].sum() for p in permutations(range(n)))
-    assert valid(perm, n) and values[np.arange(n), perm].sum() == pytest.approx(best)
 
 
 def ref_bfs(text, source):

@@ -2,9 +2,10 @@
 
 Each baseline maps a ``dronelib.assign.scenario.Scenario`` to ``perm`` (n,): drone i carries packet
 ``perm[i]``. ``as_given`` and ``random_assignment`` are the paper's baselines; ``greedy_nearest``
-is a cheap heuristic; ``hungarian_on_values`` solves the linear assignment problem on any value
-matrix (e.g. a policy's own Q estimates), and ``exact_optimal`` on the exact single-drone values,
-which is the true optimum because drones do not interact and rewards add up (STUDY.md).
+is a cheap heuristic (``greedy_nearest_pairs``, the study's one greedy nearest, also behind the
+fleet sweep and a dispatcher); ``exact_optimal`` solves the linear assignment problem on the
+exact single-drone values (``solve.exact.optimal_assignment``), which is the true optimum
+because drones do not interact and rewards add up (STUDY.md).
 """
 
 from __future__ import annotations
@@ -12,16 +13,16 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import shortest_path
 
 from dronelib.assign.ga import MAX_EPISODES, policy_for
 from dronelib.assign.scenario import Scenario, assigned_env, is_permutation, scenario_config
+from dronelib.common.checks import check_choice
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.maps import GridMap
 from dronelib.env.rollout import rollout
-from dronelib.solve.exact import exact_value_matrix
+from dronelib.solve.exact import exact_value_matrix, optimal_assignment
 
 
 def as_given(scenario: Scenario) -> np.ndarray:
@@ -48,33 +49,98 @@ def grid_distances(grid: GridMap, sources) -> np.ndarray:
     return np.atleast_2d(dist)
 
 
+GREEDY_METRICS = ("path", "manhattan")
+"""Distances greedy nearest can pair by: the shortest grid path (moves, blocked cells avoided;
+unreachable pairs rank last), or the Manhattan distance (blocked cells ignored)."""
+
+
+def _cell_distances(grid: GridMap, drone_cells, packet_cells, metric: str) -> np.ndarray:
+    if metric == "path":
+        dist = grid_distances(grid, packet_cells)[:, drone_cells].T
+        return np.where(np.isinf(dist), grid.n_cells, dist).astype(np.int64)
+    dy, dx = np.divmod(drone_cells[:, None], grid.width)
+    py, px = np.divmod(packet_cells[None, :], grid.width)
+    return np.abs(dx - px) + np.abs(dy - py)
+
+
+def greedy_nearest_pairs(
+    grid: GridMap, drone_cells, packet_cells, metric: str = "path", own_cell: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy nearest: repeatedly pair the closest unpaired (drone, packet) by ``metric``
+    (``GREEDY_METRICS``), ties to the lower drone, then the lower packet, until drones or
+    packets run out. ``own_cell=False`` never pairs a drone with a packet on its own cell (a
+    dispatcher's rule: the env picks a packet up only on arrival). Cells are flat and may be
+    shared. Returns ``(drone, packet)`` index arrays in the order the pairs were made.
+
+    Drones on one cell are interchangeable up to their index, so the candidates are one per
+    pair of (drone cell, packet cell): that cell's lowest unpaired drone and packet. Each match
+    takes one argmin over the distinct cell pairs, not over the k x m drone-packet pairs, so
+    10,000 drones cost what their distinct cells cost.
+    """
+    check_choice("metric", metric, GREEDY_METRICS)
+    starts = grid.check_flat("drone_cells", np.asarray(drone_cells).reshape(-1))
+    packets = grid.check_flat("packet_cells", np.asarray(packet_cells).reshape(-1))
+    k, m = starts.size, packets.size
+    if k == 0 or m == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    s_cells, s_of = np.unique(starts, return_inverse=True)
+    p_cells, p_of = np.unique(packets, return_inverse=True)
+    dist = _cell_distances(grid, s_cells, p_cells, metric)  # (drone cells, packet cells)
+    barred = np.zeros(dist.shape, bool) if own_cell else s_cells[:, None] == p_cells[None, :]
+    # Each cell's drones (packets) in index order, and a pointer to the next unpaired one.
+    s_order, p_order = np.argsort(s_of, kind="stable"), np.argsort(p_of, kind="stable")
+    s_start = np.searchsorted(s_of[s_order], np.arange(s_cells.size))
+    p_start = np.searchsorted(p_of[p_order], np.arange(p_cells.size))
+    s_end, p_end = np.append(s_start[1:], k), np.append(p_start[1:], m)
+    s_ptr, p_ptr = s_start.copy(), p_start.copy()
+    base = max(k, m) + 1
+    never = np.iinfo(np.int64).max
+
+    def next_index(order, ptr, end):
+        return np.where(ptr < end, order[np.minimum(ptr, order.size - 1)], never)
+
+    def keys(d, drone, packet, bar):
+        # Lexicographic key (distance, drone, packet) in one int64; never where no pair is left
+        # (the exhausted side's index is zeroed first, so nothing overflows).
+        gone = bar | (drone == never) | (packet == never)
+        drone, packet = np.where(drone == never, 0, drone), np.where(packet == never, 0, packet)
+        return np.where(gone, never, d * base * base + drone * base + packet)
+
+    s_next, p_next = next_index(s_order, s_ptr, s_end), next_index(p_order, p_ptr, p_end)
+    key = keys(dist, s_next[:, None], p_next[None, :], barred)
+    drones, matched = [], []
+    for _ in range(min(k, m)):  # one match each: the greedy rule is sequential
+        a, b = np.unravel_index(np.argmin(key), key.shape)
+        if key[a, b] == never:
+            break
+        drones.append(s_next[a])
+        matched.append(p_next[b])
+        s_ptr[a] += 1
+        p_ptr[b] += 1
+        s_next[a] = next_index(s_order, s_ptr[a], s_end[a])
+        p_next[b] = next_index(p_order, p_ptr[b], p_end[b])
+        key[a, :] = keys(dist[a], s_next[a], p_next, barred[a])
+        key[:, b] = keys(dist[:, b], s_next, p_next[b], barred[:, b])
+    return np.asarray(drones, np.int64), np.asarray(matched, np.int64)
+
+
+def greedy_nearest_assignment(grid: GridMap, starts, packets) -> np.ndarray:
+    """(n,) greedy nearest (``greedy_nearest_pairs`` by shortest grid path) of n drones on flat
+    ``starts`` and n packets, as a permutation: drone i carries packet ``perm[i]``."""
+    if np.size(starts) != np.size(packets):
+        raise ValueError(
+            f"starts and packets must have one length, got {np.size(starts)} and {np.size(packets)}"
+        )
+    drones, matched = greedy_nearest_pairs(grid, starts, packets)
+    perm = np.empty(drones.size, np.int64)
+    perm[drones] = matched
+    return perm
+
+
 def greedy_nearest(scenario: Scenario, env_config: DeliveryConfig) -> np.ndarray:
-    """Repeatedly give the closest (drone, packet) pair, by shortest grid path, to each other,
-    among the unassigned; ties go to the lower drone, then the lower packet index."""
-    n = scenario.n
+    """The greedy nearest assignment of a scenario (``greedy_nearest_assignment``)."""
     starts, packets, _ = scenario.flat(env_config.grid.width)
-    dist = grid_distances(env_config.grid, packets)[:, starts].T  # (drone, packet)
-    # Unreachable pairs rank after every reachable one but before assigned rows and columns.
-    dist[np.isinf(dist)] = env_config.grid.n_cells
-    perm = np.full(n, -1, np.int64)
-    for _ in range(n):
-        i, j = np.unravel_index(np.argmin(dist), dist.shape)
-        perm[i] = j
-        dist[i, :] = np.inf
-        dist[:, j] = np.inf
-    return perm
-
-
-def hungarian_on_values(values: np.ndarray) -> np.ndarray:
-    """The assignment maximizing ``sum_i values[i, perm[i]]`` for an (n, n) matrix
-    (``values[i, j]``: drone i carrying packet j)."""
-    values = np.asarray(values, np.float64)
-    if values.ndim != 2 or values.shape[0] != values.shape[1]:
-        raise ValueError(f"values must be an (n, n) matrix, got shape {values.shape}")
-    rows, cols = linear_sum_assignment(values, maximize=True)
-    perm = np.empty(len(rows), np.int64)
-    perm[rows] = cols
-    return perm
+    return greedy_nearest_assignment(env_config.grid, starts, packets)
 
 
 def exact_values(scenario: Scenario, env_config: DeliveryConfig) -> np.ndarray:
@@ -85,7 +151,7 @@ def exact_values(scenario: Scenario, env_config: DeliveryConfig) -> np.ndarray:
 
 def exact_optimal(scenario: Scenario, env_config: DeliveryConfig) -> np.ndarray:
     """The optimal assignment: Hungarian on the exact single-drone values."""
-    return hungarian_on_values(exact_values(scenario, env_config))
+    return optimal_assignment(exact_values(scenario, env_config))[0]
 
 
 def evaluate_assignments(

@@ -22,7 +22,8 @@ Dispatchers
     integer arrays: idle drone ``drone_idx[j]`` takes waiting packet ``packet_idx[j]``, each
     drone and packet at most once, and never a packet on the cell its drone stands on (the env
     picks up only on arrival). ``greedy_nearest`` pairs by Manhattan distance; ``hungarian_exact``
-    maximizes the total exact value of the new tasks.
+    maximizes the total exact value of the new tasks; ``GADispatcher`` searches the same with
+    the paper's GA; ``QDispatcher`` runs Hungarian on a network's own Q estimates.
 
 Exact values and the stationary exact policy
     A new task starts from the drone's current cell and fuel (not full fuel), so its exact value
@@ -45,14 +46,19 @@ Exact values and the stationary exact policy
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
+import torch
 
+from dronelib.assign.baselines import greedy_nearest_pairs
+from dronelib.assign.ga import GAConfig, evolve_on_values
 from dronelib.common.checks import check_bool, check_float, check_indices, check_int
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.encoders import drone_states
 from dronelib.env.moves import NOOP
+from dronelib.learn.policy import QPolicy
+from dronelib.solve.exact import best_pairs
 from dronelib.solve.single_drone import SingleDroneModel
 
 WAITING, IN_FLIGHT, DELIVERED = 0, 1, 2
@@ -97,6 +103,13 @@ class ExactTables:
             self.policy = np.concatenate([self.policy, sol.policy[:, 0]])
         return self._row[keys]
 
+    def task_values(self, cells, fuel, packets, destinations) -> np.ndarray:
+        """(k, m) exact value of drone i (flat ``cells[i]``, ``fuel[i]`` left) setting out on
+        task j (``packets[j]`` to ``destinations[j]``), solving the tasks not seen yet."""
+        cells, fuel = np.asarray(cells, np.int64), np.asarray(fuel, np.int64)
+        rows = self.rows(packets, destinations)
+        return self.values[rows[None, :], 0, fuel[:, None], cells[:, None]]
+
 
 class ExactPolicy:
     """The exact optimal single-drone policy at t = 0 for whatever tasks the env holds
@@ -117,42 +130,79 @@ class ExactPolicy:
 
 
 def greedy_nearest(idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
-    """Repeatedly pair the closest (idle drone, waiting packet) by Manhattan distance among the
-    unpaired (ties: lower drone, then older packet), until drones or packets run out. Fuel and
-    blocked cells are ignored: a cheap heuristic."""
-    width = tables.config.grid.width
-    dy, dx = np.divmod(np.asarray(idle_cells)[:, None], width)
-    py, px = np.divmod(np.asarray(packet_cells)[None, :], width)
-    dist = (np.abs(dx - px) + np.abs(dy - py)).astype(np.float64)
-    dist[dist == 0] = np.inf  # the packet is on the drone's own cell: not allowed
-    drones, packets = [], []
-    for _ in range(min(dist.shape)):
-        i, j = np.unravel_index(np.argmin(dist), dist.shape)
-        if not np.isfinite(dist[i, j]):
-            break
-        drones.append(i)
-        packets.append(j)
-        dist[i, :] = np.inf
-        dist[:, j] = np.inf
-    return np.asarray(drones, np.int64), np.asarray(packets, np.int64)
+    """Greedy nearest (``assign.baselines.greedy_nearest_pairs``) by Manhattan distance: the
+    closest (idle drone, waiting packet) first (ties: lower drone, then older packet), never a
+    packet on the drone's own cell, until drones or packets run out. Fuel and blocked cells
+    are ignored: a cheap heuristic."""
+    grid = tables.config.grid
+    return greedy_nearest_pairs(grid, idle_cells, packet_cells, "manhattan", own_cell=False)
 
 
 def hungarian_exact(idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
     """The pairing maximizing the total exact value of the new tasks (each from the drone's cell
-    and current fuel), by ``scipy.optimize.linear_sum_assignment``; a drone may also stay idle
-    (value 0), so no task worth <= 0 (e.g. out of reach on the fuel left) is handed out."""
-    idle_cells = np.asarray(idle_cells, np.int64)
-    idle_fuel = np.asarray(idle_fuel, np.int64)
-    rows = tables.rows(packet_cells, dest_cells)
-    values = tables.values[rows[None, :], 0, idle_fuel[:, None], idle_cells[:, None]]  # (k, m)
-    values = np.where(idle_cells[:, None] == np.asarray(packet_cells)[None, :], -np.inf, values)
-    k, m = values.shape
-    # One "stay idle" column per drone, worth 0; forbidden pairs far below anything real.
-    padded = np.concatenate([np.where(np.isfinite(values), values, -1e9), np.zeros((k, k))], 1)
-    drone, col = linear_sum_assignment(padded, maximize=True)
-    drone, col = drone[col < m], col[col < m]
-    take = values[drone, col] > 0
-    return drone[take].astype(np.int64), col[take].astype(np.int64)
+    and current fuel), by the Hungarian method (``solve.exact.best_pairs``); a drone may also
+    stay idle (value 0), so no task worth <= 0 (e.g. out of reach on the fuel left) is handed
+    out."""
+    values = tables.task_values(idle_cells, idle_fuel, packet_cells, dest_cells)
+    return best_pairs(values, _not_own_cell(idle_cells, packet_cells), idle=True)
+
+
+def _not_own_cell(idle_cells, packet_cells) -> np.ndarray:
+    """(k, m) bool: the pairs whose packet is not on the drone's own cell."""
+    return np.asarray(idle_cells)[:, None] != np.asarray(packet_cells)[None, :]
+
+
+@dataclass
+class QDispatcher:
+    """Dispatcher by Hungarian on a network's ``max_a Q`` of each (idle drone with its fuel,
+    waiting packet) pair, flown by that network (``learn.policy.QPolicy``). Every possible pair
+    is made (no threshold: the network's scale is its own), never the packet on the drone's
+    own cell."""
+
+    q_network: torch.nn.Module
+    obs: str = "relative"
+    _policy: QPolicy | None = field(default=None, repr=False)
+
+    def __call__(self, idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
+        cfg = tables.config
+        if self._policy is None:
+            self._policy = QPolicy(self.q_network, cfg.with_(n_agents=1), self.obs)
+        idle_cells = np.asarray(idle_cells, np.int64)
+        packet_cells = np.asarray(packet_cells, np.int64)
+        k, m = idle_cells.size, packet_cells.size
+        states = drone_states(
+            cfg.grid.width,
+            np.repeat(idle_cells, m),
+            np.repeat(np.asarray(idle_fuel, np.int64), m),
+            np.tile(packet_cells, k),
+            np.tile(np.asarray(dest_cells, np.int64), k),
+            False,
+        )
+        q = self._policy.q_of_states(states)[:, 1:].max(axis=1).reshape(k, m).astype(np.float64)
+        return best_pairs(q, _not_own_cell(idle_cells, packet_cells))
+
+
+@dataclass
+class GADispatcher:
+    """Dispatcher by the paper's GA with a noise-free fitness (``assign.ga.evolve_on_values``)
+    on the exact values ``hungarian_exact`` uses. The (idle drones x waiting packets) matrix is
+    padded square with "stay idle" / "keep waiting" entries worth 0; a pair the GA makes is
+    handed out only when its task is worth > 0 and the packet is not on the drone's cell, so a
+    permutation's fitness is the sum of its pairs' values clipped at 0."""
+
+    config: GAConfig = field(default_factory=GAConfig)
+
+    def __call__(self, idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
+        values = tables.task_values(idle_cells, idle_fuel, packet_cells, dest_cells)
+        allowed = _not_own_cell(idle_cells, packet_cells) & (values > 0)
+        k, m = values.shape
+        square = np.zeros((max(k, m), max(k, m)))
+        square[:k, :m] = np.where(allowed, values, 0.0)
+        packet = evolve_on_values(square, self.config).perm[:k]
+        drone = np.arange(k)[packet < m]
+        packet = packet[packet < m]
+        keep = allowed[drone, packet]
+        return drone[keep].astype(np.int64), packet[keep].astype(np.int64)
 
 
 DISPATCHERS = {"greedy_nearest": greedy_nearest, "hungarian_exact": hungarian_exact}

@@ -295,7 +295,7 @@ def search(n: int, fitness, config: GAConfig, rng: np.random.Generator):
     children of rank-selected pairs (OX1, then a swap with probability ``mutation_rate``), until
     ``generations`` or ``patience`` generations without a better best. Returns the best
     permutation, its fitness, and the best and mean fitness after each generation. ``evolve``
-    (rollout fitness) and ``study.scaling.evolve_on_values`` (a noise-free one) share it.
+    (rollout fitness) and ``evolve_on_values`` (a noise-free one) share it.
     """
     cfg = config
     pop = initial_population(n, cfg.population, rng, as_given=cfg.seed_as_given)
@@ -361,4 +361,38 @@ def evolve(
         n_rollouts=len(cache) * cfg.rollouts,
         wall_s=time.perf_counter() - t0,
         cache=cache,
+    )
+
+
+def evolve_on_values(values: np.ndarray, config: GAConfig | None = None) -> GAResult:
+    """The GA of ``evolve`` (same operators, selection, elitism, stopping rule and random
+    streams) with a noise-free fitness: a permutation's fitness is ``sum_i values[i, perm[i]]``,
+    e.g. each drone's exact expected return under the policy
+    (``assign.values.policy_value_matrix``). ``n_rollouts`` is 0 and ``cache`` empty: nothing
+    is simulated."""
+    t0 = time.perf_counter()
+    cfg = config if config is not None else GAConfig()
+    values = np.asarray(values, np.float64)
+    if values.ndim != 2 or values.shape[0] != values.shape[1]:
+        raise ValueError(f"values must be an (n, n) matrix, got shape {values.shape}")
+    n = values.shape[0]
+    rows = np.arange(n)
+    rng = np.random.default_rng([cfg.seed, 0])
+
+    evaluations = [0]
+
+    def fitness(pop: np.ndarray) -> np.ndarray:
+        evaluations[0] += len(pop)
+        return values[rows[None, :], pop].sum(axis=1)
+
+    best_perm, best_fit, history, mean_history = search(n, fitness, cfg, rng)
+    return GAResult(
+        perm=best_perm,
+        fitness=best_fit,
+        history=history,
+        mean_history=mean_history,
+        n_evaluations=evaluations[0],
+        n_rollouts=0,
+        wall_s=time.perf_counter() - t0,
+        cache={},
     )

@@ -63,6 +63,12 @@ class Scenario:
         )
 
 
+def flat_cells(scenarios, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S, n) flat starts, packets and destinations of a list of scenarios (``Scenario.flat``)."""
+    flats = [s.flat(width) for s in scenarios]
+    return tuple(np.stack([f[k] for f in flats]) for k in range(3))
+
+
 def assigned_env(env_config: DeliveryConfig, scenarios, perms: np.ndarray, seed=0) -> DeliveryEnv:
     """A batched env with one episode per row of ``perms`` (B, n), reset so that drone i of
     episode b starts on its scenario's start i and carries packet ``perms[b, i]`` (to that

@@ -6,11 +6,11 @@ carries which packet. Drones do not interact, so the expected return of an assig
 policy is the sum over drones of that policy's exact value for its task, and every method is
 scored on that exact expectation (no rollout noise):
 
-- ``policy_values[s, i, j]``: the exact expected return of the learned greedy policy when drone
-  i of scenario s carries packet j (``learn.policy.greedy_start_values``);
-- ``exact_values[s, i, j]``: the same under the exact optimal policy (``dronelib.solve.exact``);
-- ``q_estimates[s, i, j]``: the network's own estimate ``max_a Q(s0, a)``, what a planner
-  without rollouts or a model would use.
+- the policy's values ``[s, i, j]``: the exact expected return of the learned greedy policy
+  when drone i of scenario s carries packet j (``assign.values.policy_value_matrix``);
+- the exact values: the same under the exact optimal policy (``solve.exact.exact_value_matrix``);
+- the Q estimates: the network's own ``max_a Q(s0, a)``, what a planner without rollouts or a
+  model would use (``assign.values.q_value_matrix``).
 
 The GA itself searches with its fitness of K rollouts (paper 5.5), on a tabulated copy of the
 greedy policy (``learn.policy.greedy_table_policy``, the same actions as the network, looked up).
@@ -21,17 +21,22 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import torch
 
 from dronelib.assign import baselines as assignment
 from dronelib.assign.ga import GAConfig, evolve
-from dronelib.assign.scenario import Scenario, assigned_env, exact_policy_for, scenario_config
+from dronelib.assign.scenario import (
+    Scenario,
+    assigned_env,
+    exact_policy_for,
+    flat_cells,
+    scenario_config,
+)
+from dronelib.assign.values import policy_value_matrix, q_value_matrix
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import encode
 from dronelib.env.rollout import rollout
-from dronelib.learn.policy import QPolicy, greedy_start_values, greedy_table_policy
-from dronelib.solve.exact import exact_value_matrix, value_matrix
+from dronelib.learn.policy import QPolicy, greedy_table_policy
+from dronelib.solve.exact import assignment_value, exact_value_matrix, optimal_assignment
 
 METHODS = ("as_given", "random", "greedy_nearest", "hungarian_q", "ga", "exact_assignment")
 LABELS = {
@@ -44,45 +49,6 @@ LABELS = {
     "policy_optimal": "best for this policy",
     "ga_exact_policy": "GA, exact policy",
 }
-
-
-def _flat(scenarios: list[Scenario], width: int):
-    flats = [s.flat(width) for s in scenarios]
-    return tuple(np.stack([f[k] for f in flats]) for k in range(3))  # each (S, n)
-
-
-def exact_value_matrices(config: DeliveryConfig, scenarios: list[Scenario]) -> np.ndarray:
-    """(S, n, n) exact optimal value of drone i carrying packet j in every scenario."""
-    return exact_value_matrix(config, *_flat(scenarios, config.grid.width))
-
-
-def policy_value_matrices(q_network, config, scenarios, obs="onehot") -> np.ndarray:
-    """(S, n, n) exact expected return of the network's greedy policy, drone i on packet j."""
-    starts, packets, dests = _flat(scenarios, config.grid.width)
-    per_task = greedy_start_values(q_network, config, packets, dests, obs)
-    return value_matrix(per_task.reshape(*packets.shape, -1), starts)
-
-
-def q_estimate_matrices(q_network, config, scenarios, obs="onehot") -> np.ndarray:
-    """(S, n, n) the network's own ``max_a Q(s0, a)`` for drone i starting with packet j."""
-    starts = np.stack([s.starts for s in scenarios])  # (S, n, 2)
-    packets = np.stack([s.packets for s in scenarios])
-    dests = np.stack([s.destinations for s in scenarios])
-    s, n = starts.shape[:2]
-    state = np.empty((s, n, n, 7), np.int64)
-    state[..., 0:2] = starts[:, :, None, :]
-    state[..., 2] = config.f_max
-    state[..., 3:5] = packets[:, None, :, :]
-    state[..., 5:7] = dests[:, None, :, :]
-    x = encode(state.reshape(-1, 7), obs, config.grid.width, config.grid.height, config.f_max)
-    with torch.inference_mode():
-        q = q_network(torch.from_numpy(x))[:, 1:]  # a fresh drone may only move
-    return q.max(dim=1).values.numpy().astype(np.float64).reshape(s, n, n)
-
-
-def assignment_totals(values: np.ndarray, perms: np.ndarray) -> np.ndarray:
-    """(S,) sum over drones of ``values[s, i, perms[s, i]]``."""
-    return np.take_along_axis(values, perms[..., None], axis=2)[..., 0].sum(axis=1)
 
 
 def compare_methods(
@@ -107,10 +73,10 @@ def compare_methods(
     n = scenarios[0].n
     cfg = scenario_config(config, n)
     rng = np.random.default_rng(seed)
-    exact_m = exact_value_matrices(cfg, scenarios)
-    policy_m = policy_value_matrices(q_network, cfg, scenarios, obs)
-    q_m = q_estimate_matrices(q_network, cfg, scenarios, obs)
-    _, packets, dests = _flat(scenarios, cfg.grid.width)
+    starts, packets, dests = flat_cells(scenarios, cfg.grid.width)
+    exact_m = exact_value_matrix(cfg, starts, packets, dests)
+    policy_m = policy_value_matrix(q_network, cfg, starts, packets, dests, obs)
+    q_m = q_value_matrix(q_network, cfg, starts, packets, dests, obs)
     table = greedy_table_policy(q_network, cfg, packets, dests, obs)
     loop = progress(scenarios, desc=f"GA, {n} drones") if progress else scenarios
     ga_results = [evolve(s, table, ga_config, cfg) for s in loop]
@@ -123,20 +89,20 @@ def compare_methods(
         "as_given": np.tile(np.arange(n), (len(scenarios), 1)),
         "random": np.stack([rng.permutation(n) for _ in scenarios]),
         "greedy_nearest": np.stack([assignment.greedy_nearest(s, cfg) for s in scenarios]),
-        "hungarian_q": np.stack([assignment.hungarian_on_values(m) for m in q_m]),
+        "hungarian_q": optimal_assignment(q_m)[0],
         "ga": np.stack([r.perm for r in ga_results]),
-        "exact_assignment": np.stack([assignment.hungarian_on_values(m) for m in exact_m]),
-        "policy_optimal": np.stack([assignment.hungarian_on_values(m) for m in policy_m]),
+        "exact_assignment": optimal_assignment(exact_m)[0],
+        "policy_optimal": optimal_assignment(policy_m)[0],
     }
     if ga_exact:
         perms["ga_exact_policy"] = np.stack([r.perm for r in ga_exact])
-    returns = {k: assignment_totals(policy_m, p) for k, p in perms.items()}
-    optimum = assignment_totals(exact_m, perms["exact_assignment"])
+    returns = {k: assignment_value(policy_m, p) for k, p in perms.items()}
+    optimum = assignment_value(exact_m, perms["exact_assignment"])
     return {
         "n_agents": n,
         "perms": perms,
         "returns": returns,
-        "returns_exact": {k: assignment_totals(exact_m, p) for k, p in perms.items()},
+        "returns_exact": {k: assignment_value(exact_m, p) for k, p in perms.items()},
         "optimum": optimum,
         "ga": ga_results,
         "ga_wall_s": np.array([r.wall_s for r in ga_results]),

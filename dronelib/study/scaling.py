@@ -10,62 +10,49 @@ Fleets
     A fleet of n drones is n start cells and n packets with their delivery points, as flat
     cells (``draw_fleet``). With more than a third of the map's free cells in drones, cells
     must be shared (``DeliveryConfig(shared_cells=True)``): the 10x10 map has 90 free cells.
-    The value matrices ``values[i, j]`` (drone i carrying packet j) are built once per
-    *distinct* task and start cell, so their cost grows with the distinct tasks (at most
-    90 x 89 on 10x10) and not with n^2 pairs:
-
-    - ``q_value_matrix``: the network's own ``max_a Q(s0, a)`` (one batched forward pass over
-      the distinct (start cell, task) pairs);
-    - ``exact_matrix``: the exact optimal values (one backward induction per distinct task,
-      vectorized over start cells);
-    - ``policy_matrix``: the exact expected return of the network's greedy policy
-      (``dronelib.learn.policy.greedy_start_values``).
-
-    Methods: ``greedy_nearest_cells`` (the same assignment as
-    ``dronelib.assign.baselines.greedy_nearest``, at the cost of the distinct cells instead of
-    the drones), Hungarian on each matrix, the paper's GA (K rollouts of the network's greedy
-    policy, tabulated; on shared cells a ``Scenario(shared_cells=True)``) and
-    ``evolve_on_values``: the same GA with a noise-free
-    fitness, the sum of the policy matrix's entries of a permutation (each drone's exact
-    expected return under the network). ``fleet_run`` times and scores every method on one
-    fleet; it is the run function of the sweep (``dronelib.study.sweeps.run_sweep``).
+    The value matrices (``assign.values``, ``solve.exact.exact_value_matrix``) are built once
+    per *distinct* task, so their cost grows with the distinct tasks (at most 90 x 89 on
+    10x10) and not with n^2 pairs. Methods: greedy nearest by shortest path
+    (``assign.baselines.greedy_nearest_assignment``, at the cost of the distinct cells),
+    Hungarian (``solve.exact.optimal_assignment``) on the network's Q estimates, on the exact
+    values and on the policy's exact values, the paper's GA (K rollouts of the network's greedy
+    policy, tabulated; on shared cells a ``Scenario(shared_cells=True)``) and the same GA with a
+    noise-free fitness (``assign.ga.evolve_on_values`` on the policy's exact values).
+    ``fleet_run`` times and scores every method on one fleet; it is the run function of the
+    sweep (``dronelib.study.sweeps.run_sweep``).
 
 Continuous operation
     ``continuous_rows`` runs ``dronelib.assign.dispatch.simulate`` at several arrival rates
-    for each dispatcher and summarizes each metric with its 95% interval over the independent
-    episodes; ``QDispatcher`` is a dispatcher by Hungarian on the network's Q (flown by the
-    network, ``QPolicy``).
+    for each dispatcher (``assign.dispatch``) and summarizes each metric with its 95% interval
+    over the independent episodes.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
-from scipy.optimize import linear_sum_assignment
 
-from dronelib.assign.baselines import grid_distances, hungarian_on_values
+from dronelib.assign.baselines import greedy_nearest_assignment
 from dronelib.assign.dispatch import ExactTables, simulate
-from dronelib.assign.ga import GAConfig, GAResult, evolve, search
+from dronelib.assign.ga import GAConfig, evolve, evolve_on_values
 from dronelib.assign.scenario import Scenario
+from dronelib.assign.values import policy_value_matrix, q_value_matrix
 from dronelib.common.checks import check_int
 from dronelib.common.io import CorruptFileError, read_json
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import drone_states
-from dronelib.env.maps import GridMap
 from dronelib.env.spaces import joint_state_actions, joint_states
-from dronelib.learn.policy import (
-    QPolicy,
-    greedy_start_values,
-    greedy_table_policy,
-    load_q_network,
+from dronelib.learn.policy import greedy_table_policy, load_q_network
+from dronelib.solve.exact import (
+    assignment_value,
+    distinct_tasks,
+    exact_value_matrix,
+    optimal_assignment,
 )
-from dronelib.solve.exact import exact_start_values
 
 PAPER_STATES_LOG10 = {1: 7, 2: 14, 3: 21, 5: 35}
 """The paper's quoted state counts (powers of ten) for 1, 2, 3 and 5 drones on 10x10."""
@@ -180,142 +167,6 @@ def draw_fleet(config: DeliveryConfig, seed) -> tuple[np.ndarray, np.ndarray, np
     return env.cell[0].copy(), env.task_packet[0].copy(), env.task_dest[0].copy()
 
 
-def _distinct_tasks(config: DeliveryConfig, packets, dests):
-    keys = np.asarray(packets, np.int64) * config.grid.n_cells + np.asarray(dests, np.int64)
-    unique, inverse = np.unique(keys, return_inverse=True)
-    return unique // config.grid.n_cells, unique % config.grid.n_cells, inverse
-
-
-def q_value_matrix(
-    q_network, config: DeliveryConfig, starts, packets, dests, obs="relative", chunk=32768
-) -> np.ndarray:
-    """(n, n) the network's ``max`` over moves of ``Q(s0, a)`` for drone i (full fuel on
-    ``starts[i]``) starting out with packet j, by batched forward passes over the distinct
-    (start cell, task) pairs, ``chunk`` states a pass."""
-    starts = np.asarray(starts, np.int64)
-    cells, cell_of = np.unique(starts, return_inverse=True)
-    t_packets, t_dests, task_of = _distinct_tasks(config, packets, dests)
-    c = np.repeat(cells, t_packets.size)
-    p, d = np.tile(t_packets, cells.size), np.tile(t_dests, cells.size)
-    policy = QPolicy(q_network, config.with_(n_agents=1), obs)
-    q = np.empty(c.size, np.float64)
-    for lo in range(0, c.size, chunk):
-        part = slice(lo, lo + chunk)
-        states = drone_states(config.grid.width, c[part], config.f_max, p[part], d[part], False)
-        q[part] = policy.q_of_states(states)[:, 1:].max(axis=1)  # a fresh drone may only move
-    return q.reshape(cells.size, t_packets.size)[cell_of[:, None], task_of[None, :]]
-
-
-def exact_matrix(config: DeliveryConfig, starts, packets, dests) -> np.ndarray:
-    """(n, n) exact optimal value of drone i carrying packet j: one backward induction per
-    distinct task, vectorized over start cells."""
-    t_packets, t_dests, task_of = _distinct_tasks(config, packets, dests)
-    values = exact_start_values(config.with_(n_agents=1), t_packets, t_dests)  # (K, C)
-    return values[task_of[None, :], np.asarray(starts, np.int64)[:, None]]
-
-
-def policy_matrix(q_network, config: DeliveryConfig, starts, packets, dests, obs="relative"):
-    """(n, n) exact expected return of the network's greedy policy, drone i on packet j."""
-    t_packets, t_dests, task_of = _distinct_tasks(config, packets, dests)
-    values = greedy_start_values(q_network, config.with_(n_agents=1), t_packets, t_dests, obs)
-    return values[task_of[None, :], np.asarray(starts, np.int64)[:, None]]
-
-
-def assignment_total(values: np.ndarray, perm: np.ndarray) -> float:
-    """``sum_i values[i, perm[i]]``."""
-    return float(values[np.arange(len(perm)), perm].sum())
-
-
-def greedy_nearest_cells(grid: GridMap, starts, packets) -> np.ndarray:
-    """The assignment of ``dronelib.assign.baselines.greedy_nearest`` (repeatedly the closest
-    unassigned (drone, packet) by shortest grid path; ties to the lower drone, then the lower
-    packet; unreachable pairs last), for flat cells that may be shared.
-
-    Drones on one cell are interchangeable up to their index, so the candidates are one per
-    pair of (drone cell, packet cell): that cell's lowest unassigned drone and packet. Each of
-    the n matches takes one argmin over the distinct cell pairs, not over the n^2 drone pairs.
-    """
-    starts = np.asarray(starts, np.int64)
-    packets = np.asarray(packets, np.int64)
-    n = starts.size
-    if packets.size != n:
-        raise ValueError(f"starts and packets must have one length, got {n} and {packets.size}")
-    s_cells, s_of = np.unique(starts, return_inverse=True)
-    p_cells, p_of = np.unique(packets, return_inverse=True)
-    dist = grid_distances(grid, p_cells)[:, s_cells].T  # (drone cells, packet cells)
-    dist = np.where(np.isinf(dist), grid.n_cells, dist).astype(np.int64)
-    # Each cell's drones (packets) in index order, and a pointer to the next unassigned one.
-    s_order, p_order = np.argsort(s_of, kind="stable"), np.argsort(p_of, kind="stable")
-    s_start = np.searchsorted(s_of[s_order], np.arange(s_cells.size))
-    p_start = np.searchsorted(p_of[p_order], np.arange(p_cells.size))
-    s_end = np.append(s_start[1:], n)
-    p_end = np.append(p_start[1:], n)
-    s_ptr, p_ptr = s_start.copy(), p_start.copy()
-    base = n + 1
-    never = np.iinfo(np.int64).max
-
-    def next_index(order, ptr, end):
-        return np.where(ptr < end, order[np.minimum(ptr, n - 1)], never)
-
-    s_next, p_next = next_index(s_order, s_ptr, s_end), next_index(p_order, p_ptr, p_end)
-    # Lexicographic key (distance, drone, packet) in one int64.
-    key = dist * base * base + s_next[:, None] * base + p_next[None, :]
-    perm = np.full(n, -1, np.int64)
-    for _ in range(n):  # one match each: the greedy rule is sequential
-        a, b = np.unravel_index(np.argmin(key), key.shape)
-        perm[s_next[a]] = p_next[b]
-        s_ptr[a] += 1
-        p_ptr[b] += 1
-        s_next[a] = next_index(s_order, s_ptr[a], s_end[a])
-        p_next[b] = next_index(p_order, p_ptr[b], p_end[b])
-        if s_next[a] == never:
-            key[a, :] = never
-        else:
-            key[a, :] = np.where(
-                p_next == never, never, dist[a] * base * base + s_next[a] * base + p_next
-            )
-        if p_next[b] == never:
-            key[:, b] = never
-        else:
-            key[:, b] = np.where(
-                s_next == never, never, dist[:, b] * base * base + s_next * base + p_next[b]
-            )
-    return perm
-
-
-def evolve_on_values(values: np.ndarray, config: GAConfig | None = None) -> GAResult:
-    """The GA of ``dronelib.assign.ga.evolve`` (same operators, selection, elitism, stopping
-    rule and random streams) with a noise-free fitness: a permutation's fitness is
-    ``sum_i values[i, perm[i]]``, e.g. each drone's exact expected return under the policy
-    (``policy_matrix``). ``n_rollouts`` is 0 and ``cache`` empty: nothing is simulated."""
-    t0 = time.perf_counter()
-    cfg = config if config is not None else GAConfig()
-    values = np.asarray(values, np.float64)
-    if values.ndim != 2 or values.shape[0] != values.shape[1]:
-        raise ValueError(f"values must be an (n, n) matrix, got shape {values.shape}")
-    n = values.shape[0]
-    rows = np.arange(n)
-    rng = np.random.default_rng([cfg.seed, 0])
-
-    evaluations = [0]
-
-    def fitness(pop: np.ndarray) -> np.ndarray:
-        evaluations[0] += len(pop)
-        return values[rows[None, :], pop].sum(axis=1)
-
-    best_perm, best_fit, history, mean_history = search(n, fitness, cfg, rng)
-    return GAResult(
-        perm=best_perm,
-        fitness=best_fit,
-        history=history,
-        mean_history=mean_history,
-        n_evaluations=evaluations[0],
-        n_rollouts=0,
-        wall_s=time.perf_counter() - t0,
-        cache={},
-    )
-
-
 @dataclass(frozen=True)
 class FleetConfig:
     """One fleet size of the sweep (``fleet_run``): which methods run on it."""
@@ -372,28 +223,30 @@ def fleet_run(config: FleetConfig, seed: int) -> dict:
     out: dict = {
         "n_agents": config.n_agents,
         "shared_cells": cfg.shared_cells,
-        "distinct_tasks": int(_distinct_tasks(cfg, packets, dests)[0].size),
+        "distinct_tasks": int(distinct_tasks(cfg, packets, dests)[0].size),
     }
     perms: dict[str, np.ndarray] = {}
     policy_m = exact_m = None
     if "greedy_nearest" in methods:
         perms["greedy_nearest"], out["greedy_nearest_s"] = _timed(
-            greedy_nearest_cells, cfg.grid, starts, packets
+            greedy_nearest_assignment, cfg.grid, starts, packets
         )
     if "hungarian_q" in methods:
         t0 = time.perf_counter()
         q_m = q_value_matrix(q_network, cfg, starts, packets, dests, obs)
-        perms["hungarian_q"] = hungarian_on_values(q_m)
+        perms["hungarian_q"] = optimal_assignment(q_m)[0]
         out["hungarian_q_s"] = time.perf_counter() - t0
     if "hungarian_exact" in methods:
         t0 = time.perf_counter()
-        exact_m = exact_matrix(cfg, starts, packets, dests)
-        perms["hungarian_exact"] = hungarian_on_values(exact_m)
+        exact_m = exact_value_matrix(cfg, starts, packets, dests)[0]
+        perms["hungarian_exact"] = optimal_assignment(exact_m)[0]
         out["hungarian_exact_s"] = time.perf_counter() - t0
     if config.reference or methods & {"policy_optimal", "ga_noise_free"}:
-        policy_m, matrix_s = _timed(policy_matrix, q_network, cfg, starts, packets, dests, obs)
+        policy_m, matrix_s = _timed(
+            policy_value_matrix, q_network, cfg, starts, packets, dests, obs
+        )
         out["policy_matrix_s"] = matrix_s
-        perms["policy_optimal"], lap_s = _timed(hungarian_on_values, policy_m)
+        perms["policy_optimal"], lap_s = _timed(lambda m: optimal_assignment(m)[0], policy_m)
         out["policy_optimal_s"] = matrix_s + lap_s
     if "ga_noise_free" in methods:
         result = evolve_on_values(policy_m, ga_config)
@@ -412,11 +265,11 @@ def fleet_run(config: FleetConfig, seed: int) -> dict:
         out["ga_generations_run"] = len(result.history) - 1
     if exact_m is not None:  # every assignment flown by the exact optimal policy instead
         for method, perm in perms.items():
-            out[f"{method}_exact_return"] = assignment_total(exact_m, perm)
+            out[f"{method}_exact_return"] = assignment_value(exact_m, perm)
     if policy_m is not None:
-        best = assignment_total(policy_m, perms["policy_optimal"])
+        best = assignment_value(policy_m, perms["policy_optimal"])
         for method, perm in perms.items():
-            out[f"{method}_return"] = assignment_total(policy_m, perm)
+            out[f"{method}_return"] = assignment_value(policy_m, perm)
             out[f"{method}_fraction"] = out[f"{method}_return"] / best if best > 0 else None
     return out
 
@@ -463,75 +316,12 @@ def fleet_table(rows: list[dict]) -> list[dict]:
 
 
 # -------------------------------------------------------------------- continuous operation
-@dataclass
-class QDispatcher:
-    """Dispatcher (``dronelib.assign.dispatch``'s signature) by Hungarian on the network's
-    ``max_a Q`` of each (idle drone with its fuel, waiting packet) pair. Every possible pair is
-    made (a PPO actor's outputs are logits, not values, so no threshold); a drone is never given
-    the packet on its own cell."""
-
-    q_network: torch.nn.Module
-    obs: str = "relative"
-    _policy: QPolicy | None = field(default=None, repr=False)
-
-    def __call__(self, idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
-        cfg = tables.config
-        if self._policy is None:
-            self._policy = QPolicy(self.q_network, cfg.with_(n_agents=1), self.obs)
-        idle_cells = np.asarray(idle_cells, np.int64)
-        packet_cells = np.asarray(packet_cells, np.int64)
-        k, m = idle_cells.size, packet_cells.size
-        states = drone_states(
-            cfg.grid.width,
-            np.repeat(idle_cells, m),
-            np.repeat(np.asarray(idle_fuel, np.int64), m),
-            np.tile(packet_cells, k),
-            np.tile(np.asarray(dest_cells, np.int64), k),
-            False,
-        )
-        q = self._policy.q_of_states(states)[:, 1:].max(axis=1).reshape(k, m).astype(np.float64)
-        forbidden = idle_cells[:, None] == packet_cells[None, :]
-        drone, packet = linear_sum_assignment(np.where(forbidden, -1e9, q), maximize=True)
-        keep = ~forbidden[drone, packet]
-        return drone[keep].astype(np.int64), packet[keep].astype(np.int64)
-
-
 def _summary(values: np.ndarray) -> dict:
     finite = values[np.isfinite(values)]
     if finite.size == 0:
         return {"mean": None, "ci95": None, "episodes": 0}
     mean, lo, hi = mean_ci95(finite)
     return {"mean": mean, "ci95": [lo, hi], "episodes": int(finite.size)}
-
-
-@dataclass
-class GADispatcher:
-    """Dispatcher (``dronelib.assign.dispatch``'s signature) by the paper's GA with a noise-free
-    fitness (``evolve_on_values``) on the same exact values ``hungarian_exact`` uses: each new
-    task's value from the idle drone's cell and fuel. The (idle drones x waiting packets) matrix
-    is padded square with "stay idle" / "keep waiting" entries worth 0; a pair the GA makes is
-    handed out only when its task is worth > 0 and the packet is not on the drone's cell, so a
-    permutation's fitness is the sum of its pairs' values clipped at 0."""
-
-    config: GAConfig = field(default_factory=GAConfig)
-
-    def __call__(self, idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
-        idle_cells = np.asarray(idle_cells, np.int64)
-        idle_fuel = np.asarray(idle_fuel, np.int64)
-        packet_cells = np.asarray(packet_cells, np.int64)
-        rows = tables.rows(packet_cells, dest_cells)
-        values = tables.values[rows[None, :], 0, idle_fuel[:, None], idle_cells[:, None]]
-        allowed = (idle_cells[:, None] != packet_cells[None, :]) & (values > 0)
-        k, m = values.shape
-        square = np.zeros((max(k, m), max(k, m)))
-        square[:k, :m] = np.where(allowed, values, 0.0)
-        perm = evolve_on_values(square, self.config).perm
-        drone = np.arange(k)
-        packet = perm[:k]
-        keep = packet < m
-        drone, packet = drone[keep], packet[keep]
-        keep = allowed[drone, packet]
-        return drone[keep].astype(np.int64), packet[keep].astype(np.int64)
 
 
 def continuous_rows(
