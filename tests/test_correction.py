@@ -21,9 +21,12 @@ from dronelib.learn.correction import (
     CorrectedQ,
     CorrectionConfig,
     DecomposedQ,
+    TrustRegionPolicy,
+    corrected_policy,
     correction_network,
     done_drones,
     joint_q,
+    margin_key,
     network_factory,
     train_correction,
 )
@@ -147,6 +150,58 @@ def test_delta_is_zero_at_init_and_reproduces_the_decomposed_greedy_actions():
         assert not full.delta(x).any()
     joint = JointQPolicy(full, cfg, "relative").act(env)
     np.testing.assert_array_equal(joint, QPolicy(single, cfg, "relative").act(env))
+
+
+def moved_delta(cfg, scale=0.05, seed=0):
+    """A corrected network whose delta is not zero (its last layer drawn at ``scale``)."""
+    single, _, full = corrected(cfg, "relative", seed)
+    torch.manual_seed(seed + 7)
+    with torch.no_grad():
+        last = full.delta.net[-1]
+        last.weight.normal_(0.0, scale)
+        last.bias.normal_(0.0, scale)
+    return single, full
+
+
+def test_a_wide_trust_region_flies_the_decomposition_and_a_zero_one_plain_greedy():
+    cfg = DeliveryConfig("delivery_5x5", n_agents=3)
+    single, full = moved_delta(cfg)
+    env = random_states(cfg, 256, 4, seed=4)
+    plain = JointQPolicy(full, cfg, "relative").act(env)
+    decomposition = QPolicy(single, cfg, "relative").act(env)
+    assert (plain != decomposition).any()  # delta does move greedy actions here
+    wide = TrustRegionPolicy(full, cfg, "relative", 1e6).act(env)
+    np.testing.assert_array_equal(wide, decomposition)
+    np.testing.assert_array_equal(TrustRegionPolicy(full, cfg, "relative", 0.0).act(env), plain)
+    # In between, each state takes one of the two, and a wider region never leaves more often.
+    left = []
+    for margin in (0.001, 0.01, 0.1):
+        acts = TrustRegionPolicy(full, cfg, "relative", margin).act(env)
+        same = (acts == plain).all(axis=1) | (acts == decomposition).all(axis=1)
+        assert same.all() and env.action_mask()[np.arange(256)[:, None], np.arange(3), acts].all()
+        left.append(int((acts != decomposition).any(axis=1).sum()))
+    assert left == sorted(left, reverse=True)
+    assert isinstance(corrected_policy(full, cfg, "relative", 0.1), TrustRegionPolicy)
+    assert type(corrected_policy(full, cfg, "relative")) is JointQPolicy
+
+
+def test_trust_region_settings_are_checked_and_scored_at_the_end():
+    with pytest.raises(ValueError, match="margin"):
+        CorrectionConfig("delivery_5x5", n_agents=2, margin=-0.1)
+    with pytest.raises(ValueError, match="margins"):
+        CorrectionConfig("delivery_5x5", n_agents=2, margins=(0.1, float("nan")))
+    with pytest.raises(ValueError, match="decomposition"):
+        CorrectionConfig("delivery_5x5", n_agents=2, method="joint", margin=0.1)
+    two = DeliveryConfig("delivery_5x5", n_agents=2)
+    with pytest.raises(ValueError, match="q_network must be a CorrectedQ"):
+        TrustRegionPolicy(QNetwork(4, 25, (4,)), two, "relative", 0.1)
+    cfg = CorrectionConfig("delivery_5x5", n_agents=2, eval_tasks=16, margins=(0.0, 1e6))
+    cfg = cfg.with_(dqn=dict(total_env_steps=1_000, learning_starts=200, eval_every=500))
+    out = train_correction(cfg, TabularQ.optimal(cfg.delivery(), cfg.obs))
+    final = out["log"][-1]
+    assert final is out["final"] and margin_key(0.0) not in out["log"][0]
+    assert final[margin_key(0.0)] == final["ratio_to_optimum"]  # margin 0: the plain policy
+    assert final[margin_key(1e6)] == out["log"][0]["ratio_to_optimum"]  # the decomposition
 
 
 def test_target_copy_shares_the_frozen_part_and_reuses_its_last_table():
@@ -458,34 +513,85 @@ def test_settings_put_an_oracle_beside_every_real_base(tmp_path):
     assert {"10x10_n3_ppo", "10x10_n5_ppo", "10x10_n3_joint", "5x5_n4_oracle"} <= set(found)
 
 
-def test_the_tuning_record_chooses_the_best_mean_gain_and_the_smaller_on_a_tie():
-    from dronelib.study.correction import (
-        DELTA_L2_SPACE,
-        CorrectionRunConfig,
-        tuning_record,
-    )
+def test_a_trust_region_setting_also_scores_and_summarizes_the_plain_greedy_policy(tmp_path):
+    from dronelib.study.correction import setting_summary, settings
+    from dronelib.study.profiles import sizes
 
-    configs = [
-        CorrectionRunConfig(
-            CorrectionConfig("delivery_5x5", n_agents=3, delta_l2=l2), None, "exact"
-        )
-        for l2 in DELTA_L2_SPACE
-    ]
-    gains = {0.0: -0.3, 0.1: -0.1, 1.0: 0.02, 10.0: 0.02, 100.0: 0.0}
+    found = settings(sizes("04_correction", "smoke"), tmp_path, tmp_path, 1.0, margin=0.02)
+    for s in found:
+        c = s.run.correction
+        if c.method == "joint":
+            assert (c.margin, c.margins) == (0.0, ())
+        else:
+            assert (c.margin, c.margins) == (0.02, (0.0,)), s.key
     rows = [
         {
-            "config_index": i,
-            "seed": s,
+            "seed": seed,
+            "wall_s": 1.0,
+            "bellman_updates": 100,
+            "decomposition": {"exact_ratio_to_optimum": 0.8},
             "log": [
-                {"ratio_to_optimum": 0.5},
-                {"ratio_to_optimum": 0.5 + gains[c.correction.delta_l2]},
+                {"ratio_to_optimum": 0.7, "bellman_updates": 0},
+                {
+                    "ratio_to_optimum": 0.75,
+                    margin_key(0.0): 0.6 + 0.01 * seed,
+                    "bellman_updates": 100,
+                },
             ],
         }
-        for i, c in enumerate(configs)
-        for s in (100, 101)
+        for seed in range(3)
     ]
-    record = tuning_record(configs, rows, [100, 101])
-    assert record["chosen"] == {"delta_l2": 1.0}
-    assert record["space"] == {"delta_l2": list(DELTA_L2_SPACE)}
-    assert len(record["trials"]) == 10 and record["tuning_seeds"] == [100, 101]
-    assert record["trials"][0]["score"] == pytest.approx(-0.3)
+    plain = setting_summary(rows, y_key=margin_key(0.0))
+    assert plain["gain"]["values"] == pytest.approx([-0.1, -0.09, -0.08])
+    assert plain["corrected_ratio"]["mean"] == pytest.approx(0.8 - 0.09)
+    assert plain["updates_to_95pct_of_final"] is None
+    assert setting_summary(rows)["gain"]["mean"] == pytest.approx(0.05)
+
+
+def test_the_tuning_record_chooses_the_coefficient_and_the_margin_by_the_mean_over_bases():
+    from dronelib.study.correction import (
+        DELTA_L2_SPACE,
+        MARGIN_SPACE,
+        CorrectionRunConfig,
+        tuning_protocol,
+        tuning_record,
+    )
+    from dronelib.study.profiles import sizes
+    from dronelib.study.tuning import check_record
+
+    protocol = tuning_protocol(sizes("04_correction", "smoke"), (100, 101), (0, 1))
+    configs = [
+        CorrectionRunConfig(
+            CorrectionConfig("delivery_5x5", n_agents=3, delta_l2=l2, margins=MARGIN_SPACE),
+            None if kind == "exact" else "m/b{seed}.pt",
+            kind,
+        )
+        for l2 in DELTA_L2_SPACE
+        for kind in ("dqn", "exact")
+    ]
+    # The DQN base gains most at l2 = 10 without a margin, but the oracle loses there; margin
+    # 0.03 at l2 = 1 is best on average, l2 = 100 ties it, and the earlier trial wins.
+    dqn_gains = {(10.0, 0.0): 0.06, (1.0, 0.03): 0.03, (100.0, 0.03): 0.03}
+    exact_gains = {(10.0, 0.0): -0.05}
+
+    def gain(l2, margin, kind):
+        return (dqn_gains if kind == "dqn" else exact_gains).get((l2, margin), 0.0)
+
+    rows = []
+    for i, c in enumerate(configs):
+        last = {
+            margin_key(m): 0.5 + gain(c.correction.delta_l2, m, c.base_kind) for m in MARGIN_SPACE
+        }
+        rows += [
+            {"config_index": i, "seed": s, "log": [{"ratio_to_optimum": 0.5}, last]}
+            for s in (100, 101)
+        ]
+    record = check_record(tuning_record(protocol, configs, rows))
+    assert record["chosen"] == {"delta_l2": 1.0, "margin": 0.03}
+    assert record["space"] == {"delta_l2": list(DELTA_L2_SPACE), "margin": list(MARGIN_SPACE)}
+    assert len(record["trials"]) == len(DELTA_L2_SPACE) * len(MARGIN_SPACE)
+    best = next(t for t in record["trials"] if t["settings"] == record["chosen"])
+    assert best["score"] == pytest.approx(0.015)
+    assert best["by_base"]["dqn"] == pytest.approx([0.03, 0.03])
+    with pytest.raises(ValueError, match="no tuning run"):
+        tuning_record(protocol, configs, rows[:-1])

@@ -31,6 +31,13 @@ Choices, against Bouton et al. (AAMAS 2018) and their DeepCorrections.jl
       delta's outputs (``delta_l2``, ``CorrectedQ``) keeps delta at 0 unless the TD error asks
       for more; notebook 04 chooses its coefficient by an ablation on tuning seeds and shows
       the oracle (an exact base) beside every real base.
+    - **A trust region on the greedy action** (``TrustRegionPolicy``,
+      ``CorrectionConfig.margin``). Theirs acts by the plain argmax of ``q_lo + q_corr``. Here
+      the scored policy keeps the decomposition's greedy joint action unless the corrected
+      value of another beats it by more than a margin: a flip the correction is not sure of
+      costs more than it gains when the gaps are this small. Notebook 04 chooses the margin
+      with the L2 coefficient (0, the plain argmax, is one of the choices) and also logs the
+      plain greedy policy of every run.
     - **PER with beta = 1 from the start.** With beta < 1 the largest TD errors, the drift
       outcomes, which are negative, are over-weighted: delta at the greedy actions drifts below
       0, and the rows of joint actions never tried (still 0) win the argmax. Full importance
@@ -68,12 +75,12 @@ from dronelib.common.checks import (
 )
 from dronelib.common.io import to_jsonable
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.env.encoders import check_obs, obs_size, onehot_sizes
+from dronelib.env.encoders import check_obs, encode, obs_size, onehot_sizes
 from dronelib.env.moves import N_ACTIONS
 from dronelib.learn.dqn import DQNConfig, QNetwork, train
 from dronelib.learn.exact_q import TabularQ
 from dronelib.learn.policy import JointQPolicy, QPolicy, greedy_policy_values
-from dronelib.learn.tasks import DeliveryTask
+from dronelib.learn.tasks import DeliveryTask, joint_action_mask
 from dronelib.solve.taskset import TaskSet
 
 FUSIONS = ("sum", "min")
@@ -234,6 +241,53 @@ class CorrectedQ(nn.Module):
         return low + self.weight * delta, penalty
 
 
+class TrustRegionPolicy(JointQPolicy):
+    """The corrected network's greedy policy held to a trust region around the decomposition:
+    it leaves the decomposition's own greedy joint action ``a_lo = argmax Q_lo`` only for an
+    action whose corrected value beats ``Q(s, a_lo)`` by more than ``margin``.
+
+    Why: the correction's errors (the TD noise it is fitted on is several times the gap
+    between a drone's best and second-best move) flip greedy joint actions wherever ``delta``
+    moves by more than the gap; a flip the correction is not sure of is worth less than the
+    decomposition's action. ``margin = 0`` is the plain greedy policy of ``Q`` (ties to
+    ``a_lo``). Only allowed joint actions are taken.
+    """
+
+    def __init__(self, q_network: CorrectedQ, config: DeliveryConfig, obs: str, margin: float):
+        check_type("q_network", q_network, CorrectedQ)
+        super().__init__(q_network, config, obs)
+        self.margin = check_finite("margin", check_float("margin", margin, 0, math.inf))
+
+    def act(self, env) -> np.ndarray:
+        obs = encode(env.state(), self.obs, *self._shape).reshape(env.batch_size, -1)
+        net = self.q_network
+        device = next(net.delta.parameters()).device
+        with torch.inference_mode():
+            x = torch.from_numpy(obs).to(device)
+            low = net.decomposed(x)
+            full = (low + net.weight * net.delta(x)).cpu().numpy()
+            low = low.cpu().numpy()
+        allowed = joint_action_mask(env.action_mask(), self.digits)
+        a_lo = np.where(allowed, low, -np.inf).argmax(axis=1)
+        a_hi = np.where(allowed, full, -np.inf).argmax(axis=1)
+        rows = np.arange(env.batch_size)
+        leave = full[rows, a_hi] - full[rows, a_lo] > self.margin
+        return self.digits[np.where(leave, a_hi, a_lo)]
+
+
+def corrected_policy(q_network: nn.Module, config: DeliveryConfig, obs: str, margin: float = 0.0):
+    """The policy a correction run is scored by: ``TrustRegionPolicy`` for ``margin > 0``, the
+    plain greedy ``JointQPolicy`` otherwise (and for the joint baseline, which has no base)."""
+    if margin > 0:
+        return TrustRegionPolicy(q_network, config, obs, margin)
+    return JointQPolicy(q_network, config, obs)
+
+
+def margin_key(margin: float) -> str:
+    """The log key of the ratio scored under trust-region ``margin`` (``CorrectionConfig``)."""
+    return f"ratio_to_optimum_margin_{margin:g}"
+
+
 # ------------------------------------------------------------------------------ training
 CORRECTION_DQN = DQNConfig(
     total_env_steps=200_000,
@@ -287,6 +341,14 @@ class CorrectionConfig:
     """Weight of the correction in ``Q = Q_lo + weight * delta``."""
     delta_l2: float = DELTA_L2
     """Coefficient of the L2 penalty on delta's outputs (``CorrectedQ``; 0: none)."""
+    margin: float = 0.0
+    """Trust region of the scored policy (``TrustRegionPolicy``): the corrected greedy action
+    replaces the decomposition's only where its corrected value is higher by more than this;
+    0: the plain greedy policy of ``Q``."""
+    margins: tuple[float, ...] = ()
+    """Further trust-region margins the final network is also scored with, under
+    ``margin_key(m)`` in the last log row (the margin's ablation: one trained network, several
+    policies, on the same tasks and draws)."""
     obs: str = "relative"
     """Observation encoding of each drone (the single-drone network's)."""
     dqn: DQNConfig = CORRECTION_DQN
@@ -304,6 +366,17 @@ class CorrectionConfig:
         object.__setattr__(self, "weight", check_finite("weight", self.weight))
         bounded = check_float("delta_l2", self.delta_l2, 0, math.inf)
         object.__setattr__(self, "delta_l2", check_finite("delta_l2", bounded))
+        object.__setattr__(
+            self, "margin", check_finite("margin", check_float("margin", self.margin, 0, math.inf))
+        )
+        if not isinstance(self.margins, tuple | list):
+            raise TypeError(f"margins must be a tuple of floats >= 0, got {self.margins!r}")
+        margins = tuple(
+            check_finite("margins", check_float("margins", m, 0, math.inf)) for m in self.margins
+        )
+        object.__setattr__(self, "margins", margins)
+        if self.method == "joint" and (self.margin > 0 or margins):
+            raise ValueError("margin and margins need a decomposition: method='joint' has none")
         check_obs(self.obs)
         check_type("dqn", self.dqn, DQNConfig)
         check_int("eval_tasks", self.eval_tasks, 1)
@@ -407,8 +480,12 @@ def train_correction(
             )
     tasks = evaluation_tasks(delivery, config.eval_tasks, config.eval_seed)
 
+    def ratio(q_network, margin):
+        policy = corrected_policy(q_network, delivery, config.obs, margin)
+        return tasks.evaluate(policy, optimal=False)
+
     def eval_fn(q_network):
-        scores = tasks.evaluate(JointQPolicy(q_network, delivery, config.obs), optimal=False)
+        scores = ratio(q_network, config.margin)
         return {k: scores[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
 
     result = train(
@@ -418,6 +495,10 @@ def train_correction(
         progress=progress,
         network_fn=network_factory(config, single),
     )
+    final = result.log[-1]
+    with torch.no_grad():  # the margins' ablation: the final network under other policies
+        for margin in config.margins:
+            final[margin_key(margin)] = ratio(result.q_network, margin)["ratio_to_optimum"]
     decomposition = None
     if config.method == "correction":
         decomposition = decomposition_scores(single, config, tasks)

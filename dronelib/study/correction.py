@@ -13,8 +13,10 @@ Each correction sits on one of three bases (``BASE_KINDS``), each a single-drone
   Q-function, and its logits are not values; policy evaluation on the single-drone model gives
   the policy's own values without a fitted critic's error. PPO is trained on 10x10 only.
 
-Correction seed s sits on base seed ``s % BASE_SEEDS``. The L2 coefficient on delta is chosen
-by ``tuning_record`` over ``DELTA_L2_SPACE`` on tuning seeds that are not the reported ones.
+Correction seed s sits on base seed ``s % BASE_SEEDS``. The L2 coefficient on delta, and the
+trust-region margin of the scored policy, are chosen by ``tuning_record`` over
+``DELTA_L2_SPACE`` x ``MARGIN_SPACE`` (``tuning_protocol``) on tuning seeds that are not the
+reported ones.
 Every setting (``settings``) is a ``CorrectionRunConfig``; ``run_any`` is the one function the
 notebook's sweeps send to worker processes (a base run or a correction run), and
 ``setting_summary`` turns one setting's runs into the numbers of the results file.
@@ -35,6 +37,7 @@ from dronelib.learn.correction import (
     CORRECTION_DQN,
     JOINT_DQN,
     CorrectionConfig,
+    margin_key,
     train_correction,
 )
 from dronelib.learn.curriculum import (
@@ -49,6 +52,7 @@ from dronelib.learn.exact_q import TabularQ
 from dronelib.learn.policy import load_q_network
 from dronelib.study.curves import steps_to_threshold
 from dronelib.study.profiles import CorrectionSizes
+from dronelib.study.tuning import TuningProtocol
 
 BASE_5X5 = "plain5x5"
 """The 5x5 base networks' name in ``models/dqn_<name>_seed<s>.pt``."""
@@ -61,6 +65,9 @@ BASE_SEEDS = 3
 """Base networks per kind (the committed models hold seeds 0-2)."""
 DELTA_L2_SPACE = (0.0, 0.1, 1.0, 10.0, 100.0)
 """The L2 coefficients the tuning sweep tries."""
+MARGIN_SPACE = (0.0, 0.01, 0.03, 0.1)
+"""The trust-region margins the tuning sweep scores (``learn.correction.TrustRegionPolicy``;
+0: the plain greedy policy)."""
 PAPER_UPDATES = {3: 2e6, 5: 3.5e7}
 """The paper's Bellman updates to convergence on 10x10 (C6: < 2e6 with 3 drones; C7: about
 3.5e7 with 5)."""
@@ -228,18 +235,22 @@ def small_correction(sizes: CorrectionSizes, n_agents: int, delta_l2: float, **d
     )
 
 
-def settings(sizes: CorrectionSizes, out_dir, base_dir, delta_l2: float) -> list[Setting]:
+def settings(
+    sizes: CorrectionSizes, out_dir, base_dir, delta_l2: float, margin: float = 0.0
+) -> list[Setting]:
     """Every correction curve of the notebook at the profile's ``sizes``, with the L2
-    coefficient ``delta_l2``: the 5x5 bases under ``out_dir/models`` (``base_config``), the
-    10x10 ones under ``base_dir/models`` (notebook 05's full-profile networks, committed with
-    the repo); each real base beside the oracle."""
+    coefficient ``delta_l2`` and the trust-region ``margin`` (with ``margin > 0`` the final
+    network also scores the plain greedy policy, ``margin_key(0)``): the 5x5 bases under
+    ``out_dir/models`` (``base_config``), the 10x10 ones under ``base_dir/models`` (notebook
+    05's full-profile networks, committed with the repo); each real base beside the oracle."""
     files = _base_files(out_dir, base_dir)
+    policy = dict(margin=margin, margins=(0.0,) if margin > 0 else ())  # plain, at the end
     out = []
     for n in (2, 3, 4):
-        cfg = small_correction(sizes, n, delta_l2)
+        cfg = small_correction(sizes, n, delta_l2).with_(**policy)
         for kind in ("dqn", "exact"):
             out.append(_with_base(f"5x5_n{n}", f"{n} drones", "fig11", cfg, files, "5x5", kind))
-    fast = small_correction(sizes, 2, delta_l2, lr=1e-4)
+    fast = small_correction(sizes, 2, delta_l2, lr=1e-4).with_(**policy)
     out.append(
         Setting(
             "5x5_n2_lr1e-4",
@@ -253,7 +264,10 @@ def settings(sizes: CorrectionSizes, out_dir, base_dir, delta_l2: float) -> list
     # The paper's 3-drone network on 10x10 is 64x256x64 (Section 6, widened for 5 drones).
     paper = dict(batch_size=128, hidden=(64, 256, 64))
     three = CorrectionConfig(
-        n_agents=3, dqn=_dqn(CORRECTION_DQN, sizes.large_env_steps, every, **paper), **large
+        n_agents=3,
+        dqn=_dqn(CORRECTION_DQN, sizes.large_env_steps, every, **paper),
+        **large,
+        **policy,
     )
     joint = CorrectionConfig(
         n_agents=3,
@@ -268,6 +282,7 @@ def settings(sizes: CorrectionSizes, out_dir, base_dir, delta_l2: float) -> list
             CORRECTION_DQN, sizes.five_env_steps, every // 2, batch_size=128, hidden=(512, 512)
         ),
         **large,
+        **policy,
     )
     for kind in ("dqn", "ppo", "exact"):
         out.append(_with_base("10x10_n3", "3 drones", "fig12b", three, files, "10x10", kind))
@@ -279,55 +294,78 @@ def settings(sizes: CorrectionSizes, out_dir, base_dir, delta_l2: float) -> list
     return out
 
 
-def tuning_settings(sizes: CorrectionSizes, out_dir) -> list[CorrectionRunConfig]:
-    """The L2 coefficient's tuning runs: 5x5 with 3 drones on the DQN and the exact base, for
-    each coefficient of ``DELTA_L2_SPACE`` (run on ``sizes.tuning_seeds``)."""
+def tuning_settings(sizes: CorrectionSizes, out_dir, margins=()) -> list[CorrectionRunConfig]:
+    """The tuning runs: 5x5 with 3 drones on the DQN and the exact base, for each coefficient
+    of ``DELTA_L2_SPACE`` (run on ``sizes.tuning_seeds``); each run's log also scores the
+    trust-region ``margins`` (e.g. ``MARGIN_SPACE``) of its final network."""
     files = _base_files(out_dir, out_dir)
     return [
-        CorrectionRunConfig(small_correction(sizes, 3, l2), files.get(("5x5", kind)), kind)
+        CorrectionRunConfig(
+            small_correction(sizes, 3, l2).with_(margins=tuple(margins)),
+            files.get(("5x5", kind)),
+            kind,
+        )
         for l2 in DELTA_L2_SPACE
         for kind in ("dqn", "exact")
     ]
 
 
-def tuning_record(configs: list[CorrectionRunConfig], rows: list[dict], seeds) -> dict:
-    """The tuning record of the L2 coefficient (``metrics.tuning.delta_l2``): the space, every
-    trial (coefficient, base, seed, final ratio, paired gain) and the choice.
+def tuning_protocol(sizes: CorrectionSizes, tuning_seeds, seeds) -> TuningProtocol:
+    """The declared search for the L2 coefficient and the trust-region margin: every pair of
+    ``DELTA_L2_SPACE`` x ``MARGIN_SPACE``; a trial's score on a tuning seed is its paired gain
+    over the decomposition (final minus step 0, on the same tasks and draws), averaged over the
+    DQN and the exact base; the best mean over the tuning seeds wins, the earlier trial (the
+    smaller coefficient, then the smaller margin) on a tie."""
+    return TuningProtocol(
+        claim="delta_l2",
+        space={"delta_l2": DELTA_L2_SPACE, "margin": MARGIN_SPACE},
+        budget=(
+            f"{sizes.small_env_steps:,} env steps of a 5x5 3-drone correction per base and "
+            "tuning seed; each margin scores the same final network"
+        ),
+        metric="paired gain over the decomposition, mean of the DQN and the exact base",
+        tuning_seeds=tuple(tuning_seeds),
+        seeds=tuple(seeds),
+    )
 
-    Selection metric, fixed in advance: the mean paired gain (final minus step 0 on the same
-    tasks and draws) over the tuning runs of both bases; the largest wins, the smaller
-    coefficient on a tie. ``rows`` are ``run_sweep(configs, tuning seeds, run_any)``'s.
-    """
-    trials, scores = [], {}
+
+def tuning_description(runs: list[CorrectionRunConfig], base: CurriculumRunConfig) -> dict:
+    """What the tuning record's key hashes beside the protocol: every tuning run's config and
+    base kind, and the 5x5 base networks' config (paths left out: a clone elsewhere reuses it)."""
+    return {
+        "runs": [{"correction": r.correction.to_dict(), "base": r.base_kind} for r in runs],
+        "base_5x5": base.curriculum.hash(),
+    }
+
+
+def tuning_record(protocol: TuningProtocol, configs: list[CorrectionRunConfig], rows) -> dict:
+    """The tuning record of ``protocol`` (``study.tuning``; ``metrics.tuning.delta_l2``) from
+    ``run_sweep(configs, protocol.tuning_seeds, run_any)``'s rows, each run scored at every
+    margin of the space; each trial also keeps ``by_base``, its paired gain per base and seed."""
+    gains: dict = {}  # (delta_l2, margin, base) -> {seed: gain}
     for row in rows:
         run = configs[row["config_index"]]
-        l2 = run.correction.delta_l2
         log = row["log"]
-        gain = log[-1]["ratio_to_optimum"] - log[0]["ratio_to_optimum"]
-        trials.append(
-            {
-                "settings": {
-                    "delta_l2": l2,
-                    "base": run.base_kind,
-                    "n_agents": run.correction.n_agents,
-                    "map": run.correction.map.removeprefix("delivery_"),
-                },
-                "seed": int(row["seed"]),
-                "score": float(gain),
-                "final_ratio": float(log[-1]["ratio_to_optimum"]),
-            }
-        )
-        scores.setdefault(l2, []).append(gain)
-    means = {l2: float(np.mean(v)) for l2, v in scores.items()}
-    chosen = max(sorted(means), key=lambda l2: means[l2])  # max keeps the first (smallest) tie
-    return {
-        "space": {"delta_l2": list(DELTA_L2_SPACE)},
-        "metric": "mean paired gain over the decomposition, 5x5, 3 drones, DQN and exact bases",
-        "trials": trials,
-        "mean_score": {str(k): v for k, v in means.items()},
-        "chosen": {"delta_l2": chosen},
-        "tuning_seeds": [int(s) for s in seeds],
-    }
+        for margin in protocol.space["margin"]:
+            key = (run.correction.delta_l2, margin, run.base_kind)
+            gain = log[-1][margin_key(margin)] - log[0]["ratio_to_optimum"]
+            gains.setdefault(key, {})[int(row["seed"])] = float(gain)
+    kinds = sorted({run.base_kind for run in configs})
+    by_trial = []
+    for trial in protocol.trials():
+        by_base = {}
+        for kind in kinds:
+            per_seed = gains.get((trial["delta_l2"], trial["margin"], kind), {})
+            missing = [s for s in protocol.tuning_seeds if s not in per_seed]
+            if missing:
+                raise ValueError(f"no tuning run of {trial} on the {kind} base, seeds {missing}")
+            by_base[kind] = [per_seed[s] for s in protocol.tuning_seeds]
+        by_trial.append(by_base)
+    scores = [np.mean(list(b.values()), axis=0) for b in by_trial]
+    record = protocol.record(scores)
+    for trial, by_base in zip(record["trials"], by_trial, strict=True):
+        trial["by_base"] = by_base
+    return record
 
 
 # ---------------------------------------------------------------------------- summaries
@@ -384,7 +422,7 @@ def _ci(values) -> dict:
     return {"mean": mean, "ci95": [lo, hi], "values": [float(v) for v in values]}
 
 
-def setting_summary(rows: list[dict]) -> dict:
+def setting_summary(rows: list[dict], y_key: str = "ratio_to_optimum") -> dict:
     """One setting's numbers over its seeds (``run_correction`` rows): the decomposition alone
     (exact and by rollouts; None for the joint baseline), the final greedy ratio, the paired gain
     over the decomposition (final minus step 0, on the same tasks and random draws), the share of
@@ -392,18 +430,21 @@ def setting_summary(rows: list[dict]) -> dict:
     final level, the budget and the training wall time; each with its 95% interval. With a
     base, ``corrected_ratio`` is the decomposition's exact ratio plus the paired gain (a control
     variate: the corrected policy's ratio without the rollouts' noise in the decomposition's
-    part)."""
+    part). ``y_key``: the final row's ratio to summarize (``margin_key(0)``: the plain greedy
+    policy of a run scored under a trust region, ``CorrectionConfig.margins``)."""
     if not rows:
         raise ValueError("setting_summary needs at least one run")
     logs = [r["log"] for r in rows]
-    final = [log[-1]["ratio_to_optimum"] for log in logs]
+    final = [log[-1][y_key] for log in logs]
     start = [log[0]["ratio_to_optimum"] for log in logs]
     out = {
         "seeds": [int(r["seed"]) for r in rows],
         "final_ratio": _ci(final),
         "wall_s": _ci([r["wall_s"] for r in rows]),
         "bellman_updates": int(min(r["bellman_updates"] for r in rows)),
-        "updates_to_95pct_of_final": [updates_to_final_level(log) for log in logs],
+        "updates_to_95pct_of_final": [updates_to_final_level(log) for log in logs]
+        if y_key == "ratio_to_optimum"
+        else None,  # another policy's ratio is scored at the end only
         "decomposition": None,
         "gain": None,
         "gap_closed": None,

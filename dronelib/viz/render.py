@@ -623,48 +623,6 @@ def plot_regret_histogram(ax, regrets: dict, bins: int = 40, xlabel: str | None 
     return ax
 
 
-def plot_tuning(ax, record: dict, knob: str, group: str | None = None):
-    """A tuning sweep (a ``metrics.tuning`` record): each trial's score against the value of
-    ``knob`` tried (one column per value, the trials as points, coloured by ``group``, a key of
-    the trials' settings, when given), the mean score per value as a bar, and the chosen value
-    marked. Returns ``ax``."""
-    values = list(record["space"][knob])
-    if not values:
-        raise ValueError(f"the record's space has no values of {knob!r}")
-    position = {v: i for i, v in enumerate(values)}
-    groups = sorted({t["settings"].get(group) for t in record["trials"]}, key=str)
-    width = 0.6 / max(len(groups), 1)
-    for k, name in enumerate(groups):
-        trials = [t for t in record["trials"] if t["settings"].get(group) == name]
-        x = np.array([position[t["settings"][knob]] for t in trials], np.float64)
-        ax.scatter(
-            x + (k - (len(groups) - 1) / 2) * width,
-            [t["score"] for t in trials],
-            color=f"C{k}",
-            s=22,
-            zorder=3,
-            label=None if group is None else f"{group} {name}",
-        )
-    means = [
-        np.mean([t["score"] for t in record["trials"] if t["settings"][knob] == v]) for v in values
-    ]
-    chosen = record["chosen"][knob]
-    colors = ["tab:green" if v == chosen else "0.8" for v in values]
-    ax.bar(
-        range(len(values)),
-        means,
-        width=0.75,
-        color=colors,
-        zorder=1,
-        label="mean (chosen in green)",
-    )
-    ax.axhline(0.0, color="0.3", lw=0.8)
-    ax.set_xticks(range(len(values)), [f"{v:g}" for v in values])
-    ax.set(xlabel=knob, ylabel="score")
-    ax.legend(fontsize=8)
-    return ax
-
-
 def plot_trials(ax, record: dict, labels=None, marks: dict | None = None):
     """Every trial of a tuning record (``study.tuning``), best first: its mean score as a bar
     (the chosen trial in green), each tuning seed's score as a point, and ``marks`` (a dict
