@@ -10,7 +10,6 @@ import itertools
 
 import numpy as np
 import pytest
-import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -32,8 +31,7 @@ from dronelib.assign.ga import GAConfig, evolve_on_values
 from dronelib.assign.scenario import flat_cells, random_scenarios
 from dronelib.assign.values import policy_value_matrix, q_value_matrix
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.env.encoders import drone_states, obs_size
-from dronelib.learn.dqn import QNetwork
+from dronelib.env.encoders import drone_states
 from dronelib.learn.policy import QPolicy, greedy_start_values
 from dronelib.solve.exact import (
     assignment_value,
@@ -46,13 +44,6 @@ from dronelib.study import scaling
 
 OBS = "relative"
 BASE = DeliveryConfig("delivery_10x10")
-
-
-@pytest.fixture(scope="module")
-def net():
-    torch.manual_seed(0)
-    g = BASE.grid
-    return QNetwork(obs_size(OBS, g.width, g.height, BASE.f_max), 5, (16,)).eval()
 
 
 def flat_scenario(n: int, seed: int):

@@ -9,29 +9,20 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
 from dronelib.assign.dispatch import simulate
 from dronelib.assign.ga import common_noise
 from dronelib.assign.ga import simulate as ga_simulate
 from dronelib.assign.scenario import Scenario, exact_policy_for
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.env.encoders import obs_size
 from dronelib.env.spaces import states_per_agent
-from dronelib.learn.dqn import DQNConfig, QNetwork
+from dronelib.learn.dqn import DQNConfig
 from dronelib.learn.policy import save_q_network
 from dronelib.solve.exact import assignment_value, exact_value_matrix, optimal_assignment
 from dronelib.study import scaling
 
 OBS = "relative"
 BASE = DeliveryConfig("delivery_10x10")
-
-
-@pytest.fixture(scope="module")
-def net():
-    torch.manual_seed(0)
-    g = BASE.grid
-    return QNetwork(obs_size(OBS, g.width, g.height, BASE.f_max), 5, (16,)).eval()
 
 
 @pytest.fixture(scope="module")

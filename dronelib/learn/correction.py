@@ -75,12 +75,12 @@ from dronelib.common.checks import (
 )
 from dronelib.common.io import to_jsonable
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.env.encoders import check_obs, encode, obs_size, onehot_sizes
+from dronelib.env.encoders import check_obs, obs_size, onehot_sizes
 from dronelib.env.moves import N_ACTIONS
 from dronelib.learn.dqn import DQNConfig, QNetwork, train
 from dronelib.learn.exact_q import TabularQ
 from dronelib.learn.policy import JointQPolicy, QPolicy, greedy_policy_values
-from dronelib.learn.tasks import DeliveryTask, joint_action_mask
+from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
 
 FUSIONS = ("sum", "min")
@@ -257,19 +257,12 @@ class TrustRegionPolicy(JointQPolicy):
         check_type("q_network", q_network, CorrectedQ)
         super().__init__(q_network, config, obs)
         self.margin = check_finite("margin", check_float("margin", margin, 0, math.inf))
+        self.decomposition = JointQPolicy(q_network.decomposed, config, obs)
 
     def act(self, env) -> np.ndarray:
-        obs = encode(env.state(), self.obs, *self._shape).reshape(env.batch_size, -1)
-        net = self.q_network
-        device = next(net.delta.parameters()).device
-        with torch.inference_mode():
-            x = torch.from_numpy(obs).to(device)
-            low = net.decomposed(x)
-            full = (low + net.weight * net.delta(x)).cpu().numpy()
-            low = low.cpu().numpy()
-        allowed = joint_action_mask(env.action_mask(), self.digits)
-        a_lo = np.where(allowed, low, -np.inf).argmax(axis=1)
-        a_hi = np.where(allowed, full, -np.inf).argmax(axis=1)
+        full = self.q_values(env)  # masked: -inf where not allowed
+        a_lo = self.decomposition.q_values(env).argmax(axis=1)
+        a_hi = full.argmax(axis=1)
         rows = np.arange(env.batch_size)
         leave = full[rows, a_hi] - full[rows, a_lo] > self.margin
         return self.digits[np.where(leave, a_hi, a_lo)]
@@ -480,13 +473,13 @@ def train_correction(
             )
     tasks = evaluation_tasks(delivery, config.eval_tasks, config.eval_seed)
 
-    def ratio(q_network, margin):
+    def scores(q_network, margin):
         policy = corrected_policy(q_network, delivery, config.obs, margin)
         return tasks.evaluate(policy, optimal=False)
 
     def eval_fn(q_network):
-        scores = ratio(q_network, config.margin)
-        return {k: scores[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
+        row = scores(q_network, config.margin)
+        return {k: row[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
 
     result = train(
         config.dqn,
@@ -498,7 +491,7 @@ def train_correction(
     final = result.log[-1]
     with torch.no_grad():  # the margins' ablation: the final network under other policies
         for margin in config.margins:
-            final[margin_key(margin)] = ratio(result.q_network, margin)["ratio_to_optimum"]
+            final[margin_key(margin)] = scores(result.q_network, margin)["ratio_to_optimum"]
     decomposition = None
     if config.method == "correction":
         decomposition = decomposition_scores(single, config, tasks)

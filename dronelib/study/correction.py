@@ -294,14 +294,14 @@ def settings(
     return out
 
 
-def tuning_settings(sizes: CorrectionSizes, out_dir, margins=()) -> list[CorrectionRunConfig]:
+def tuning_settings(sizes: CorrectionSizes, out_dir) -> list[CorrectionRunConfig]:
     """The tuning runs: 5x5 with 3 drones on the DQN and the exact base, for each coefficient
-    of ``DELTA_L2_SPACE`` (run on ``sizes.tuning_seeds``); each run's log also scores the
-    trust-region ``margins`` (e.g. ``MARGIN_SPACE``) of its final network."""
+    of ``DELTA_L2_SPACE`` (run on ``sizes.tuning_seeds``); each run's final network is also
+    scored at every margin of ``MARGIN_SPACE``."""
     files = _base_files(out_dir, out_dir)
     return [
         CorrectionRunConfig(
-            small_correction(sizes, 3, l2).with_(margins=tuple(margins)),
+            small_correction(sizes, 3, l2).with_(margins=MARGIN_SPACE),
             files.get(("5x5", kind)),
             kind,
         )
