@@ -23,7 +23,7 @@ from dronelib.assign.dispatch import (
     ExactTables,
     GADispatcher,
     QDispatcher,
-    hungarian_exact,
+    hungarian_myopic,
     simulate,
 )
 from dronelib.assign.dispatch import greedy_nearest as greedy_dispatch
@@ -249,7 +249,7 @@ def test_ga_dispatcher_hands_out_only_worthwhile_pairs_and_matches_hungarian_on_
         values = tables.task_values(idle, fuel, packets, dests)
         assert (values[drone, packet] > 0).all() and (idle[drone] != packets[packet]).all()
         # With at most 4 x 4 pairs the GA finds the optimum the Hungarian method finds.
-        hd, hp = hungarian_exact(idle, fuel, packets, dests, tables)
+        hd, hp = hungarian_myopic(idle, fuel, packets, dests, tables)
         assert values[drone, packet].sum() == pytest.approx(values[hd, hp].sum())
     result = simulate(cfg, 2, 30, 0.3, dispatch=ga, seed=1, tables=tables)
     assert result.delivered.sum() > 0

@@ -430,8 +430,8 @@ def check_notebook_07(lab, page, tmp_path):
     wait_for_redraw(page, image, before_src, "seed 5", status)
     # Another dispatcher on the same arrivals: a new run, redrawn from step 0.
     before_src = image.get_attribute("src")
-    explorer.locator("select").first.select_option("hungarian_exact")
-    wait_for_redraw(page, image, before_src, "dispatcher hungarian_exact", status)
+    explorer.locator("select").first.select_option("hungarian_myopic")
+    wait_for_redraw(page, image, before_src, "dispatcher hungarian_myopic", status)
     assert "step 0/100" in status.inner_text()
     assert_no_errors(notebook)
     finish(page, explorer, "07_scaling", start)

@@ -18,7 +18,7 @@ from dronelib.assign.dispatch import (
     ExactPolicy,
     ExactTables,
     greedy_nearest,
-    hungarian_exact,
+    hungarian_myopic,
     simulate,
 )
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
@@ -272,7 +272,7 @@ def test_hungarian_exact_maximizes_the_exact_value():
     tables = ExactTables(cfg)
     idle, fuel = np.array([0, 24, 12]), np.array([5, 2, 1])
     packets, dests = np.array([1, 23, 20, 12]), np.array([2, 22, 4, 0])
-    drones, chosen = hungarian_exact(idle, fuel, packets, dests, tables)
+    drones, chosen = hungarian_myopic(idle, fuel, packets, dests, tables)
     values = tables.values[tables.rows(packets, dests)[None], 0, fuel[:, None], idle[:, None]]
     values[2, 3] = -np.inf  # drone 2 stands on packet 3
     assert np.unique(drones).size == drones.size and np.unique(chosen).size == chosen.size
@@ -402,7 +402,9 @@ def test_exact_dispatch_delivers_and_is_no_worse_than_greedy():
     cfg = DeliveryConfig(map="delivery_5x5", n_agents=4)
     tables = ExactTables(cfg.with_(shared_cells=True))
     greedy = [simulate(cfg, 16, 100, 0.05, greedy_nearest, seed=s, tables=tables) for s in range(3)]
-    exact = [simulate(cfg, 16, 100, 0.05, hungarian_exact, seed=s, tables=tables) for s in range(3)]
+    exact = [
+        simulate(cfg, 16, 100, 0.05, hungarian_myopic, seed=s, tables=tables) for s in range(3)
+    ]
     for g, h in zip(greedy, exact, strict=True):
         assert np.array_equal(g.arrived, h.arrived)  # the same packets arrive
         assert h.delivered.sum() > 0 and (h.mean_delivery_time[h.delivered > 0] >= 1).all()
@@ -438,7 +440,7 @@ def test_dispatch_explorer_plays_a_run():
     last = box.run["result"].queue_at(20)
     assert f"waiting <b>{last['waiting'].size}</b>" in c["status"].value
     assert c["dispatcher"].value == "greedy_nearest"
-    c["dispatcher"].value = "hungarian_exact"
+    c["dispatcher"].value = "hungarian_myopic"
     assert c["step"].value == 0 and c["image"].value
     with pytest.raises(ValueError, match="dispatchers"):
         widgets.dispatch_explorer(dispatchers={})

@@ -120,8 +120,8 @@ def test_continuous_rows_run_each_rate_and_dispatcher():
 def test_continuous_rows_with_every_task_solved_up_front_match_simulate():
     cfg = DeliveryConfig("delivery_5x5", n_agents=3)
     # 1.0 x 40 x 4 expected arrivals exceed a quarter of the 552 tasks: all solved up front.
-    rows = scaling.continuous_rows(cfg, (1.0,), 4, 40, 2, {"exact": ("hungarian_exact", None)})
-    direct = simulate(cfg, 4, 40, 1.0, dispatch="hungarian_exact", seed=[2, 1000])
+    rows = scaling.continuous_rows(cfg, (1.0,), 4, 40, 2, {"exact": ("hungarian_myopic", None)})
+    direct = simulate(cfg, 4, 40, 1.0, dispatch="hungarian_myopic", seed=[2, 1000])
     for metric in ("deliveries_per_100", "waiting", "lost"):
         assert rows[0][metric]["mean"] == pytest.approx(getattr(direct, metric).mean())
 

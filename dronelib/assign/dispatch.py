@@ -21,27 +21,44 @@ Dispatchers
     ``tables`` an ``ExactTables`` (``tables.config`` is the problem). It returns two equal-length
     integer arrays: idle drone ``drone_idx[j]`` takes waiting packet ``packet_idx[j]``, each
     drone and packet at most once, and never a packet on the cell its drone stands on (the env
-    picks up only on arrival). ``greedy_nearest`` pairs by Manhattan distance; ``hungarian_exact``
-    maximizes the total exact value of the new tasks; ``GADispatcher`` searches the same with
-    the paper's GA; ``QDispatcher`` runs Hungarian on a network's own Q estimates.
+    picks up only on arrival). A dispatcher may also have ``refuel(cells, fuel, tables) ->
+    (go, station)``: called once per event for every drone still idle, in all episodes at once,
+    it sends the drones with ``go`` on a refuel trip to ``station``.
+
+    Myopic baselines, which never refuel: ``greedy_nearest`` pairs by Manhattan distance;
+    ``hungarian_myopic`` maximizes the total exact value of the new tasks in the paper's task
+    MDP (nothing counts after a delivery); ``GADispatcher`` searches the same with the paper's
+    GA; ``QDispatcher`` runs Hungarian on a network's own Q estimates. Fuel-aware:
+    ``FuelAwareDispatcher`` (``"hungarian_fuel_aware"``) runs Hungarian on the fuel-aware values
+    of ``dronelib.solve.fuel_aware`` (serve the task, then get to a station; a stranded drone
+    costs ``stranded``) and sends idle drones to refuel where that pays.
+
+Refuel trips
+    A trip is held in the env as a task whose packet is its station, already picked up: the
+    env flies it as a delivery to the station (a policy sees a drone carrying a packet to that
+    cell), ``simulate`` ends it as soon as the drone stands on any station (full), does not
+    count it as a delivery, and counts it in ``DispatchResult.refuels``. ``ExactPolicy`` flies
+    trips by the fuel-aware model's exact trip policy.
 
 Exact values and the stationary exact policy
     A new task starts from the drone's current cell and fuel (not full fuel), so its exact value
-    is ``SingleDroneModel.optimal(packets, dests).values[k, 0, fuel, cell]``: the optimal
-    expected discounted return over a whole horizon T from there. ``ExactTables`` solves each
-    distinct (packet, delivery point) task on demand and caches its t = 0 values and policy.
-    ``ExactPolicy`` flies the t = 0 policy (T steps to go) at every step, a stationary
-    behaviour: in continuous operation the env's t runs past the horizon, and each task is
-    fresh when it is handed out. (``dronelib.solve.table_policy.TablePolicy`` does not fit here:
-    it solves the tasks it is built with and refuses others, and indexes its time-dependent
-    table by the env's t, which here would soon select the last step's, myopic, policy.)
+    is ``model.optimal(packets, dests).values[k, 0, fuel, cell]``: the optimal expected
+    discounted return over a whole horizon T from there, in the paper's task MDP or the
+    fuel-aware one. ``ExactTables`` solves each distinct (packet, delivery point) task on
+    demand and caches its t = 0 values and policy. ``ExactPolicy`` flies the t = 0 policy (T
+    steps to go) at every step, a stationary behaviour: in continuous operation the env's t
+    runs past the horizon, and each task is fresh when it is handed out.
+    (``dronelib.solve.table_policy.TablePolicy`` does not fit here: it solves the tasks it is
+    built with and refuses others, and indexes its time-dependent table by the env's t, which
+    here would soon select the last step's, myopic, policy.)
 
-    The single-task optimum puts no value on the fuel a drone has left once it has delivered,
-    so with a tight ``F_max`` drones often deliver on their last unit, or set out on a task with
-    too little, and are lost: on delivery_5x5 (``F_max = 5``, 4 drones, 0.05 packets a step)
-    ``greedy_nearest`` loses about half to three quarters of the drones within 100 steps,
-    ``hungarian_exact`` (which declines tasks worth <= 0) a third to a half, and both most of
-    them by 200 steps. A fleet that lasts needs a fuel-aware value (not here).
+    The paper's task optimum puts no value on the fuel a drone has left once it has delivered,
+    so with a tight ``F_max`` drones often deliver on their last unit, or set out on a task
+    with too little, and are lost; the myopic dispatchers lose most of a fleet within a few
+    hundred steps (notebook 07). Under drift no dispatcher can avoid every loss: on the study's
+    maps nearly every task carries some risk of stranding whatever the policy
+    (``solve.fuel_aware.least_risk``); ``stranded`` sets how much of it the fuel-aware
+    dispatcher accepts.
 """
 
 from __future__ import annotations
@@ -59,28 +76,38 @@ from dronelib.env.encoders import drone_states
 from dronelib.env.moves import NOOP
 from dronelib.learn.policy import QPolicy
 from dronelib.solve.exact import best_pairs
+from dronelib.solve.fuel_aware import STRANDED, FuelAwareModel, map_tasks
 from dronelib.solve.single_drone import SingleDroneModel
 
 WAITING, IN_FLIGHT, DELIVERED = 0, 1, 2
 """Status codes of a packet in ``DispatchResult.packet_status``."""
+REFUEL = -2
+"""What ``simulate`` records a drone on a refuel trip as carrying (packet ids are >= 0)."""
 
-SOLVE_CHUNK = 128
-"""Tasks solved per ``SingleDroneModel.optimal`` call (bounds its (K, T, ...) policy array)."""
+SOLVE_CHUNK = 512
+"""Tasks solved per ``SingleDroneModel.optimal`` call (bounds its (F, C, 4, K) move values)."""
+REFUEL_SAMPLE = 512
+"""Most tasks of the map that ``ExactTables.refuel_table`` averages over (a fixed sample)."""
 
 
 class ExactTables:
     """Exact optimal values and policy at t = 0 of single-drone tasks, solved on demand and
-    cached per distinct (packet, delivery point) task of one config."""
+    cached per distinct (packet, delivery point) task of one config: of the paper's task MDP,
+    or with ``fuel_aware`` of the fuel-aware one (``dronelib.solve.fuel_aware``), which also
+    gives the refuel trips."""
 
-    def __init__(self, config: DeliveryConfig):
+    def __init__(self, config: DeliveryConfig, fuel_aware: FuelAwareModel | None = None):
         self.config = config
-        self.model = SingleDroneModel.of(config)
+        self.fuel_aware = fuel_aware
+        """The fuel-aware model the tasks are solved in; None: the paper's task MDP."""
+        self.model = SingleDroneModel.of(config) if fuel_aware is None else fuel_aware.task_model
         n_cells, f1 = config.grid.n_cells, config.f_max + 1
         self._row = np.full(n_cells * n_cells, -1, np.int64)
         self.values = np.zeros((0, 2, f1, n_cells))
         """(K, phase, fuel, cell) optimal values at t = 0 of the K tasks solved so far."""
         self.policy = np.zeros((0, 2, f1, n_cells), np.int8)
         """(K, phase, fuel, cell) optimal actions at t = 0 of the K tasks solved so far."""
+        self._refuel: np.ndarray | None = None
 
     @property
     def n_solved(self) -> int:
@@ -97,10 +124,17 @@ class ExactTables:
         for lo in range(0, new.size, SOLVE_CHUNK):
             chunk = new[lo : lo + SOLVE_CHUNK]
             p, d = np.divmod(chunk, self.config.grid.n_cells)
-            sol = self.model.optimal(p, d, with_policy=True)
+            first = {}
+
+            def at_start(q0, q1, first=first):
+                first["moves"] = [q.argmax(axis=2) + 1 for q in (q0, q1)]  # (F, C, K) each
+
+            sol = self.model.optimal(p, d, on_start=at_start)
+            policy = np.zeros((chunk.size,) + self.policy.shape[1:], np.int8)
+            policy[:, :, 1:] = np.stack(first["moves"]).transpose(3, 0, 1, 2)
             self._row[chunk] = self.n_solved + np.arange(chunk.size)
             self.values = np.concatenate([self.values, sol.values])
-            self.policy = np.concatenate([self.policy, sol.policy[:, 0]])
+            self.policy = np.concatenate([self.policy, policy])
         return self._row[keys]
 
     def task_values(self, cells, fuel, packets, destinations) -> np.ndarray:
@@ -110,10 +144,51 @@ class ExactTables:
         rows = self.rows(packets, destinations)
         return self.values[rows[None, :], 0, fuel[:, None], cells[:, None]]
 
+    def refuel_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where a refuel trip is worth it, for the fuel-aware model: ``(pays (F+1, C) bool,
+        station (F+1, C) flat cell of the trip's station)``.
+
+        The next task is taken as drawn uniformly among the map's tasks (as the arrivals are;
+        at most ``REFUEL_SAMPLE`` of them, a fixed sample): from (f, c) a drone is then worth
+        ``A[f, c]``, the mean over those tasks of the better of the task's fuel-aware value and
+        ``ready[f, c]``. A trip to station s, made while the drone waits for that task anyway
+        (idle time costs nothing), is worth the trip's own exact value (its moves, refuels and
+        risk) plus ``A[F_max, s]``; it pays where the best such trip beats ``A[f, c]``: where a
+        task from here would have to refuel on the way, or carry too much risk.
+        """
+        fa = self.need_fuel_aware("refuel_table")
+        if self._refuel is None:
+            packets, dests = map_tasks(self.config)
+            if packets.size > REFUEL_SAMPLE:
+                pick = np.random.default_rng(0).choice(packets.size, REFUEL_SAMPLE, replace=False)
+                packets, dests = packets[np.sort(pick)], dests[np.sort(pick)]
+            rows = self.rows(packets, dests)
+            values = self.values[rows, 0]  # (K, F+1, C)
+            worth = np.maximum(values, fa.ready[None]).mean(axis=0)
+            pays = np.zeros(fa.ready.shape, bool)
+            station = np.zeros(fa.ready.shape, np.int64)
+            if fa.stations.size:
+                trip = fa.trips + worth[-1, fa.stations][:, None, None]  # (S, F+1, C)
+                pays = trip.max(axis=0) > worth + 1e-9
+                station = fa.stations[trip.argmax(axis=0)]
+                pays[:, fa.stations] = False  # on a station: full already
+                pays[0] = False  # out of fuel: lost
+            self._refuel = (pays, station)
+        return self._refuel
+
+    def need_fuel_aware(self, what: str) -> FuelAwareModel:
+        """The fuel-aware model, or a ValueError saying that ``what`` needs one."""
+        if self.fuel_aware is None:
+            raise ValueError(
+                f"{what} needs fuel-aware tables: ExactTables(config, FuelAwareModel.of(config))"
+            )
+        return self.fuel_aware
+
 
 class ExactPolicy:
     """The exact optimal single-drone policy at t = 0 for whatever tasks the env holds
-    (stationary: the same table at every step; module docstring)."""
+    (stationary: the same table at every step; module docstring), and the exact trip policy
+    on refuel trips (a task whose packet is its station)."""
 
     def __init__(self, tables: ExactTables):
         self.tables = tables
@@ -122,10 +197,16 @@ class ExactPolicy:
         """(B, n) actions: the t = 0 optimal move of active drones, do-nothing otherwise."""
         active = env.active()
         out = np.full(active.shape, NOOP, np.int64)
-        if active.any():
-            rows = self.tables.rows(env.task_packet[active], env.task_dest[active])
-            phase = env.picked[active].astype(np.int64)
-            out[active] = self.tables.policy[rows, phase, env.fuel[active], env.cell[active]]
+        trip = active & (env.task_packet == env.task_dest)
+        task = active & ~trip
+        if task.any():
+            rows = self.tables.rows(env.task_packet[task], env.task_dest[task])
+            phase = env.picked[task].astype(np.int64)
+            out[task] = self.tables.policy[rows, phase, env.fuel[task], env.cell[task]]
+        if trip.any():
+            fa = self.tables.need_fuel_aware("a refuel trip")
+            station = np.searchsorted(fa.stations, env.task_dest[trip])
+            out[trip] = fa.trip_policy[station, env.fuel[trip], env.cell[trip]]
         return out
 
 
@@ -138,13 +219,56 @@ def greedy_nearest(idle_cells, idle_fuel, packet_cells, dest_cells, tables: Exac
     return greedy_nearest_pairs(grid, idle_cells, packet_cells, "manhattan", own_cell=False)
 
 
-def hungarian_exact(idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
-    """The pairing maximizing the total exact value of the new tasks (each from the drone's cell
-    and current fuel), by the Hungarian method (``solve.exact.best_pairs``); a drone may also
-    stay idle (value 0), so no task worth <= 0 (e.g. out of reach on the fuel left) is handed
-    out."""
+def hungarian_myopic(idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
+    """Myopic Hungarian on single-task values: the pairing maximizing the total exact value of
+    the new tasks in the paper's task MDP (each from the drone's cell and current fuel, worth
+    nothing after its delivery), by the Hungarian method (``solve.exact.best_pairs``); a drone
+    may also stay idle (value 0), so no task worth <= 0 (e.g. out of reach on the fuel left) is
+    handed out. It never sends a drone to refuel."""
     values = tables.task_values(idle_cells, idle_fuel, packet_cells, dest_cells)
     return best_pairs(values, _not_own_cell(idle_cells, packet_cells), idle=True)
+
+
+@dataclass
+class FuelAwareDispatcher:
+    """Hungarian on fuel-aware values, and refuel trips where they pay.
+
+    Each (idle drone, waiting packet) pair is worth its gain: the task's fuel-aware value
+    (``solve.fuel_aware``: serve it, then get to a station; a stranded drone costs
+    ``stranded``) less the drone's own ``ready`` value (what getting ready again from where
+    it stands is worth). The Hungarian method maximizes the total gain, and a drone stays idle
+    rather than take a task of gain <= 0, so no task that risks the drone more than getting
+    ready does is handed out. Then ``refuel`` sends each drone left idle to a station where
+    ``ExactTables.refuel_table`` says the trip pays. Needs fuel-aware ``ExactTables``."""
+
+    stranded: float = STRANDED
+    """Value of a drone stranded off a station (``solve.fuel_aware.STRANDED``)."""
+
+    def model(self, config: DeliveryConfig) -> FuelAwareModel:
+        """The fuel-aware model of ``config`` this dispatcher values tasks in."""
+        return FuelAwareModel.of(config, self.stranded)
+
+    def __call__(self, idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
+        fa = self._check(tables)
+        values = tables.task_values(idle_cells, idle_fuel, packet_cells, dest_cells)
+        gain = values - fa.ready[np.asarray(idle_fuel), np.asarray(idle_cells)][:, None]
+        return best_pairs(gain, _not_own_cell(idle_cells, packet_cells), idle=True)
+
+    def refuel(self, cells, fuel, tables: ExactTables) -> tuple[np.ndarray, np.ndarray]:
+        """For idle drones (flat ``cells``, ``fuel``, any shape): whether each goes to refuel,
+        and the station it flies to."""
+        self._check(tables)
+        pays, station = tables.refuel_table()
+        return pays[fuel, cells], station[fuel, cells]
+
+    def _check(self, tables: ExactTables) -> FuelAwareModel:
+        fa = tables.need_fuel_aware("FuelAwareDispatcher")
+        if fa.stranded != self.stranded:
+            raise ValueError(
+                f"the tables' fuel-aware model has stranded = {fa.stranded}, this dispatcher "
+                f"{self.stranded}: build them with ExactTables(config, dispatcher.model(config))"
+            )
+        return fa
 
 
 def _not_own_cell(idle_cells, packet_cells) -> np.ndarray:
@@ -185,7 +309,7 @@ class QDispatcher:
 @dataclass
 class GADispatcher:
     """Dispatcher by the paper's GA with a noise-free fitness (``assign.ga.evolve_on_values``)
-    on the exact values ``hungarian_exact`` uses. The (idle drones x waiting packets) matrix is
+    on the exact values ``hungarian_myopic`` uses. The (idle drones x waiting packets) matrix is
     padded square with "stay idle" / "keep waiting" entries worth 0; a pair the GA makes is
     handed out only when its task is worth > 0 and the packet is not on the drone's cell, so a
     permutation's fitness is the sum of its pairs' values clipped at 0."""
@@ -205,7 +329,21 @@ class GADispatcher:
         return drone[keep].astype(np.int64), packet[keep].astype(np.int64)
 
 
-DISPATCHERS = {"greedy_nearest": greedy_nearest, "hungarian_exact": hungarian_exact}
+DISPATCHERS = {
+    "greedy_nearest": greedy_nearest,
+    "hungarian_myopic": hungarian_myopic,
+    "hungarian_fuel_aware": FuelAwareDispatcher(),
+}
+"""The dispatchers ``simulate`` knows by name."""
+
+
+def tables_for(config: DeliveryConfig, dispatch) -> ExactTables:
+    """Empty ``ExactTables`` of ``config`` (``shared_cells`` on) for ``dispatch``: fuel-aware for
+    a dispatcher with a ``model(config)`` (``FuelAwareDispatcher``), the paper's task MDP
+    otherwise."""
+    config = config.with_(shared_cells=True)
+    model = getattr(dispatch, "model", None)
+    return ExactTables(config, model(config) if callable(model) else None)
 
 
 @dataclass
@@ -247,9 +385,26 @@ class DispatchResult:
     """(P,) ``WAITING``, ``IN_FLIGHT`` or ``DELIVERED`` at the end."""
     final_state: dict
     """``DeliveryEnv.get_state()`` at the end."""
+    refuels: np.ndarray | None = None
+    """(B,) refuel trips completed (a dispatcher with ``refuel`` sends them)."""
+    on_trip: np.ndarray | None = None
+    """(B,) drones on a refuel trip at the end (including those that ran dry on one)."""
     states: list | None = None
     """With ``simulate(record=True)``: ``DeliveryEnv.get_state()`` after each step's dispatch
     (``states[t]``, before its move) and at the end (``states[steps]``); else None."""
+
+    def deliveries_per_window(self, width: int = 100) -> np.ndarray:
+        """(B, W) packets delivered per 100 steps in each window of ``width`` steps (the last
+        one may be shorter), so that a fleet that lasts can be told from one that runs dry."""
+        width = check_int("width", width, 1)
+        edges = np.arange(0, self.steps, width)
+        n_windows, n_episodes = max(edges.size, 1), self.arrived.size
+        done = self.packet_status == DELIVERED
+        window = (self.packet_delivered[done] - 1) // width
+        counts = np.zeros((n_episodes, n_windows))
+        np.add.at(counts, (self.packet_episode[done], window), 1.0)
+        lengths = np.minimum(width, self.steps - edges) if self.steps else np.ones(1)
+        return 100.0 * counts / lengths
 
     def queue_at(self, t: int, episode: int = 0) -> dict:
         """Episode ``episode``'s packets after step ``t``'s dispatch: ``waiting`` (arrived, no
@@ -276,7 +431,7 @@ def simulate(
     batch_size: int,
     steps: int,
     rate: float,
-    dispatch=hungarian_exact,
+    dispatch=hungarian_myopic,
     policy=None,
     every: int = 1,
     seed=None,
@@ -291,9 +446,10 @@ def simulate(
     docstring) or a name in ``DISPATCHERS``; ``every``: steps between dispatch events.
     ``policy``: any object with ``act(env) -> (B, n)`` actions; None: ``ExactPolicy``.
     ``seed`` seeds two independent streams, one for the env (starts, drift) and one for the
-    arrivals, so two dispatchers on one seed see the same packets. ``tables``: an
-    ``ExactTables`` of the config to reuse its cache across calls. ``record`` keeps every
-    step's state (``DispatchResult.states``, for ``viz.widgets.dispatch_explorer``).
+    arrivals, so two dispatchers on one seed see the same packets. ``tables``: the
+    ``ExactTables`` to reuse (and fill) across calls, fuel-aware for a fuel-aware dispatcher;
+    None: ``tables_for(config, dispatch)``. ``record`` keeps every step's state
+    (``DispatchResult.states``, for ``viz.widgets.dispatch_explorer``).
     """
     config = config.with_(shared_cells=True)
     batch_size = check_int("batch_size", batch_size, 1)
@@ -308,7 +464,7 @@ def simulate(
     if not callable(dispatch):
         raise ValueError(f"dispatch must be a callable or a name, got {dispatch!r}")
     if tables is None:
-        tables = ExactTables(config)
+        tables = tables_for(config, dispatch)
     if policy is None:
         policy = ExactPolicy(tables)
     env_seed, arrival_seed = np.random.SeedSequence(seed).spawn(2)
@@ -319,9 +475,12 @@ def simulate(
     env.delivered[:] = True
     grid = config.grid
     free = grid.free_cells[:, 1] * grid.width + grid.free_cells[:, 0]
+    station = grid.fuel.reshape(-1)
     n_free = free.size
     log = _PacketLog()
-    carrying = np.full((batch_size, config.n_agents), -1, np.int64)  # packet id held by a drone
+    # What each drone is on: a packet id, REFUEL (a trip to a station) or -1 (idle or lost).
+    carrying = np.full((batch_size, config.n_agents), -1, np.int64)
+    refuels = np.zeros(batch_size, np.int64)
     states = [] if record else None
 
     for t in range(steps):
@@ -339,13 +498,21 @@ def simulate(
         actions = np.where(env.active(), np.asarray(policy.act(env)), NOOP)
         before = env.delivered.copy()
         env.step(actions.astype(np.int64))
-        done = env.delivered & ~before
+        # A refuel trip ends on any station (the drone is full there), then the drone is idle.
+        trip = carrying == REFUEL
+        ended = trip & station[env.cell]
+        env.delivered |= ended
+        carrying[ended] = -1
+        refuels += ended.sum(axis=1)
+        done = env.delivered & ~before & ~trip
         if done.any():
             ids = carrying[done]
             log.status[ids] = DELIVERED
             log.delivered[ids] = t + 1
             carrying[done] = -1
     result = log.result(steps, batch_size, env)
+    result.refuels = refuels
+    result.on_trip = (carrying == REFUEL).sum(axis=1)
     if record:
         states.append(env.get_state())
         result.states = states
@@ -353,6 +520,39 @@ def simulate(
 
 
 def _dispatch_event(env, log, carrying, dispatch, tables, t: int) -> None:
+    """Let ``dispatch`` pair waiting packets with idle drones in every episode that has both,
+    then, for a dispatcher with ``refuel``, send the drones it picks among those still idle
+    to refuel (batched over the episodes)."""
+    _assign_packets(env, log, carrying, dispatch, tables, t)
+    refuel = getattr(dispatch, "refuel", None)
+    if refuel is None:
+        return
+    eps, agents = np.nonzero(env.idle())
+    if eps.size == 0:
+        return
+    go, where = refuel(env.cell[eps, agents], env.fuel[eps, agents], tables)
+    go = np.asarray(go, bool)
+    where = np.asarray(where, np.int64)
+    if go.shape != eps.shape or where.shape != eps.shape:
+        raise ValueError(
+            f"dispatch.refuel must return two arrays of shape {eps.shape}, got "
+            f"{go.shape} and {where.shape}"
+        )
+    eps, agents, where = eps[go], agents[go], where[go]
+    if eps.size == 0:
+        return
+    if not env.grid.fuel.reshape(-1)[where].all() or (where == env.cell[eps, agents]).any():
+        raise ValueError("dispatch.refuel must send drones to a station other than their cell")
+    # A refuel trip is a task whose packet is its station, already picked up: the env flies it
+    # as a delivery to the station, and ``simulate`` ends it on arrival at any station.
+    env.task_packet[eps, agents] = where
+    env.task_dest[eps, agents] = where
+    env.picked[eps, agents] = True
+    env.delivered[eps, agents] = False
+    carrying[eps, agents] = REFUEL
+
+
+def _assign_packets(env, log, carrying, dispatch, tables, t: int) -> None:
     """Let ``dispatch`` pair waiting packets with idle drones in every episode that has both."""
     idle = env.idle()
     waiting = np.flatnonzero(log.status[: log.size] == WAITING)

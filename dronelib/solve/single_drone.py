@@ -31,7 +31,7 @@ Values
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -92,6 +92,13 @@ class SingleDroneModel:
     """(F, C, 4) expected move and refuel reward of move a from (f, c)."""
     probs: np.ndarray
     """(3,) probability of each outcome: intended, then the two perpendicular drifts."""
+    stranded: float = 0.0
+    """Value of being out of fuel off a station (absorbing): 0 in the paper's MDP; a cost in the
+    fuel-aware model (``dronelib.solve.fuel_aware``)."""
+    after_delivery: np.ndarray | None = field(default=None, compare=False)
+    """((F+1) C,) value of the flat (fuel, cell) a drone delivers on, one step later: None (0)
+    in the paper's MDP, where a delivery ends the drone's episode; the fuel-aware model's cost
+    of getting ready again."""
 
     @classmethod
     def of(cls, config: DeliveryConfig) -> SingleDroneModel:
@@ -133,13 +140,17 @@ class SingleDroneModel:
         cells = np.tile(np.arange(n_cells), f_max + 1)[:, None]
         at_dest = cells == carry_dests[None]  # ((F+1) C, U)
         at_packet = cells == packets[None]  # ((F+1) C, K)
-        # Values over flat (fuel, cell) x task; fuel 0 (stuck) keeps value 0 throughout.
+        # Values over flat (fuel, cell) x task; fuel 0 (stuck) keeps ``stranded`` throughout.
         v0 = np.zeros(((f_max + 1) * n_cells, n_tasks))
         v1 = np.zeros(((f_max + 1) * n_cells, n_carry))
+        v0[:n_cells] = v1[:n_cells] = self.stranded
+        delivered = cfg.r_deliver
+        if self.after_delivery is not None:
+            delivered = cfg.r_deliver + gamma * self.after_delivery[:, None]
         for t in range(cfg.horizon - 1, -1, -1):
-            # What arriving somewhere is worth: a delivery ends the drone's episode, a pick-up
-            # switches it to the carrying phase.
-            arrive1 = np.where(at_dest, cfg.r_deliver, gamma * v1)
+            # What arriving somewhere is worth: a delivery ends the drone's task (then only the
+            # state it delivers in counts), a pick-up switches it to the carrying phase.
+            arrive1 = np.where(at_dest, delivered, gamma * v1)
             arrive0 = np.where(at_packet, cfg.r_pick + gamma * v1[:, carry_of_task], gamma * v0)
             value0, value1 = choose(t, self.backup(arrive0), self.backup(arrive1))
             v1[n_cells:] = value1.reshape(-1, n_carry)
