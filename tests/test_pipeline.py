@@ -426,10 +426,14 @@ def test_render_scaling_tables(tmp_path):
             {"n_agents": 10, "method": "hungarian_exact", "seconds": [0.1, 0.05, 0.15],
              "fraction": [1.0, 1.0, 1.0], "runs": 3},
         ],
+        "dispatch_drones": 10,
         "continuous_operation": [
-            {"rate": 0.1, "dispatcher": "ga", "deliveries_per_100": interval,
+            {"rate": 0.1, "dispatcher": "ga", "steps": 1000, "deliveries_per_100": interval,
              "mean_delivery_time": {"mean": None, "ci95": None, "episodes": 0},
-             "waiting": interval, "lost": interval},
+             "waiting": interval, "lost": interval,
+             "upper_bound_fraction": {"mean": 0.25, "ci95": [0.2, 0.3], "episodes": 4}},
+            {"rate": 0.6, "dispatcher": "ga", "steps": 1000, "deliveries_per_100": interval,
+             "mean_delivery_time": interval, "waiting": interval, "lost": interval},
         ],
     }  # fmt: skip
     path = results / "07_scaling.json"
@@ -439,7 +443,9 @@ def test_render_scaling_tables(tmp_path):
     assert "| drones | greedy nearest | Hungarian on exact values |" in text
     assert "| 10 | 0.001 s / 0.900 | 0.1 s / 1.000 |" in text
     assert "| 10,000 | 0.2 s | - |" in text
-    assert "| 0.1 | ga | 2 (1.5 to 2.5) | n/a | 2 (1.5 to 2.5) | 2 (1.5 to 2.5) |" in text
+    assert "runs of 1000 steps" in text and "(of 10)" in text
+    assert "| dispatcher | 0.1 packets per step | 0.6 packets per step |" in text
+    assert "| ga | 2 (1.5 to 2.5), 25% of bound, lost 2 | 2 (1.5 to 2.5), lost 2 |" in text
     del metrics["continuous_operation"]
     path.write_text(json.dumps({**head, "metrics": metrics}))
     with pytest.raises(CorruptFileError, match="metrics are malformed"):

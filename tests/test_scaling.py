@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from dronelib.assign.dispatch import simulate
+from dronelib.assign.dispatch import FuelAwareDispatcher, simulate
 from dronelib.assign.ga import common_noise
 from dronelib.assign.ga import simulate as ga_simulate
 from dronelib.assign.scenario import Scenario, exact_policy_for
@@ -19,6 +19,7 @@ from dronelib.env.spaces import states_per_agent
 from dronelib.learn.dqn import DQNConfig
 from dronelib.learn.policy import save_q_network
 from dronelib.solve.exact import assignment_value, exact_value_matrix, optimal_assignment
+from dronelib.solve.fuel_aware import least_risk, map_tasks, throughput_upper_bound
 from dronelib.study import scaling
 
 OBS = "relative"
@@ -124,6 +125,50 @@ def test_continuous_rows_with_every_task_solved_up_front_match_simulate():
     direct = simulate(cfg, 4, 40, 1.0, dispatch="hungarian_myopic", seed=[2, 1000])
     for metric in ("deliveries_per_100", "waiting", "lost"):
         assert rows[0][metric]["mean"] == pytest.approx(getattr(direct, metric).mean())
+
+
+def test_continuous_rows_report_the_bound_the_windows_and_the_second_half():
+    cfg = DeliveryConfig(map="F.....\n..#...\n...#..\n.....F", n_agents=3, f_max=7)
+    fuel_aware = FuelAwareDispatcher(-3.0)
+    dispatchers = {"myopic": ("hungarian_myopic", None), "fuel_aware": (fuel_aware, None)}
+    rows = scaling.continuous_rows(cfg, (0.2, 0.5), 3, 60, 1, dispatchers, window=20)
+    direct = simulate(cfg, 3, 60, 0.5, dispatch=fuel_aware, seed=[1, 500])
+    row = next(r for r in rows if r["dispatcher"] == "fuel_aware" and r["rate"] == 0.5)
+    assert row["steps"] == 60 and len(row["windows"]) == 3
+    bound = 100 * throughput_upper_bound(cfg.with_(shared_cells=True), 3, 0.5)
+    assert row["upper_bound"] == pytest.approx(bound) and bound <= 50.0 + 1e-9
+    fraction = direct.deliveries_per_100 / bound
+    assert row["upper_bound_fraction"]["mean"] == pytest.approx(fraction.mean())
+    assert row["sustained_per_100"]["mean"] == pytest.approx(
+        direct.deliveries_per_100_after(30).mean()
+    )
+    assert row["refuels"]["mean"] == pytest.approx(direct.refuels.mean())
+    windows = direct.deliveries_per_window(20).mean(axis=0)
+    assert [w["mean"] for w in row["windows"]] == pytest.approx(windows)
+
+
+def test_the_stranded_protocol_scores_every_cost_on_its_tuning_seeds():
+    cfg = DeliveryConfig(map="F.....\n..#...\n...#..\n.....F", n_agents=3, f_max=7)
+    protocol = scaling.stranded_protocol(0, 2, 30, rates=(0.3,))
+    assert protocol.tuning_seeds == (10_000, 10_001) and protocol.seeds == (0,)
+    record = scaling.tune_stranded(cfg, protocol, 2, 30, rates=(0.3,))
+    assert [t["settings"]["stranded"] for t in record["trials"]] == list(scaling.STRANDED_SPACE)
+    want = simulate(
+        cfg, 2, 30, 0.3, dispatch=FuelAwareDispatcher(-3.0), seed=[10_001, 300]
+    ).deliveries_per_100_after(15)
+    assert record["trials"][1]["scores"][1] == pytest.approx(want.mean())
+    best = max(record["trials"], key=lambda t: t["score"])
+    assert record["chosen"] == best["settings"]
+
+
+def test_risk_summary_counts_the_share_of_tasks_under_each_level():
+    cfg = DeliveryConfig(map="F.....\n..#...\n...#..\n.....F", f_max=7)
+    summary = scaling.risk_summary(cfg)
+    risk = least_risk(cfg, *map_tasks(cfg))
+    assert summary["tasks"] == summary["of"] == risk.size
+    for level, share in summary["share_at_most"].items():
+        assert share == pytest.approx((risk <= float(level)).mean())
+    assert scaling.risk_summary(cfg, tasks=10)["tasks"] == 10
 
 
 def test_shared_cell_assignments_fly_as_the_exact_model_values_them():

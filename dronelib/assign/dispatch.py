@@ -86,7 +86,7 @@ REFUEL = -2
 
 SOLVE_CHUNK = 512
 """Tasks solved per ``SingleDroneModel.optimal`` call (bounds its (F, C, 4, K) move values)."""
-REFUEL_SAMPLE = 512
+REFUEL_SAMPLE = 256
 """Most tasks of the map that ``ExactTables.refuel_table`` averages over (a fixed sample)."""
 
 
@@ -405,6 +405,16 @@ class DispatchResult:
         np.add.at(counts, (self.packet_episode[done], window), 1.0)
         lengths = np.minimum(width, self.steps - edges) if self.steps else np.ones(1)
         return 100.0 * counts / lengths
+
+    def deliveries_per_100_after(self, start: int) -> np.ndarray:
+        """(B,) packets delivered per 100 steps from step ``start`` to the end (e.g. the second
+        half of the run: the pace a fleet keeps once the start is behind it)."""
+        start = check_int("start", start, 0)
+        if start >= self.steps:
+            raise ValueError(f"start must be below the run's {self.steps} steps, got {start}")
+        late = (self.packet_status == DELIVERED) & (self.packet_delivered > start)
+        counts = np.bincount(self.packet_episode[late], minlength=self.arrived.size)
+        return 100.0 * counts / (self.steps - start)
 
     def queue_at(self, t: int, episode: int = 0) -> dict:
         """Episode ``episode``'s packets after step ``t``'s dispatch: ``waiting`` (arrived, no

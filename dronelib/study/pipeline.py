@@ -581,12 +581,6 @@ SCALING_METHODS = {
     "ga_noise_free": "GA, noise-free fitness",
     "policy_optimal": "best for the policy (the reference)",
 }
-DISPATCH_COLUMNS = (
-    ("deliveries_per_100", "deliveries / 100 steps"),
-    ("mean_delivery_time", "steps, arrival to delivery"),
-    ("waiting", "waiting at the end"),
-    ("lost", "drones lost to fuel"),
-)
 
 
 def _interval(entry: dict) -> str:
@@ -630,19 +624,31 @@ def render_scaling(results_dir) -> str:
                     text += f" / {r['fraction'][0]:.3f}"
                 row.append(text)
             lines.append(f"| {n:,} | " + " | ".join(row) + " |")
+        rates = sorted({float(r["rate"]) for r in continuous})
+        steps = sorted({int(r.get("steps", 0)) for r in continuous})
         lines += [
             "",
-            "Continuous operation (metric `continuous_operation`): mean over episodes with the 95% "
-            "interval.",
+            "Continuous operation (metric `continuous_operation`, runs of "
+            f"{', '.join(map(str, steps))} steps): deliveries per 100 steps (95% interval), as "
+            "a fraction of the fluid upper bound, and drones lost to fuel (of "
+            f"{metrics.get('dispatch_drones', '?')}), mean over episodes.",
             "",
-            "| packets per step | dispatcher | "
-            + " | ".join(c for _, c in DISPATCH_COLUMNS)
-            + " |",
-            "|---|---|" + "---|" * len(DISPATCH_COLUMNS),
+            "| dispatcher | " + " | ".join(f"{r:g} packets per step" for r in rates) + " |",
+            "|---|" + "---|" * len(rates),
         ]
-        for r in continuous:
-            values = " | ".join(_interval(r[key]) for key, _ in DISPATCH_COLUMNS)
-            lines.append(f"| {r['rate']:g} | {r['dispatcher']} | {values} |")
+        cells = {(r["dispatcher"], float(r["rate"])): r for r in continuous}
+        for name in dict.fromkeys(r["dispatcher"] for r in continuous):
+            row = []
+            for rate in rates:
+                r = cells.get((name, rate))
+                if r is None:
+                    row.append("-")
+                    continue
+                frac = (r.get("upper_bound_fraction") or {}).get("mean")
+                text = _interval(r["deliveries_per_100"])
+                text += "" if frac is None else f", {frac:.0%} of bound"
+                row.append(f"{text}, lost {r['lost']['mean']:.3g}")
+            lines.append(f"| {name} | " + " | ".join(row) + " |")
     except CorruptFileError:
         raise
     except (KeyError, TypeError, AttributeError, ValueError, IndexError) as error:

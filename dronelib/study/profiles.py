@@ -188,6 +188,11 @@ class ScalingSizes(Sizes):
     """Independent episodes per arrival rate and dispatcher."""
     dispatch_steps: int
     """Steps of each continuous-operation episode."""
+    dispatch_tuning_episodes: int
+    """Episodes per arrival rate and tuning seed of the stranded cost's protocol."""
+    risk_tasks: int
+    """Tasks of the map whose least risk is computed: a fixed sample of this many, or all of
+    them when the map has no more (10x10: 8010)."""
 
 
 PROFILES = {
@@ -322,7 +327,9 @@ PROFILES = {
             ga_generations=GAConfig.generations,
             dispatch_drones=10,
             dispatch_episodes=30,
-            dispatch_steps=200,
+            dispatch_steps=1000,
+            dispatch_tuning_episodes=8,
+            risk_tasks=10_000,
         ),
         "smoke": ScalingSizes(
             fleet_sizes=(2, 10, 30),
@@ -331,7 +338,9 @@ PROFILES = {
             ga_generations=4,
             dispatch_drones=4,
             dispatch_episodes=4,
-            dispatch_steps=40,
+            dispatch_steps=60,
+            dispatch_tuning_episodes=2,
+            risk_tasks=128,
         ),
     },
 }

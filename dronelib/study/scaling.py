@@ -23,8 +23,12 @@ Fleets
 
 Continuous operation
     ``continuous_rows`` runs ``dronelib.assign.dispatch.simulate`` at several arrival rates
-    for each dispatcher (``assign.dispatch``) and summarizes each metric with its 95% interval
-    over the independent episodes.
+    for each dispatcher (``assign.dispatch``: the myopic baselines and the fuel-aware
+    dispatcher) and summarizes each metric with its 95% interval over the independent
+    episodes, next to the fluid upper bound on throughput and per window of the run. The
+    fuel-aware dispatcher's stranded cost is chosen by a declared protocol on tuning seeds
+    (``stranded_protocol``, ``tune_stranded``); ``risk_summary`` gives the least risk of
+    stranding of the map's tasks under any policy, which no dispatcher can go below.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from dronelib.assign.baselines import greedy_nearest_assignment
-from dronelib.assign.dispatch import ExactTables, simulate
+from dronelib.assign.dispatch import DISPATCHERS, FuelAwareDispatcher, simulate, tables_for
 from dronelib.assign.ga import GAConfig, evolve, evolve_on_values
 from dronelib.assign.scenario import Scenario
 from dronelib.assign.values import policy_value_matrix, q_value_matrix
@@ -53,6 +57,8 @@ from dronelib.solve.exact import (
     exact_value_matrix,
     optimal_assignment,
 )
+from dronelib.solve.fuel_aware import least_risk, map_tasks, throughput_upper_bound
+from dronelib.study.tuning import TuningProtocol, tuning_seeds
 
 PAPER_STATES_LOG10 = {1: 7, 2: 14, 3: 21, 5: 35}
 """The paper's quoted state counts (powers of ten) for 1, 2, 3 and 5 drones on 10x10."""
@@ -88,7 +94,22 @@ LABELS = {
 
 RATES = (0.1, 0.3, 0.6)
 """Packet arrival rates (per step and episode) of the continuous-operation runs."""
-DISPATCH_METRICS = ("deliveries_per_100", "mean_delivery_time", "waiting", "lost")
+DISPATCH_METRICS = (
+    "deliveries_per_100",
+    "sustained_per_100",
+    "mean_delivery_time",
+    "waiting",
+    "lost",
+    "refuels",
+)
+"""The per-episode metrics of ``continuous_rows`` (``sustained_per_100``: deliveries per 100
+steps over the second half of the run)."""
+WINDOW = 100
+"""Steps per window of ``continuous_rows``' deliveries per 100 steps over the run."""
+STRANDED_SPACE = (-1.0, -3.0, -10.0, -30.0)
+"""The stranded costs the fuel-aware dispatcher's protocol chooses among (``stranded_protocol``)."""
+RISK_THRESHOLDS = (0.001, 0.01, 0.05, 0.2)
+"""Least-risk levels whose share of the map's tasks ``risk_summary`` reports."""
 
 
 # ------------------------------------------------------------------------- state spaces
@@ -324,6 +345,26 @@ def _summary(values: np.ndarray) -> dict:
     return {"mean": mean, "ci95": [lo, hi], "episodes": int(finite.size)}
 
 
+def _filled_tables(config: DeliveryConfig, dispatch, expected_arrivals: float):
+    """``tables_for(config, dispatch)``, filled with every task of the map up front when the
+    runs' expected arrivals exceed a quarter of them: solving tasks as they come costs a
+    backward induction per dispatch event that meets a new one, while solving them all in
+    large chunks is cheaper once the arrivals will meet a good share anyway (same values)."""
+    tables = tables_for(config, dispatch)
+    packets, dests = map_tasks(tables.config)
+    if expected_arrivals > packets.size / 4:
+        tables.rows(packets, dests)
+    return tables
+
+
+def _table_key(dispatch):
+    """Which ``ExactTables`` a dispatcher reads: None (the paper's task MDP) or its stranded
+    cost (fuel-aware)."""
+    return (
+        getattr(dispatch, "stranded", None) if callable(getattr(dispatch, "model", None)) else None
+    )
+
+
 def continuous_rows(
     config: DeliveryConfig,
     rates,
@@ -332,31 +373,36 @@ def continuous_rows(
     seed: int,
     dispatchers: dict,
     progress=None,
+    window: int = WINDOW,
 ) -> list[dict]:
-    """``simulate`` at each arrival rate for each dispatcher: rows ``{rate, dispatcher,
+    """``simulate`` at each arrival rate for each dispatcher: rows ``{rate, dispatcher, steps,
     <metric>: {mean, ci95, episodes}}`` over the ``episodes`` independent episodes (one seed
-    stream each; ``mean_delivery_time`` over the episodes that delivered), plus ``wall_s``.
+    stream each; ``mean_delivery_time`` over the episodes that delivered), plus ``wall_s``,
+    ``upper_bound`` (the fluid bound, ``solve.fuel_aware.throughput_upper_bound``, in
+    deliveries per 100 steps), ``upper_bound_fraction`` (each episode's deliveries per 100
+    steps over it) and ``windows`` (deliveries per 100 steps in each ``window`` of steps, one
+    summary per window).
 
     ``dispatchers``: name -> ``(dispatch, policy)``: a dispatcher or its name in
     ``dispatch.DISPATCHERS``, and the policy flying the drones (None: ``ExactPolicy``). Every
-    dispatcher sees the same arrivals at a rate (one seed per rate); one ``ExactTables`` cache
-    serves all runs, filled with every task of the map up front when the runs' expected
-    arrivals exceed a quarter of them.
+    dispatcher sees the same arrivals at a rate (one seed per rate); the dispatchers that read
+    the same values share one ``ExactTables`` cache (``_filled_tables``).
     """
-    tables = ExactTables(config.with_(shared_cells=True))
-    grid = tables.config.grid
-    free = grid.free_cells[:, 1] * grid.width + grid.free_cells[:, 0]
-    packets, dests = (a.reshape(-1) for a in np.meshgrid(free, free, indexing="ij"))
-    packets, dests = packets[packets != dests], dests[packets != dests]
-    # Solving tasks as they come costs a backward induction per dispatch event that meets a
-    # new one; when the arrivals will meet a good share of all tasks anyway, solving them all
-    # in large chunks up front is cheaper (same values).
-    if sum(rates) * steps * episodes > packets.size / 4:
-        tables.rows(packets, dests)
-    jobs = [(rate, name) for rate in rates for name in dispatchers]
+    resolved = {
+        name: (DISPATCHERS[d] if isinstance(d, str) and d in DISPATCHERS else d, policy)
+        for name, (d, policy) in dispatchers.items()
+    }
+    expected = sum(rates) * steps * episodes
+    tables = {}
+    for dispatch, _ in resolved.values():
+        key = _table_key(dispatch)
+        if key not in tables:
+            tables[key] = _filled_tables(config, dispatch, expected)
+    bounds = {rate: 100.0 * throughput_upper_bound(config, config.n_agents, rate) for rate in rates}
+    jobs = [(rate, name) for rate in rates for name in resolved]
     rows = []
     for rate, name in progress(jobs, desc="continuous operation") if progress else jobs:
-        dispatch, policy = dispatchers[name]
+        dispatch, policy = resolved[name]
         t0 = time.perf_counter()
         result = simulate(
             config,
@@ -366,10 +412,95 @@ def continuous_rows(
             dispatch=dispatch,
             policy=policy,
             seed=[int(seed), int(round(1000 * rate))],
-            tables=tables,
+            tables=tables[_table_key(dispatch)],
         )
-        row = {"rate": float(rate), "dispatcher": name, "wall_s": time.perf_counter() - t0}
+        row = {
+            "rate": float(rate),
+            "dispatcher": name,
+            "steps": int(steps),
+            "wall_s": time.perf_counter() - t0,
+        }
+        per_episode = {"sustained_per_100": result.deliveries_per_100_after(steps // 2)}
         for metric in DISPATCH_METRICS:
-            row[metric] = _summary(np.asarray(getattr(result, metric), np.float64))
+            values = per_episode[metric] if metric in per_episode else getattr(result, metric)
+            row[metric] = _summary(np.asarray(values, np.float64))
+        row["upper_bound"] = bounds[rate]
+        fraction = result.deliveries_per_100 / bounds[rate] if bounds[rate] > 0 else np.nan
+        row["upper_bound_fraction"] = _summary(np.atleast_1d(np.asarray(fraction, np.float64)))
+        row["windows"] = [_summary(w) for w in result.deliveries_per_window(window).T]
         rows.append(row)
     return rows
+
+
+def stranded_protocol(seed: int, episodes: int, steps: int, rates=RATES) -> TuningProtocol:
+    """The declared protocol choosing the fuel-aware dispatcher's stranded cost: every value of
+    ``STRANDED_SPACE``, on two tuning seeds, scored by the deliveries per 100 steps over the
+    second half of each run, the pace a fleet keeps once the start is behind it (a lost drone
+    delivers nothing more, a refused packet neither), averaged over the arrival rates, the
+    exact fuel-aware policy flying; reported on ``seed``."""
+    return TuningProtocol(
+        claim="stranded",
+        space={"stranded": STRANDED_SPACE},
+        budget=(
+            f"{episodes} episodes of {steps} steps at each arrival rate {list(rates)} per "
+            "tuning seed, the same arrivals for every value"
+        ),
+        metric=(
+            "deliveries per 100 steps over the second half of each run, mean over the arrival "
+            "rates and episodes"
+        ),
+        tuning_seeds=tuple(tuning_seeds(seed, 2)),
+        seeds=(int(seed),),
+    )
+
+
+def tune_stranded(
+    config: DeliveryConfig,
+    protocol: TuningProtocol,
+    episodes: int,
+    steps: int,
+    rates=RATES,
+    progress=None,
+) -> dict:
+    """Run ``protocol`` (``stranded_protocol``) on ``config`` and return its tuning record."""
+    trials = protocol.trials()
+    scores = []
+    for settings in progress(trials, desc="stranded cost") if progress else trials:
+        dispatch = FuelAwareDispatcher(settings["stranded"])
+        tables = _filled_tables(config, dispatch, sum(rates) * steps * episodes * 2)
+        per_seed = []
+        for s in protocol.tuning_seeds:
+            runs = [
+                simulate(
+                    config,
+                    episodes,
+                    steps,
+                    rate,
+                    dispatch=dispatch,
+                    seed=[int(s), int(round(1000 * rate))],
+                    tables=tables,
+                )
+                .deliveries_per_100_after(steps // 2)
+                .mean()
+                for rate in rates
+            ]
+            per_seed.append(float(np.mean(runs)))
+        scores.append(per_seed)
+    return protocol.record(scores)
+
+
+def risk_summary(config: DeliveryConfig, tasks: int | None = None, seed: int = 0) -> dict:
+    """The least risk (``solve.fuel_aware.least_risk``) of the map's tasks (all, or a fixed
+    sample of ``tasks``): ``{tasks, median, mean, share_at_most: {threshold: share}}``."""
+    packets, dests = map_tasks(config)
+    if tasks is not None and tasks < packets.size:
+        pick = np.sort(np.random.default_rng(seed).choice(packets.size, tasks, replace=False))
+        packets, dests = packets[pick], dests[pick]
+    risk = least_risk(config, packets, dests)
+    return {
+        "tasks": int(risk.size),
+        "of": int(map_tasks(config)[0].size),
+        "median": float(np.median(risk)),
+        "mean": float(risk.mean()),
+        "share_at_most": {str(t): float((risk <= t).mean()) for t in RISK_THRESHOLDS},
+    }

@@ -11,7 +11,9 @@ Delivery pictures (Figs. 4, 18)
     badge (the packet is no longer drawn on the map); a drone that has delivered is drawn as a
     filled star on its delivery point; a drone out of fuel (and not delivered) has a red dashed
     rim. Fuel is the number at the drone's lower right. Several things in one cell are laid out
-    side by side, smaller, so that none hides another.
+    side by side, smaller, so that none hides another. In continuous operation
+    (``draw_delivery(continuous=True)``) a drone that has delivered is idle: a pale circle with a
+    dotted rim and its fuel; one on a refuel trip wears a yellow "F" badge.
 
 Text: ``dronelib.env.text.text_delivery`` (Gymnasium's ``ansi`` render mode uses it).
 """
@@ -198,29 +200,44 @@ def add_delivery_legend(target, **kw):
 
 
 def draw_delivery(
-    ax, env: DeliveryEnv, episode: int = 0, title: str | None = None, show_fuel: bool = True
+    ax,
+    env: DeliveryEnv,
+    episode: int = 0,
+    title: str | None = None,
+    show_fuel: bool = True,
+    continuous: bool = False,
 ):
     """Snapshot of one episode of ``env`` on ``ax`` (symbols in the module docstring).
 
     ``title=None`` writes the step and the picked/delivered counts; ``""`` draws none.
-    Returns ``ax``.
+    ``continuous``: continuous operation (``assign.dispatch.simulate``): a drone that has
+    delivered is idle, drawn as a drone with its fuel (a dotted edge) and not as a delivered
+    star, and a drone on a refuel trip (a task whose packet is its station) wears an "F"
+    badge, with no delivery star. Returns ``ax``.
     """
     v = episode_view(env, episode)
     grid, n = env.grid, env.n_agents
     ax.cla()
     cell_pt = _draw_board(ax, grid)
     colors = drone_colors(n)
+    trip = np.zeros(n, bool)
+    if continuous:
+        trip = v["picked"] & ~v["delivered"] & (v["packet"] == v["dest"]).all(axis=1)
+    v = dict(v, refuel=trip)
 
     # What stands in each cell: delivery points and packets first, drones on top.
     things = defaultdict(list)
     for i in range(n):
-        if not v["delivered"][i]:
+        if not v["delivered"][i] and not trip[i]:
             things[tuple(v["dest"][i])].append(("dest", i))
     for i in range(n):
         if not v["picked"][i]:
             things[tuple(v["packet"][i])].append(("packet", i))
     for i in range(n):
-        kind = "delivered" if v["delivered"][i] else "drone"
+        if v["delivered"][i]:
+            kind = "idle" if continuous else "delivered"
+        else:
+            kind = "drone"
         things[tuple(v["cell"][i])].append((kind, i))
 
     for (x, y), items in things.items():
@@ -276,22 +293,32 @@ def _draw_thing(ax, kind, i, cx, cy, scale, color, v, cell_pt, show_fuel):
         r = 0.44 * scale
         ax.add_patch(_star(cx, cy, r, facecolor=color, edgecolor="black", lw=0.8, zorder=4))
         _label(ax, cx, cy + 0.08 * r, label, 0.8 * font, _ink(color), 4.1)
-    else:  # an active or stuck drone
+    else:  # an active, idle (continuous operation) or stuck drone
         r = 0.3 * scale
         stuck = v["fuel"][i] <= 0
+        idle = kind == "idle"
         ax.add_patch(
             Circle(
                 (cx, cy),
                 r,
-                facecolor=color,
+                facecolor=_tint(color, 0.6) if idle else color,
                 zorder=4,
                 edgecolor=STUCK_COLOR if stuck else "black",
                 lw=2.0 if stuck else 0.8,
-                ls=(0, (2, 1)) if stuck else "-",
+                ls=(0, (2, 1)) if stuck else ((0, (1, 1)) if idle else "-"),
             )
         )
-        _label(ax, cx, cy, label, font, _ink(color), 4.1)
-        if v["picked"][i]:
+        _label(ax, cx, cy, label, font, "black" if idle else _ink(color), 4.1)
+        if v.get("refuel", np.zeros(len(v["fuel"]), bool))[i]:
+            # On a refuel trip: an "F" badge (a fuel station's letter) instead of a packet.
+            bx, by = cx + 0.75 * r, cy - 0.75 * r
+            ax.add_patch(
+                Circle(
+                    (bx, by), 0.4 * r, facecolor=FUEL_COLOR, edgecolor="black", lw=0.7, zorder=4.2
+                )
+            )
+            _label(ax, bx, by, "F", max(5.0, 0.6 * font), "black", 4.3)
+        elif v["picked"][i] and not idle:
             # The carried packet as a badge at the drone's upper right.
             s = 0.55 * r
             bx, by = cx + 0.75 * r, cy - 0.75 * r

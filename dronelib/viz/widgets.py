@@ -391,9 +391,10 @@ def dispatch_explorer(
 ) -> W.VBox:
     """Play one run of continuous operation (``assign.dispatch.simulate``, the exact policy
     flying) and show the queue: waiting packets are grey squares, drones carry their assigned
-    packets as in ``draw_delivery``. ``dispatchers``: {label: dispatcher or name} (default: every
-    one in ``DISPATCHERS``); the arrival rate and the seed draw a new run."""
-    from dronelib.assign.dispatch import DISPATCHERS, ExactTables, simulate
+    packets as in ``draw_delivery(continuous=True)``, with their fuel; idle drones are pale,
+    drones on a refuel trip wear an "F" badge. ``dispatchers``: {label: dispatcher or name}
+    (default: every one in ``DISPATCHERS``); the arrival rate and the seed draw a new run."""
+    from dronelib.assign.dispatch import DISPATCHERS, simulate, tables_for
 
     base = DeliveryConfig("delivery_10x10", n_agents=10) if config is None else config
     base = base.with_(shared_cells=True)
@@ -412,7 +413,11 @@ def dispatch_explorer(
     }
     c["rate"].continuous_update = False
     W.jslink((c["play"], "value"), (c["step"], "value"))
-    tables = ExactTables(base)  # shared by every run: each task is solved once
+    dispatchers = {
+        label: DISPATCHERS[d] if isinstance(d, str) and d in DISPATCHERS else d
+        for label, d in dispatchers.items()
+    }
+    tables = {}  # one per kind of value (myopic, fuel-aware), shared by every run
     run = {}
 
     def show(_=None):
@@ -420,30 +425,43 @@ def dispatch_explorer(
         k = min(int(c["step"].value), result.steps)
         env.set_state(result.states[k])
         queue = result.queue_at(k)
-        fig = Figure(figsize=(5.6, 5.0))
+        fig = Figure(figsize=(4.6, 4.3))
         ax = fig.subplots()
-        render.draw_delivery(ax, env, title=f"{c['dispatcher'].value}, t = {k}")
+        render.draw_delivery(ax, env, title=f"{c['dispatcher'].value}, t = {k}", continuous=True)
         cells = result.packet_cell[queue["waiting"]]
         if cells.size:
             y, x = np.divmod(cells, base.grid.width)
             ax.scatter(x, y, marker="s", s=60, color="0.55", edgecolor="black", zorder=6)
         c["image"].value = _png(fig)
+        state = result.states[k]
+        on_trip = int(
+            (
+                state["picked"] & ~state["delivered"] & (state["task_packet"] == state["task_dest"])
+            ).sum()
+        )
         c["status"].value = (
             f"step {k}/{result.steps} &nbsp; waiting <b>{queue['waiting'].size}</b> &nbsp; "
             f"in flight {queue['in_flight'].size} &nbsp; delivered {queue['delivered'].size} "
-            f"&nbsp; drones lost to fuel {queue['lost']}/{base.n_agents} &nbsp; (run: "
-            f"{result.deliveries_per_100[0]:.1f} deliveries per 100 steps)"
+            f"&nbsp; refuelling {on_trip} &nbsp; drones lost to fuel "
+            f"{queue['lost']}/{base.n_agents} &nbsp; (run: "
+            f"{result.deliveries_per_100[0]:.1f} deliveries per 100 steps, "
+            f"{int(result.refuels[0])} refuel trips)"
         )
 
     def new_run(_=None):
+        dispatch = dispatchers[c["dispatcher"].value]
+        fuel_aware = callable(getattr(dispatch, "model", None))
+        key = getattr(dispatch, "stranded", None) if fuel_aware else None
+        if key not in tables:
+            tables[key] = tables_for(base, dispatch)
         result = simulate(
             base,
             1,
             steps,
             float(c["rate"].value),
-            dispatch=dispatchers[c["dispatcher"].value],
+            dispatch=dispatch,
             seed=int(c["seed"].value),
-            tables=tables,
+            tables=tables[key],
             record=True,
         )
         run.update(result=result, env=DeliveryEnv(base, 1, seed=0))
