@@ -253,3 +253,38 @@ def test_ga_dispatcher_hands_out_only_worthwhile_pairs_and_matches_hungarian_on_
         assert values[drone, packet].sum() == pytest.approx(values[hd, hp].sum())
     result = simulate(cfg, 2, 30, 0.3, dispatch=ga, seed=1, tables=tables)
     assert result.delivered.sum() > 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    k=st.integers(1, 4),
+    m=st.integers(1, 9),
+    seed=st.integers(0, 10_000),
+)
+def test_each_drones_k_best_packets_hold_an_optimal_assignment(k, m, seed):
+    """``candidate_packets``: the best assignment (drones may stay idle) over the candidates is
+    worth as much as over every packet, by brute force."""
+    from itertools import permutations
+
+    from dronelib.assign.dispatch import candidate_packets
+
+    rng = np.random.default_rng(seed)
+    values = np.round(rng.normal(0.2, 0.5, (k, m)), 1)  # ties and non-positive values
+    allowed = (values > 0) & (rng.random((k, m)) > 0.2)
+
+    def best(cols):
+        top = 0.0
+        options = list(cols) + [None] * k
+        for pick in permutations(options, k):
+            chosen = [p for p in pick if p is not None]
+            if len(set(chosen)) < len(chosen):
+                continue
+            top = max(
+                top,
+                sum(values[i, p] for i, p in enumerate(pick) if p is not None and allowed[i, p]),
+            )
+        return top
+
+    candidates = candidate_packets(values, allowed)
+    assert len(candidates) <= min(m, k * k)
+    assert np.isclose(best(candidates), best(range(m)))

@@ -401,6 +401,15 @@ def check_notebook_07(lab, page, tmp_path):
     assert image.evaluate("img => img.complete && img.naturalWidth > 0")
     status = explorer.locator(".widget-html")
     assert "step 0/100" in status.inner_text() and "waiting" in status.inner_text()
+    # The fuel-aware dispatcher first; its status counts the drones refuelling and the trips.
+    assert explorer.locator("select").first.input_value() == "hungarian_fuel_aware"
+    assert "refuelling" in status.inner_text() and "refuel trips" in status.inner_text()
+    # The whole explorer (controls, status and every row of the map) fits the screen at once.
+    explorer.scroll_into_view_if_needed()
+    box, screen = explorer.bounding_box(), page.viewport_size
+    assert box["height"] <= screen["height"], f"the explorer is {box['height']:.0f} px tall"
+    picture = image.bounding_box()
+    assert picture["y"] >= 0 and picture["y"] + picture["height"] <= screen["height"]
 
     # Play: the step advances on its own (jslink in the page), each step redrawn by the kernel.
     before_src, before_png = image.get_attribute("src"), png_digest(image)

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from dronelib.common.stats import mean_ci95
-from dronelib.study import claims, per, tuning
+from dronelib.study import claims, per, scaling, tuning
+from dronelib.solve.fuel_aware import STRANDED
 from dronelib.study.claims import Verdict
 from dronelib.study.correction import corrected_ratio_at, other_bases, triple
 from dronelib.study.rendezvous import HAND_SET_02
@@ -891,3 +892,27 @@ def test_results_06_ga(results_dir):
         n_scenarios=n_scenarios,
     )
     assert_same(v, recorded["C12"])
+
+
+def test_results_07_continuous_operation(results_dir):
+    """Notebook 07's continuous operation: every row has the run's length, the upper bound and
+    its fraction, the windows of the run; the fuel-aware dispatchers are named so, and the
+    stranded cost is the one its tuning record chose, on seeds other than the reported one."""
+    data = load(results_dir, "07_scaling")
+    metrics = data["metrics"]
+    record = tuning.check_record(metrics["tuning"]["stranded"])
+    assert record["chosen"]["stranded"] in scaling.STRANDED_SPACE
+    assert record["chosen"]["stranded"] == STRANDED  # the library's default is the chosen cost
+    assert not set(record["tuning_seeds"]) & set(data["seeds"])
+    rows = metrics["continuous_operation"]
+    names = {r["dispatcher"] for r in rows}
+    assert {n for n in names if "fuel_aware" in n} >= {"hungarian_fuel_aware"}
+    assert {"greedy_nearest", "hungarian_myopic"} <= names
+    for r in rows:
+        assert r["steps"] >= scaling.WINDOW
+        assert len(r["windows"]) == -(-r["steps"] // scaling.WINDOW)
+        assert 0 < r["upper_bound"] <= 100 * r["rate"] + 1e-9
+        fraction = r["deliveries_per_100"]["mean"] / r["upper_bound"]
+        assert r["upper_bound_fraction"]["mean"] == pytest.approx(fraction)
+    risk = metrics["least_risk"]
+    assert list(risk["share_at_most"]) == [str(t) for t in scaling.RISK_THRESHOLDS]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
+from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
@@ -280,3 +281,35 @@ def test_plot_trials_draws_every_trial_best_first_and_marks_the_chosen_one():
     with pytest.raises(ValueError, match="lacks the key"):
         render.plot_trials(ax, {"trials": []})
     plt.close(fig)
+
+
+def test_draw_delivery_in_continuous_operation_shows_idle_drones_fuel_and_refuel_trips():
+    """Idle drones (delivered, waiting for a task) are drones with their fuel, not delivered
+    stars; a refuel trip (a task whose packet is its station) wears an "F" badge and draws no
+    delivery star."""
+    cfg = DeliveryConfig("delivery_5x5", n_agents=3, shared_cells=True)
+    env = DeliveryEnv(cfg, 1, seed=0)
+    env.picked[:] = env.delivered[:] = True  # every drone idle, as simulate starts
+    station = int(np.flatnonzero(cfg.grid.fuel.reshape(-1))[0])
+    fig, ax = plt.subplots(figsize=(3, 3))
+    render.draw_delivery(ax, env, title="", continuous=True)
+    stars = [p for p in ax.patches if type(p).__name__ == "PathPatch"]
+    assert not stars, "idle drones drawn as delivered stars"
+    circles = [p for p in ax.patches if isinstance(p, Circle)]
+    assert len(circles) == 3
+    assert {t.get_text() for t in ax.texts} >= {str(cfg.f_max)}  # each idle drone's fuel
+    # Drone 1 on a refuel trip to the station.
+    env.task_packet[0, 1] = env.task_dest[0, 1] = station
+    env.delivered[0, 1] = False
+    env.cell[0, 1] = station - 1 if station - 1 != env.cell[0, 0] else station + 1
+    render.draw_delivery(ax, env, title="", continuous=True)
+    assert not [p for p in ax.patches if type(p).__name__ == "PathPatch"]
+    assert "F" in [t.get_text() for t in ax.texts if t.get_position() != (0, 0)]
+    badges = [
+        p
+        for p in ax.patches
+        if isinstance(p, Circle) and p.get_facecolor()[:3] == to_rgb(render.FUEL_COLOR)
+    ]
+    assert len(badges) == 1
+    render.draw_delivery(ax, env, title="")  # the episode view: delivered drones are stars
+    assert len([p for p in ax.patches if type(p).__name__ == "PathPatch"]) >= 2

@@ -309,24 +309,46 @@ class QDispatcher:
 @dataclass
 class GADispatcher:
     """Dispatcher by the paper's GA with a noise-free fitness (``assign.ga.evolve_on_values``)
-    on the exact values ``hungarian_myopic`` uses. The (idle drones x waiting packets) matrix is
-    padded square with "stay idle" / "keep waiting" entries worth 0; a pair the GA makes is
-    handed out only when its task is worth > 0 and the packet is not on the drone's cell, so a
-    permutation's fitness is the sum of its pairs' values clipped at 0."""
+    on the exact values ``hungarian_myopic`` uses. The GA searches among the candidate packets
+    (``candidate_packets``: each idle drone's k best, which holds every optimal assignment), in
+    a (drones x candidates) matrix padded square with "stay idle" / "keep waiting" entries worth
+    0; a pair the GA makes is handed out only when its task is worth > 0 and the packet is not
+    on the drone's cell, so a permutation's fitness is the sum of its pairs' values clipped at
+    0."""
 
     config: GAConfig = field(default_factory=GAConfig)
 
     def __call__(self, idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
         values = tables.task_values(idle_cells, idle_fuel, packet_cells, dest_cells)
         allowed = _not_own_cell(idle_cells, packet_cells) & (values > 0)
+        if not allowed.any():  # nothing worth handing out: no search needed
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        values = np.where(allowed, values, 0.0)
+        candidates = candidate_packets(values, allowed)
+        values, allowed = values[:, candidates], allowed[:, candidates]
         k, m = values.shape
         square = np.zeros((max(k, m), max(k, m)))
-        square[:k, :m] = np.where(allowed, values, 0.0)
+        square[:k, :m] = values
         packet = evolve_on_values(square, self.config).perm[:k]
         drone = np.arange(k)[packet < m]
         packet = packet[packet < m]
         keep = allowed[drone, packet]
-        return drone[keep].astype(np.int64), packet[keep].astype(np.int64)
+        return drone[keep].astype(np.int64), candidates[packet[keep]].astype(np.int64)
+
+
+def candidate_packets(values: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """Sorted indices of the packets among each drone's k best allowed ones ((k, m) matrices,
+    k drones): an assignment of maximum total value (each drone to at most one packet, or
+    none) needs no other. If drone i held a packet outside its k best, one of those k is free
+    (the other k - 1 drones hold at most k - 1 packets) and worth at least as much to i. So a
+    search over these (at most k^2) packets keeps the optimum, however many packets wait."""
+    k, m = values.shape
+    if m <= k:
+        return np.arange(m)
+    scored = np.where(allowed, values, -np.inf)
+    best = np.argpartition(-scored, k - 1, axis=1)[:, :k]
+    keep = np.isfinite(np.take_along_axis(scored, best, axis=1))
+    return np.unique(best[keep])
 
 
 DISPATCHERS = {

@@ -54,10 +54,11 @@ from dronelib.common.checks import check_float, check_int
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.solve.single_drone import SingleDroneModel
 
-STRANDED = -100.0
-"""Default value of a drone stranded off a station: ``-r_deliver / (1 - gamma)`` at the study's
-``gamma = 0.99``, the most a drone could ever earn (one delivery every step, for ever), so that no
-delivery is worth the risk of losing the drone."""
+STRANDED = -10.0
+"""Default value of a drone stranded off a station: the cost notebook 07's declared protocol
+chose among ``study.scaling.STRANDED_SPACE`` on 10x10 (``models/07_stranded_tuning.json``). A
+larger cost refuses more tasks and loses fewer drones; no cost avoids every loss, since nearly
+every task carries some least risk (``least_risk``)."""
 
 
 def trip_values(model: SingleDroneModel, stations, arrival=None) -> tuple[np.ndarray, np.ndarray]:
