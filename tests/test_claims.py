@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from dronelib.common.stats import mean_ci95
-from dronelib.study import claims, per, scaling, tuning
 from dronelib.solve.fuel_aware import STRANDED
+from dronelib.study import claims, per, scaling, tuning
 from dronelib.study.claims import Verdict
 from dronelib.study.correction import corrected_ratio_at, other_bases, triple
 from dronelib.study.rendezvous import HAND_SET_02
