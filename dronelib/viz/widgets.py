@@ -408,7 +408,8 @@ def dispatch_explorer(
         "seed": W.IntText(seed, description="seed", style=style),
         "play": W.Play(value=0, min=0, max=0, interval=300, description="play"),
         "step": W.IntSlider(0, min=0, max=0, description="step", style=style),
-        "image": W.Image(format="png"),
+        # A fixed width: JupyterLab stretches an image to the cell, taller than the screen.
+        "image": W.Image(format="png", layout=W.Layout(width="540px")),
         "status": W.HTML(),
     }
     c["rate"].continuous_update = False
