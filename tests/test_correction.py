@@ -592,6 +592,6 @@ def test_the_tuning_record_chooses_the_coefficient_and_the_margin_by_the_mean_ov
     assert len(record["trials"]) == len(DELTA_L2_SPACE) * len(MARGIN_SPACE)
     best = next(t for t in record["trials"] if t["settings"] == record["chosen"])
     assert best["score"] == pytest.approx(0.015)
-    assert best["by_base"]["5x5_n3 dqn"] == pytest.approx([0.03, 0.03])
+    assert best["by_base"]["dqn"] == pytest.approx([0.03, 0.03])
     with pytest.raises(ValueError, match="no tuning run"):
         tuning_record(protocol, configs, rows[:-1])

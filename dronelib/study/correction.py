@@ -68,8 +68,6 @@ DELTA_L2_SPACE = (0.0, 0.1, 1.0, 10.0, 100.0)
 MARGIN_SPACE = (0.0, 0.01, 0.03, 0.1)
 """The trust-region margins the tuning sweep scores (``learn.correction.TrustRegionPolicy``;
 0: the plain greedy policy)."""
-TUNING_TASKS = ("5x5_n3", "10x10_n5")
-"""The tasks of every tuning trial: 5x5 with 3 drones, 10x10 with 5 drones."""
 PAPER_UPDATES = {3: 2e6, 5: 3.5e7}
 """The paper's Bellman updates to convergence on 10x10 (C6: < 2e6 with 3 drones; C7: about
 3.5e7 with 5)."""
@@ -237,25 +235,6 @@ def small_correction(sizes: CorrectionSizes, n_agents: int, delta_l2: float, **d
     )
 
 
-def five_drone_correction(sizes: CorrectionSizes, delta_l2: float) -> CorrectionConfig:
-    """The 10x10 correction of 5 drones at the profile's ``sizes`` (Fig. 12b's second panel)."""
-    # The paper widened the network for 5 drones (64x256x64 to 256x1024x2048).
-    dqn = _dqn(
-        CORRECTION_DQN,
-        sizes.five_env_steps,
-        sizes.large_eval_every // 2,
-        batch_size=128,
-        hidden=(512, 512),
-    )
-    return CorrectionConfig(
-        map="delivery_10x10",
-        n_agents=5,
-        dqn=dqn,
-        eval_tasks=sizes.large_eval_tasks,
-        delta_l2=delta_l2,
-    )
-
-
 def settings(
     sizes: CorrectionSizes, out_dir, base_dir, delta_l2: float, margin: float = 0.0
 ) -> list[Setting]:
@@ -296,7 +275,15 @@ def settings(
         dqn=_dqn(JOINT_DQN, sizes.large_env_steps, every, **paper),
         **large,
     )
-    five = five_drone_correction(sizes, delta_l2).with_(**policy)
+    # The paper widened the network for 5 drones (64x256x64 to 256x1024x2048).
+    five = CorrectionConfig(
+        n_agents=5,
+        dqn=_dqn(
+            CORRECTION_DQN, sizes.five_env_steps, every // 2, batch_size=128, hidden=(512, 512)
+        ),
+        **large,
+        **policy,
+    )
     for kind in ("dqn", "ppo", "exact"):
         out.append(_with_base("10x10_n3", "3 drones", "fig12b", three, files, "10x10", kind))
     out.append(
@@ -307,53 +294,36 @@ def settings(
     return out
 
 
-def tuning_settings(sizes: CorrectionSizes, out_dir, base_dir) -> list[CorrectionRunConfig]:
-    """The tuning runs, for each coefficient of ``DELTA_L2_SPACE`` (run on
-    ``sizes.tuning_seeds``): 5x5 with 3 drones and 10x10 with 5 drones (``TUNING_TASKS``), each
-    on the DQN and the exact base; each run's final network is also scored at every margin of
-    ``MARGIN_SPACE``."""
-    files = _base_files(out_dir, base_dir)
-    tasks = {
-        "5x5_n3": lambda l2: small_correction(sizes, 3, l2),
-        "10x10_n5": lambda l2: five_drone_correction(sizes, l2),
-    }
+def tuning_settings(sizes: CorrectionSizes, out_dir) -> list[CorrectionRunConfig]:
+    """The tuning runs: 5x5 with 3 drones on the DQN and the exact base, for each coefficient
+    of ``DELTA_L2_SPACE`` (run on ``sizes.tuning_seeds``); each run's final network is also
+    scored at every margin of ``MARGIN_SPACE``."""
+    files = _base_files(out_dir, out_dir)
     return [
         CorrectionRunConfig(
-            tasks[task](l2).with_(margins=MARGIN_SPACE),
-            files.get((task.split("_")[0], kind)),
+            small_correction(sizes, 3, l2).with_(margins=MARGIN_SPACE),
+            files.get(("5x5", kind)),
             kind,
         )
         for l2 in DELTA_L2_SPACE
-        for task in TUNING_TASKS
         for kind in ("dqn", "exact")
     ]
-
-
-def tuning_task(run: CorrectionRunConfig) -> str:
-    """A tuning run's task and base, as its tuning record's ``by_base`` names it
-    (``"10x10_n5 exact"``)."""
-    size = "10x10" if run.correction.map == "delivery_10x10" else "5x5"
-    return f"{size}_n{run.correction.n_agents} {run.base_kind}"
 
 
 def tuning_protocol(sizes: CorrectionSizes, tuning_seeds, seeds) -> TuningProtocol:
     """The declared search for the L2 coefficient and the trust-region margin: every pair of
     ``DELTA_L2_SPACE`` x ``MARGIN_SPACE``; a trial's score on a tuning seed is its paired gain
     over the decomposition (final minus step 0, on the same tasks and draws), averaged over the
-    DQN and the exact base on each of ``TUNING_TASKS``; the best mean over the tuning seeds
-    wins, the earlier trial (the smaller coefficient, then the smaller margin) on a tie."""
+    DQN and the exact base; the best mean over the tuning seeds wins, the earlier trial (the
+    smaller coefficient, then the smaller margin) on a tie."""
     return TuningProtocol(
         claim="delta_l2",
         space={"delta_l2": DELTA_L2_SPACE, "margin": MARGIN_SPACE},
         budget=(
-            f"{sizes.small_env_steps:,} env steps of a 5x5 3-drone correction and "
-            f"{sizes.five_env_steps:,} of a 10x10 5-drone one, per base and tuning seed; each "
-            "margin scores the same final network"
+            f"{sizes.small_env_steps:,} env steps of a 5x5 3-drone correction per base and "
+            "tuning seed; each margin scores the same final network"
         ),
-        metric=(
-            "paired gain over the decomposition, mean over the DQN and the exact base on the "
-            "5x5 3-drone and the 10x10 5-drone task"
-        ),
+        metric="paired gain over the decomposition, mean of the DQN and the exact base",
         tuning_seeds=tuple(tuning_seeds),
         seeds=tuple(seeds),
     )
@@ -372,15 +342,15 @@ def tuning_record(protocol: TuningProtocol, configs: list[CorrectionRunConfig], 
     """The tuning record of ``protocol`` (``study.tuning``; ``metrics.tuning.delta_l2``) from
     ``run_sweep(configs, protocol.tuning_seeds, run_any)``'s rows, each run scored at every
     margin of the space; each trial also keeps ``by_base``, its paired gain per base and seed."""
-    gains: dict = {}  # (delta_l2, margin, task and base) -> {seed: gain}
+    gains: dict = {}  # (delta_l2, margin, base) -> {seed: gain}
     for row in rows:
         run = configs[row["config_index"]]
         log = row["log"]
         for margin in protocol.space["margin"]:
-            key = (run.correction.delta_l2, margin, tuning_task(run))
+            key = (run.correction.delta_l2, margin, run.base_kind)
             gain = log[-1][margin_key(margin)] - log[0]["ratio_to_optimum"]
             gains.setdefault(key, {})[int(row["seed"])] = float(gain)
-    kinds = list(dict.fromkeys(tuning_task(run) for run in configs))
+    kinds = sorted({run.base_kind for run in configs})
     by_trial = []
     for trial in protocol.trials():
         by_base = {}

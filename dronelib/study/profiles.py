@@ -288,7 +288,7 @@ PROFILES = {
     "04_correction": {
         "full": CorrectionSizes(
             n_seeds=3,
-            tuning_seeds=(102, 103),
+            tuning_seeds=(100, 101),
             base_env_steps=1_000_000,
             base_eval_every=100_000,
             base_eval_tasks=300,
