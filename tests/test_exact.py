@@ -257,6 +257,18 @@ def test_rendezvous_env_follows_the_table():
 TINY = "...\n.#F\n..."
 
 
+def landing(rows, c, f, nxt, f_max):
+    """Fuel and move-and-refuel reward after a move from (c, f) lands on ``nxt`` (eq. 19):
+    -0.04 per move, +0.05 when a station raises the fuel left after the move."""
+    f2 = f - (nxt != c)
+    r = -0.04
+    if rows[nxt[1]][nxt[0]] == "F":
+        if f2 < f_max:
+            r += 0.05
+        f2 = f_max
+    return f2, r
+
+
 def brute_single_drone(text, f_max, horizon, gamma, p_act, packet, dest):
     """Backward induction with explicit loops over (cell, fuel, picked); returns V_0 and Q_t.
 
@@ -277,12 +289,7 @@ def brute_single_drone(text, f_max, horizon, gamma, p_act, packet, dest):
             for a in (1, 2, 3, 4):
                 total = 0.0
                 for p, nxt in outcomes(c[0], c[1], a, p_act, rows):
-                    f2 = f - (nxt != c)
-                    r = -0.04
-                    if rows[nxt[1]][nxt[0]] == "F":
-                        if f2 < f_max:
-                            r += 0.05
-                        f2 = f_max
+                    f2, r = landing(rows, c, f, nxt, f_max)
                     if ph == 0 and nxt == packet:
                         r += 0.1
                         cont = V[(nxt, f2, 1)]

@@ -7,7 +7,7 @@ from itertools import product
 
 import numpy as np
 import pytest
-from test_exact import STEP, free_cells, outcomes, read
+from test_exact import STEP, free_cells, landing, outcomes, read
 
 from dronelib.assign.dispatch import (
     DELIVERED,
@@ -30,15 +30,18 @@ TINY = "...\n.#F\n..."
 WIDE = "F....\n.#...\n....."
 
 
-def _landing(rows, c, f, nxt, f_max):
-    """Fuel and refuel reward after a move from (c, f) lands on ``nxt`` (eq. 19)."""
-    f2 = f - (nxt != c)
-    r = -0.04
-    if rows[nxt[1]][nxt[0]] == "F":
-        if f2 < f_max:
-            r += 0.05
-        f2 = f_max
-    return f2, r
+def best_move(rows, c, f, p_act, f_max, landed):
+    """max over the four moves from (c, f) of the expected reward plus continuation, where
+    ``landed(nxt, f2)`` gives a landing's extra reward and continuation value."""
+    best = -np.inf
+    for a in (1, 2, 3, 4):
+        total = 0.0
+        for p, nxt in outcomes(c[0], c[1], a, p_act, rows):
+            f2, r = landing(rows, c, f, nxt, f_max)
+            extra, cont = landed(nxt, f2)
+            total += p * (r + extra + cont)
+        best = max(best, total)
+    return best
 
 
 def brute_trips(text, f_max, horizon, gamma, p_act, stranded, arrival):
@@ -55,15 +58,11 @@ def brute_trips(text, f_max, horizon, gamma, p_act, stranded, arrival):
                 if f == 0:
                     new[(c, f)] = stranded
                     continue
-                best = -np.inf
-                for a in (1, 2, 3, 4):
-                    total = 0.0
-                    for p, nxt in outcomes(c[0], c[1], a, p_act, rows):
-                        f2, r = _landing(rows, c, f, nxt, f_max)
-                        cont = worth if nxt == s else gamma * V[(nxt, f2)]
-                        total += p * (r + cont)
-                    best = max(best, total)
-                new[(c, f)] = best
+
+                def landed(nxt, f2, V=V, s=s, worth=worth):
+                    return 0.0, worth if nxt == s else gamma * V[(nxt, f2)]
+
+                new[(c, f)] = best_move(rows, c, f, p_act, f_max, landed)
             V = new
         for f in range(f_max + 1):
             V[(s, f)] = worth
@@ -84,22 +83,15 @@ def brute_fuel_aware_task(text, f_max, horizon, gamma, p_act, stranded, ready, p
             if f == 0:
                 new[(c, f, ph)] = stranded
                 continue
-            best = -np.inf
-            for a in (1, 2, 3, 4):
-                total = 0.0
-                for p, nxt in outcomes(c[0], c[1], a, p_act, rows):
-                    f2, r = _landing(rows, c, f, nxt, f_max)
-                    if ph == 0 and nxt == packet:
-                        r += 0.1
-                        cont = gamma * V[(nxt, f2, 1)]
-                    elif ph == 1 and nxt == dest:
-                        r += 1.0
-                        cont = gamma * ready[(nxt, f2)]
-                    else:
-                        cont = gamma * V[(nxt, f2, ph)]
-                    total += p * (r + cont)
-                best = max(best, total)
-            new[(c, f, ph)] = best
+
+            def landed(nxt, f2, V=V, ph=ph):
+                if ph == 0 and nxt == packet:
+                    return 0.1, gamma * V[(nxt, f2, 1)]
+                if ph == 1 and nxt == dest:
+                    return 1.0, gamma * ready[(nxt, f2)]
+                return 0.0, gamma * V[(nxt, f2, ph)]
+
+            new[(c, f, ph)] = best_move(rows, c, f, p_act, f_max, landed)
         V = new
     return V
 

@@ -359,6 +359,26 @@ DISPATCHERS = {
 """The dispatchers ``simulate`` knows by name."""
 
 
+def resolve_dispatcher(dispatch):
+    """``dispatch`` itself, or the dispatcher ``DISPATCHERS`` names so; ValueError otherwise."""
+    if isinstance(dispatch, str):
+        if dispatch not in DISPATCHERS:
+            raise ValueError(f"dispatch must be one of {sorted(DISPATCHERS)}, got {dispatch!r}")
+        dispatch = DISPATCHERS[dispatch]
+    if not callable(dispatch):
+        raise ValueError(f"dispatch must be a callable or a name, got {dispatch!r}")
+    return dispatch
+
+
+def tables_key(dispatch):
+    """Which values a dispatcher reads: None for the paper's task MDP, its stranded cost for a
+    fuel-aware one (a dispatcher with a ``model(config)``); equal keys can share one
+    ``ExactTables``."""
+    return (
+        getattr(dispatch, "stranded", None) if callable(getattr(dispatch, "model", None)) else None
+    )
+
+
 def tables_for(config: DeliveryConfig, dispatch) -> ExactTables:
     """Empty ``ExactTables`` of ``config`` (``shared_cells`` on) for ``dispatch``: fuel-aware for
     a dispatcher with a ``model(config)`` (``FuelAwareDispatcher``), the paper's task MDP
@@ -489,12 +509,7 @@ def simulate(
     rate = check_float("rate", rate, 0.0, float("inf"))
     every = check_int("every", every, 1)
     check_bool("record", record)
-    if isinstance(dispatch, str):
-        if dispatch not in DISPATCHERS:
-            raise ValueError(f"dispatch must be one of {sorted(DISPATCHERS)}, got {dispatch!r}")
-        dispatch = DISPATCHERS[dispatch]
-    if not callable(dispatch):
-        raise ValueError(f"dispatch must be a callable or a name, got {dispatch!r}")
+    dispatch = resolve_dispatcher(dispatch)
     if tables is None:
         tables = tables_for(config, dispatch)
     if policy is None:

@@ -41,7 +41,13 @@ from pathlib import Path
 import numpy as np
 
 from dronelib.assign.baselines import greedy_nearest_assignment
-from dronelib.assign.dispatch import DISPATCHERS, FuelAwareDispatcher, simulate, tables_for
+from dronelib.assign.dispatch import (
+    FuelAwareDispatcher,
+    resolve_dispatcher,
+    simulate,
+    tables_for,
+    tables_key,
+)
 from dronelib.assign.ga import GAConfig, evolve, evolve_on_values
 from dronelib.assign.scenario import Scenario
 from dronelib.assign.values import policy_value_matrix, q_value_matrix
@@ -357,14 +363,6 @@ def _filled_tables(config: DeliveryConfig, dispatch, expected_arrivals: float):
     return tables
 
 
-def _table_key(dispatch):
-    """Which ``ExactTables`` a dispatcher reads: None (the paper's task MDP) or its stranded
-    cost (fuel-aware)."""
-    return (
-        getattr(dispatch, "stranded", None) if callable(getattr(dispatch, "model", None)) else None
-    )
-
-
 def continuous_rows(
     config: DeliveryConfig,
     rates,
@@ -388,14 +386,11 @@ def continuous_rows(
     dispatcher sees the same arrivals at a rate (one seed per rate); the dispatchers that read
     the same values share one ``ExactTables`` cache (``_filled_tables``).
     """
-    resolved = {
-        name: (DISPATCHERS[d] if isinstance(d, str) and d in DISPATCHERS else d, policy)
-        for name, (d, policy) in dispatchers.items()
-    }
+    resolved = {name: (resolve_dispatcher(d), policy) for name, (d, policy) in dispatchers.items()}
     expected = sum(rates) * steps * episodes
     tables = {}
     for dispatch, _ in resolved.values():
-        key = _table_key(dispatch)
+        key = tables_key(dispatch)
         if key not in tables:
             tables[key] = _filled_tables(config, dispatch, expected)
     bounds = {rate: 100.0 * throughput_upper_bound(config, config.n_agents, rate) for rate in rates}
@@ -412,7 +407,7 @@ def continuous_rows(
             dispatch=dispatch,
             policy=policy,
             seed=[int(seed), int(round(1000 * rate))],
-            tables=tables[_table_key(dispatch)],
+            tables=tables[tables_key(dispatch)],
         )
         row = {
             "rate": float(rate),

@@ -394,7 +394,13 @@ def dispatch_explorer(
     packets as in ``draw_delivery(continuous=True)``, with their fuel; idle drones are pale,
     drones on a refuel trip wear an "F" badge. ``dispatchers``: {label: dispatcher or name}
     (default: every one in ``DISPATCHERS``); the arrival rate and the seed draw a new run."""
-    from dronelib.assign.dispatch import DISPATCHERS, simulate, tables_for
+    from dronelib.assign.dispatch import (
+        DISPATCHERS,
+        resolve_dispatcher,
+        simulate,
+        tables_for,
+        tables_key,
+    )
 
     base = DeliveryConfig("delivery_10x10", n_agents=10) if config is None else config
     base = base.with_(shared_cells=True)
@@ -414,10 +420,7 @@ def dispatch_explorer(
     }
     c["rate"].continuous_update = False
     W.jslink((c["play"], "value"), (c["step"], "value"))
-    dispatchers = {
-        label: DISPATCHERS[d] if isinstance(d, str) and d in DISPATCHERS else d
-        for label, d in dispatchers.items()
-    }
+    dispatchers = {label: resolve_dispatcher(d) for label, d in dispatchers.items()}
     tables = {}  # one per kind of value (myopic, fuel-aware), shared by every run
     run = {}
 
@@ -451,8 +454,7 @@ def dispatch_explorer(
 
     def new_run(_=None):
         dispatch = dispatchers[c["dispatcher"].value]
-        fuel_aware = callable(getattr(dispatch, "model", None))
-        key = getattr(dispatch, "stranded", None) if fuel_aware else None
+        key = tables_key(dispatch)
         if key not in tables:
             tables[key] = tables_for(base, dispatch)
         result = simulate(
