@@ -52,7 +52,7 @@ import numpy as np
 
 from dronelib.common.checks import check_float, check_int
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.solve.single_drone import SingleDroneModel, _task_cells
+from dronelib.solve.single_drone import SingleDroneModel, task_cells
 
 STRANDED = -10.0
 """Default value of a drone stranded off a station: the cost notebook 07's declared protocol
@@ -161,7 +161,7 @@ def least_service_steps(config: DeliveryConfig, packets, destinations) -> np.nda
     then the fewest moves from the packet with full fuel to the delivery point, refuelling where
     needed (a breadth-first search over (fuel, cell) with every move going its intended way);
     ``inf`` where no sequence of moves delivers."""
-    packets, dests = _task_cells(packets, destinations, config.grid)
+    packets, dests = task_cells(packets, destinations, config.grid)
     distinct, inverse = np.unique(packets, return_inverse=True)
     steps = _fuel_feasible_steps(config, distinct)  # (P, C)
     return 1.0 + steps[inverse.reshape(-1), dests]

@@ -65,7 +65,7 @@ class SingleAgentSolution:
         return self.values[:, int(self.config.start_carrying), self.config.f_max]
 
 
-def _task_cells(packets, destinations, grid: GridMap) -> tuple[np.ndarray, np.ndarray]:
+def task_cells(packets, destinations, grid: GridMap) -> tuple[np.ndarray, np.ndarray]:
     """Tasks as 1-D int64 flat cells, checked: free cells, a packet apart from its delivery."""
     packets = grid.check_flat("packets", np.atleast_1d(np.asarray(packets)))
     dests = grid.check_flat("destinations", np.atleast_1d(np.asarray(destinations)))
@@ -165,7 +165,7 @@ class SingleDroneModel:
         tasks given as flat cells ``packets[k]``, ``destinations[k]``. ``on_start(q0, q1)``,
         if given, sees the (F, C, 4, K) move values of both phases at t = 0, in task order."""
         cfg = self.config
-        packets, dests = _task_cells(packets, destinations, cfg.grid)
+        packets, dests = task_cells(packets, destinations, cfg.grid)
         unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
         policy = None
         if with_policy:
@@ -208,7 +208,7 @@ class SingleDroneModel:
         probability 1/4 while flying: ``dronelib.env.rollout.RandomPolicy``), the floor of a
         normalized score."""
         cfg = self.config
-        packets, dests = _task_cells(packets, destinations, cfg.grid)
+        packets, dests = task_cells(packets, destinations, cfg.grid)
         unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
 
         def mean(t, q0, q1):
@@ -222,7 +222,7 @@ class SingleDroneModel:
         (K, T, 2, F+1, C) actions) on tasks given as flat cells; ``on_start`` as in
         ``optimal``."""
         cfg = self.config
-        packets, dests = _task_cells(packets, destinations, cfg.grid)
+        packets, dests = task_cells(packets, destinations, cfg.grid)
         table = np.asarray(table)
         f1, n_cells, k = cfg.f_max + 1, cfg.grid.n_cells, len(packets)
         timed = table.ndim == 5
