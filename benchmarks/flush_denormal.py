@@ -12,9 +12,8 @@ Prints:
   the wall time, how many Adam moments ended subnormal, and whether the final weights and log
   rows (but wall_s) are bit-identical.
 
-Run: ``python benchmarks/flush_denormal.py [--elements N] [--hidden H] [--steps N]``. On
-2026-12-18 (a day this 2-core machine ran 3-4x slower than usual) the Adam step on 172,000
-floats took 0.29 ms normal, 7.1 ms subnormal and 0.35 ms flushed.
+Run: ``python benchmarks/flush_denormal.py [--elements N] [--hidden H] [--steps N]``.
+Measured figures: ``docs/performance.md``.
 """
 
 from __future__ import annotations
@@ -25,6 +24,7 @@ import functools
 import time
 
 import torch
+from torch.optim.adam import adam
 
 from dronelib.env.tabular import Rendezvous
 from dronelib.learn import dqn
@@ -40,13 +40,15 @@ def adam_ms(elements: int, moment: float, repeats: int = 200) -> float:
     step = torch.tensor(1000.0)
     start = time.perf_counter()
     for _ in range(repeats):
-        torch._fused_adam_(
+        step.fill_(1000.0)  # adam counts the step itself
+        adam(
             [param],
             [grad],
             [exp_avg],
             [exp_avg_sq],
             [],
             [step],
+            fused=True,
             amsgrad=False,
             lr=1e-3,
             beta1=0.9,
@@ -54,8 +56,6 @@ def adam_ms(elements: int, moment: float, repeats: int = 200) -> float:
             weight_decay=0.0,
             eps=1e-8,
             maximize=False,
-            grad_scale=None,
-            found_inf=None,
         )
     return (time.perf_counter() - start) / repeats * 1e3
 

@@ -76,7 +76,7 @@ def loss_and_grads(
     # d total / d loss_r = 1: each run gets its own loss's gradient.
     grads = torch.autograd.grad(loss.sum(), leaves)
     with torch.no_grad():  # clip_grad_norm_'s norm of all the gradients together
-        bound = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+        bound = torch.nn.utils.get_total_norm(grads, foreach=True)
     return [*grads, loss.detach(), q.detach(), bound]
 
 

@@ -88,6 +88,7 @@ from collections.abc import Callable, Collection, Sequence
 
 import numpy as np
 import torch
+from torch.optim.adam import adam
 from tqdm.auto import tqdm
 
 from dronelib.common.checks import check_type
@@ -302,15 +303,15 @@ class _Stack:
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.online]
         self.grad = [torch.zeros_like(p) for p in self.online]
         self.moments = (self.exp_avg, self.exp_avg_sq)
-        # float32, as torch's; one tensor so that a round counts its steps in one op, and
-        # row r's view is the step tensor run r's kernel calls read.
+        # float32, as torch's; one tensor so that a round counts its steps in one op (each
+        # Adam call reads a copy: _adam_plan).
         self.steps = torch.zeros(len(members), device=device)
         self.step = list(self.steps)
-        # Adam's tensors in _fused_adam_'s argument order. The kernel runs a vector loop over
-        # a tensor's elements and a scalar loop over the last numel % vector-width ones, and
-        # the two round differently: a run's slice of a stacked tensor goes through the same
-        # loops as the run's own tensor only if its numel is a multiple of the vector width
-        # (ALIGN covers AVX-512's 16 floats and every narrower width). Runs in step (one lr,
+        # Adam's tensors in torch.optim.adam.adam's argument order. The kernel runs a vector
+        # loop over a tensor's elements and a scalar loop over the last numel % vector-width
+        # ones, and the two round differently: a run's slice of a stacked tensor goes through
+        # the same loops as the run's own tensor only if its numel is a multiple of the vector
+        # width (ALIGN covers AVX-512's 16 floats and every narrower width). Runs in step (one lr,
         # one step count) in neighbouring rows share a call on their rows of those tensors;
         # the other tensors (the output bias: n_actions values) go per run.
         self.state = (self.online, self.grad, self.exp_avg, self.exp_avg_sq)
@@ -659,7 +660,7 @@ class _Stack:
 
     def _adam_args(self, start: int, stop: int) -> tuple[tuple[list, ...], list]:
         """Rows [start, stop)'s (params, grads, exp_avgs, exp_avg_sqs, steps) for one
-        _fused_adam_ call: each aligned tensor's rows as one slice (the runs are in step,
+        fused Adam call: each aligned tensor's rows as one slice (the runs are in step,
         so row ``start``'s step count is theirs), each other tensor per run; and the aligned
         tensors' (position in the lists, tensor index)."""
         lists: tuple[list, ...] = ([], [], [], [], [])
@@ -671,7 +672,7 @@ class _Stack:
                     slots.append((len(lists[0]), i))
                 for out, tensors in zip(lists[:4], self.state, strict=True):
                     out.append(tensors[i][run])
-                lists[4].append(self.step[start if aligned else run])
+                lists[4].append(start if aligned else run)  # the row whose step count it reads
         return lists, slots
 
     def _adam_plan(self, active: list[int], taken: list[int]) -> list[tuple]:
@@ -701,7 +702,12 @@ class _Stack:
                     for out, arg in zip(lists, args, strict=True):
                         out += arg
                     start = r
-            plan.append((lr, lists, ranges))
+            # torch.optim.adam.adam counts each tensor's step itself (+1 per entry), so each
+            # entry gets its own step tensor, refilled from its row's count before the call.
+            step_rows = torch.tensor(lists[4], dtype=torch.long, device=self.device)
+            step_buf = torch.zeros(len(lists[4]), device=self.device)
+            lists = (*lists[:4], list(step_buf.unbind()))
+            plan.append((lr, lists, ranges, step_rows, step_buf))
         return plan
 
     def _adam(self, active: list[int], sources: dict[int, tuple[int, list]]) -> None:
@@ -719,12 +725,14 @@ class _Stack:
                 self.adam_plans.clear()
             plan = self.adam_plans[key] = self._adam_plan(active, taken)
         with torch.no_grad():
+            for *_, step_rows, step_buf in plan:  # the counts before this step
+                torch.index_select(self.steps, 0, step_rows, out=step_buf)
             where = self._where(active)
             if isinstance(where, slice):
                 self.steps[where] += 1
             else:
                 self.steps.index_add_(0, where, torch.ones(len(active), device=self.device))
-            for lr, lists, ranges in plan:
+            for lr, lists, ranges, *_ in plan:
                 grads = lists[1]
                 for start, stop, group, slots in ranges:
                     source = sources.get(group)
@@ -737,13 +745,14 @@ class _Stack:
                         if given[i] is not None:
                             grads[pos] = given[i][start - first : stop - first]
                 # What torch.optim.Adam(fused=True).step() calls, with the same arguments.
-                torch._fused_adam_(
+                adam(
                     lists[0],
                     grads,
                     lists[2],
                     lists[3],
                     [],
                     lists[4],
+                    fused=True,
                     amsgrad=False,
                     lr=lr,
                     beta1=ADAM_BETAS[0],
@@ -751,8 +760,6 @@ class _Stack:
                     weight_decay=0.0,
                     eps=ADAM_EPS,
                     maximize=False,
-                    grad_scale=None,
-                    found_inf=None,
                 )
 
     # --------------------------------------------------------------------- results
