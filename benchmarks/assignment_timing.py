@@ -7,17 +7,19 @@ Three parts (paper Figs. 16-17, claim C11; the paper reports 5.74 min for its 10
    tasks plus the GA's search; the quality is the exact expected return of the GA's assignment
    when the network flies it, as a fraction of the best assignment for this network (Hungarian
    on its exact values) and of the exact optimum. Also the Hungarian alternatives' times:
-   on the exact values (exact solve + assignment) and on the network's own ``max_a Q(s0, a)``.
+   on the exact values (exact solve + assignment) and on the critic's values of the policy
+   (``models/ppo_seed0_critic.pt``, ``learn.critic``).
 2. **GA with the exact policy** (``TaskExactPolicy``, solved once per scenario and not counted):
    what the GA reaches when the frozen policy is optimal, against as-given, random and greedy.
 3. **Inference**: the latency of one joint decision (encode, forward pass, mask, argmax) of
    the network for 10 drones (one episode) and 1000 drones (100 episodes of 10, one batch).
 
 Writes ``ga_10_agents_s``, ``ga_10_agents_fraction_of_optimum``, ``hungarian_10_agents_s``,
-``hungarian_q_10_agents_s``, ``inference_10_agents_ms``, ``inference_1000_agents_ms`` and an
+``hungarian_value_10_agents_s``, ``inference_10_agents_ms``, ``inference_1000_agents_ms`` and an
 ``assignment_timing`` block into ``results/benchmarks.json``.
 
-Run: ``python benchmarks/assignment_timing.py [--scenarios 10] [--seed 0] [--model PATH]``
+Run: ``python benchmarks/assignment_timing.py [--scenarios 10] [--seed 0] [--model PATH]
+[--critic PATH]``
 """
 
 from __future__ import annotations
@@ -39,13 +41,13 @@ from dronelib.assign.baselines import (
 )
 from dronelib.assign.ga import GAConfig, evolve
 from dronelib.assign.scenario import exact_policy_for, flat_cells, random_scenarios
-from dronelib.assign.values import policy_value_matrix, q_value_matrix
+from dronelib.assign.values import critic_value_matrix, policy_value_matrix
 from dronelib.common.io import update_json
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.learn.policy import greedy_table_policy, load_q_network
 from dronelib.solve.exact import assignment_value, optimal_assignment
 from dronelib.study.assignment import decision_latency_ms
-from dronelib.study.drone_policy import ppo_model_path
+from dronelib.study.drone_policy import critic_model_path, ppo_model_path
 
 N_AGENTS = 10
 MAP = "delivery_10x10"
@@ -135,7 +137,7 @@ def _print(rows: list[dict], ga: GAConfig) -> None:
 
 
 def measure_learned(
-    q_network, obs: str, scenarios: int = 10, seed: int = 0, ga: GAConfig | None = None
+    q_network, critic, obs: str, scenarios: int = 10, seed: int = 0, ga: GAConfig | None = None
 ) -> dict:
     """The GA with the learned network (tabulation + search, timed) and the Hungarian
     alternatives, over ``scenarios`` random 10-drone scenarios; quality by exact values."""
@@ -151,10 +153,10 @@ def measure_learned(
         table_s = time.perf_counter() - t0
         result = evolve(scenario, table, replace(ga, seed=ga.seed + k), cfg)
         t0 = time.perf_counter()
-        q_perm = optimal_assignment(
-            q_value_matrix(q_network, cfg, *scenario.flat(cfg.grid.width), obs)
+        value_perm = optimal_assignment(
+            critic_value_matrix(critic, cfg, *scenario.flat(cfg.grid.width), obs)
         )[0]
-        hungarian_q_s = time.perf_counter() - t0
+        hungarian_value_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         exact_m = exact_values(scenario, cfg)
         exact_perm = optimal_assignment(exact_m)[0]
@@ -170,11 +172,11 @@ def measure_learned(
                 "generations": len(result.history) - 1,
                 "ga": assignment_value(values, result.perm),
                 "as_given": assignment_value(values, as_given(scenario)),
-                "hungarian_q": assignment_value(values, q_perm),
+                "hungarian_value": assignment_value(values, value_perm),
                 "policy_optimal": best,
                 "optimum": optimum,
                 "hungarian_s": hungarian_s,
-                "hungarian_q_s": hungarian_q_s,
+                "hungarian_value_s": hungarian_value_s,
             }
         )
     mean = {key: float(np.mean([r[key] for r in rows])) for key in rows[0]}
@@ -203,16 +205,20 @@ def main() -> None:
     parser.add_argument("--scenarios", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--model", type=Path, default=ppo_model_path(ROOT, 0))
+    parser.add_argument("--critic", type=Path, default=critic_model_path(ROOT, 0))
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "benchmarks.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
     if not args.model.is_file():
         raise SystemExit(f"--model: no drone policy at {args.model} (run notebook 05 first)")
+    if not args.critic.is_file():
+        raise SystemExit(f"--critic: no critic at {args.critic} (run notebook 06 first)")
     q_network, _, meta = load_q_network(args.model)
     obs = meta["obs"]
+    critic = load_q_network(args.critic, "critic file")[0]
 
     exact = measure_exact_policy(args.scenarios, args.seed, verbose=True)
-    learned = measure_learned(q_network, obs, args.scenarios, args.seed)
+    learned = measure_learned(q_network, critic, obs, args.scenarios, args.seed)
     inference = measure_inference(q_network, obs)
     print(
         f"\nlearned policy ({args.model.name}), {args.scenarios} scenarios: GA "
@@ -221,12 +227,13 @@ def main() -> None:
     )
     print(
         f"  expected return: GA {learned['ga']:.3f}, best for this policy "
-        f"{learned['policy_optimal']:.3f}, Hungarian on Q {learned['hungarian_q']:.3f}, "
+        f"{learned['policy_optimal']:.3f}, Hungarian on the critic's values "
+        f"{learned['hungarian_value']:.3f}, "
         f"as given {learned['as_given']:.3f}; exact optimum {learned['optimum']:.3f}"
     )
     print(
         f"  Hungarian on exact values {learned['hungarian_s']:.3f} s (solve + assignment), "
-        f"on Q {1e3 * learned['hungarian_q_s']:.2f} ms"
+        f"on the critic's values {1e3 * learned['hungarian_value_s']:.2f} ms"
     )
     print(
         f"joint decision: 10 drones {inference['inference_10_agents_ms']:.3f} ms, "
@@ -239,7 +246,7 @@ def main() -> None:
             "ga_10_agents_fraction_of_optimum": learned["ga_fraction_of_optimum"],
             "ga_10_agents_fraction_of_policy_optimal": learned["ga_fraction_of_policy_optimal"],
             "hungarian_10_agents_s": learned["hungarian_s"],
-            "hungarian_q_10_agents_s": learned["hungarian_q_s"],
+            "hungarian_value_10_agents_s": learned["hungarian_value_s"],
             **inference,
             "assignment_timing": {
                 "learned_policy": learned,

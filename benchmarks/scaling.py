@@ -1,4 +1,5 @@
-"""Scaling to large fleets: one joint decision for 10,000 drones, Hungarian on Q for 1000, and
+"""Scaling to large fleets: one joint decision for 10,000 drones, Hungarian on the critic's
+values for 1000, and
 the batched env's throughput at 10,000 drones (issue #13, notebook 07).
 
 Three measurements on the 10x10 template with ``shared_cells=True`` (its 90 free cells hold
@@ -9,21 +10,21 @@ only 30 drones on distinct cells), the study's drone network being PPO's actor
    argmax: ``QPolicy.act`` via ``study.assignment.decision_latency_ms``) for 10,000 drones in
    one episode (target <= 30 ms), on ``--threads`` torch threads (default: every core; the key
    ``inference_10000_agents_ms``) and on one (``inference_10000_agents_1_thread_ms``).
-2. **Hungarian on Q, 1000 drones and 1000 packets**: the network's ``max_a Q(s0, a)`` matrix
-   (``assign.values.q_value_matrix``: one batched forward pass over the distinct (start cell,
-   task) pairs) plus ``linear_sum_assignment``; the median over ``--fleets`` random fleets, and
-   its two parts (target <= 2 s).
+2. **Hungarian on the critic's values, 1000 drones and 1000 packets**: the critic's value
+   matrix (``models/ppo_seed0_critic.pt``, ``assign.values.critic_value_matrix``: one batched
+   forward pass over the distinct (start cell, task) pairs) plus ``linear_sum_assignment``; the
+   median over ``--fleets`` random fleets, and its two parts (target <= 2 s).
 3. **Env throughput at 10,000 drones**: agent-steps per second of ``DeliveryEnv`` with random
    valid actions and autoreset, as ``benchmarks/env_throughput.py`` drives it, for batch 1 x
    10,000 drones and batch 100 x 100; the best of ``REPEATS`` timed runs each.
 
 Writes ``inference_10000_agents_ms``, ``inference_10000_agents_1_thread_ms``,
-``hungarian_q_1000_agents_s``,
+``hungarian_value_1000_agents_s``,
 ``env_agent_steps_per_s_10000`` and a ``scaling`` block into ``results/benchmarks.json``
 (read-modify-write: other keys are kept). About half a minute.
 
 Run: ``python benchmarks/scaling.py [--fleets 5] [--seconds 1.5] [--threads N] [--model PATH]
-[--out PATH]``
+[--critic PATH] [--out PATH]``
 """
 
 from __future__ import annotations
@@ -40,13 +41,13 @@ import torch
 # A script beside this one (python benchmarks/scaling.py puts benchmarks/ on the path).
 from env_throughput import REPEATS, bench_core
 
-from dronelib.assign.values import q_value_matrix
+from dronelib.assign.values import critic_value_matrix
 from dronelib.common.io import update_json
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.learn.policy import load_q_network
 from dronelib.solve.exact import optimal_assignment
 from dronelib.study.assignment import decision_latency_ms
-from dronelib.study.drone_policy import ppo_model_path
+from dronelib.study.drone_policy import critic_model_path, ppo_model_path
 from dronelib.study.scaling import draw_fleet
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,16 +65,16 @@ def bench_env(batch_size: int, n_agents: int, seconds: float) -> float:
     return bench_core(batch_size, n_agents, seconds, cfg)
 
 
-def measure_hungarian_q(q_network, obs: str, fleets: int, seed: int) -> dict:
-    """Median seconds (and the parts) of Hungarian on the network's Q for 1000 drones, over
+def measure_hungarian_value(critic, obs: str, fleets: int, seed: int) -> dict:
+    """Median seconds (and the parts) of Hungarian on the critic's values for 1000 drones, over
     ``fleets`` random fleets, after one untimed warm-up fleet."""
     cfg = DeliveryConfig(MAP, n_agents=HUNGARIAN_AGENTS, shared_cells=True)
-    q_value_matrix(q_network, cfg, *draw_fleet(cfg.with_(n_agents=10), [seed, 99]), obs)
+    critic_value_matrix(critic, cfg, *draw_fleet(cfg.with_(n_agents=10), [seed, 99]), obs)
     matrix_s, lap_s, totals = [], [], []
     for k in range(fleets):
         starts, packets, dests = draw_fleet(cfg, [seed, k])
         t0 = time.perf_counter()
-        q = q_value_matrix(q_network, cfg, starts, packets, dests, obs)
+        q = critic_value_matrix(critic, cfg, starts, packets, dests, obs)
         t1 = time.perf_counter()
         optimal_assignment(q)
         t2 = time.perf_counter()
@@ -102,13 +103,17 @@ def main() -> None:
         help="torch threads of the 10,000-drone decision (default: every core; 1 is also timed)",
     )
     parser.add_argument("--model", type=Path, default=ppo_model_path(ROOT, 0))
+    parser.add_argument("--critic", type=Path, default=critic_model_path(ROOT, 0))
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     torch.set_num_threads(1)
     if not args.model.is_file():
         raise SystemExit(f"--model: no drone policy at {args.model} (run notebook 05 first)")
+    if not args.critic.is_file():
+        raise SystemExit(f"--critic: no critic at {args.critic} (run notebook 06 first)")
     q_network, _, meta = load_q_network(args.model)
     obs = meta["obs"]
+    critic = load_q_network(args.critic, "critic file")[0]
 
     cfg = DeliveryConfig(MAP, n_agents=INFERENCE_AGENTS, shared_cells=True)
     # A decision for a whole fleet may use every core of the machine; the one-thread figure is
@@ -127,11 +132,11 @@ def main() -> None:
     torch.set_num_threads(1)
     inference_ms = inference[args.threads]
 
-    hungarian = measure_hungarian_q(q_network, obs, args.fleets, args.seed)
+    hungarian = measure_hungarian_value(critic, obs, args.fleets, args.seed)
     print(
-        f"Hungarian on Q, {HUNGARIAN_AGENTS} drones x {HUNGARIAN_AGENTS} packets: "
-        f"{hungarian['total_s']:.3f} s (Q matrix {hungarian['matrix_s']:.3f} s + assignment "
-        f"{hungarian['lap_s']:.3f} s; median of {args.fleets} fleets; target <= 2 s)"
+        f"Hungarian on the critic's values, {HUNGARIAN_AGENTS} drones x {HUNGARIAN_AGENTS} "
+        f"packets: {hungarian['total_s']:.3f} s (value matrix {hungarian['matrix_s']:.3f} s + "
+        f"assignment {hungarian['lap_s']:.3f} s; median of {args.fleets} fleets; target <= 2 s)"
     )
 
     print(
@@ -153,10 +158,10 @@ def main() -> None:
         {
             "inference_10000_agents_ms": inference_ms,
             "inference_10000_agents_1_thread_ms": inference[1],
-            "hungarian_q_1000_agents_s": hungarian["total_s"],
+            "hungarian_value_1000_agents_s": hungarian["total_s"],
             "env_agent_steps_per_s_10000": best,
             "scaling": {
-                "hungarian_q_1000_agents": hungarian,
+                "hungarian_value_1000_agents": hungarian,
                 "env_10000_agents": env_rows,
                 "inference_repeat": args.repeat,
                 "inference_threads": args.threads,

@@ -6,10 +6,12 @@ the dispatchers built on them (``assign.dispatch``)."""
 
 from __future__ import annotations
 
+import copy
 import itertools
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -22,16 +24,18 @@ from dronelib.assign.baselines import (
 from dronelib.assign.dispatch import (
     ExactTables,
     GADispatcher,
-    QDispatcher,
+    ValueDispatcher,
     hungarian_myopic,
     simulate,
 )
 from dronelib.assign.dispatch import greedy_nearest as greedy_dispatch
 from dronelib.assign.ga import GAConfig, evolve_on_values
 from dronelib.assign.scenario import flat_cells, random_scenarios
-from dronelib.assign.values import policy_value_matrix, q_value_matrix
+from dronelib.assign.values import critic_value_matrix, policy_value_matrix
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.env.encoders import drone_states
+from dronelib.env.encoders import drone_states, encode, obs_size
+from dronelib.learn.dqn import QNetwork
+from dronelib.learn.exact_q import TabularQ
 from dronelib.learn.policy import QPolicy, greedy_start_values
 from dronelib.solve.exact import (
     assignment_value,
@@ -44,6 +48,25 @@ from dronelib.study import scaling
 
 OBS = "relative"
 BASE = DeliveryConfig("delivery_10x10")
+
+
+@pytest.fixture(scope="module")
+def critic():
+    """An untrained critic (one output) on 10x10, relative observation."""
+    torch.manual_seed(1)
+    g = BASE.grid
+    return QNetwork(obs_size(OBS, g.width, g.height, BASE.f_max), 1, (16,)).eval()
+
+
+class ExactValue(torch.nn.Module):
+    """The exact optimal value of one drone's observation (``TabularQ``'s best move)."""
+
+    def __init__(self, config, obs):
+        super().__init__()
+        self.q = TabularQ.optimal(config, obs)
+
+    def forward(self, x):
+        return self.q(x)[:, 1:].max(dim=1, keepdim=True).values
 
 
 def flat_scenario(n: int, seed: int):
@@ -180,26 +203,55 @@ def test_exact_value_matrix_of_distinct_tasks_is_the_per_packet_solve():
     assert np.array_equal(m, per_packet[:, starts].T)
 
 
-def test_q_value_matrix_equals_a_loop_over_pairs(net):
+def test_critic_value_matrix_equals_a_loop_over_pairs(critic):
     cfg = scaling.fleet_config(BASE, 40)
     starts, packets, dests = scaling.draw_fleet(cfg, 1)
-    q = q_value_matrix(net, cfg, starts, packets, dests, OBS)
-    policy = QPolicy(net, cfg.with_(n_agents=1), OBS)
+    values = critic_value_matrix(critic, cfg, starts, packets, dests, OBS)
+    g = cfg.grid
     for i, j in [(0, 0), (3, 17), (39, 2), (12, 12)]:
-        state = drone_states(10, starts[i], cfg.f_max, packets[j], dests[j], False)[None]
-        assert q[i, j] == pytest.approx(float(policy.q_of_states(state)[0, 1:].max()), abs=1e-6)
+        state = drone_states(10, starts[i], cfg.f_max, packets[j], dests[j], False)
+        x = torch.from_numpy(encode(state, OBS, g.width, g.height, cfg.f_max))[None]
+        with torch.no_grad():
+            want = float(critic(x)[0, 0])
+        assert values[i, j] == pytest.approx(want, abs=1e-5)
 
 
-def test_value_matrices_of_a_batch_are_each_scenarios_own(net):
+def test_an_exact_critic_gives_the_exact_matrix_and_the_myopic_hungarian():
+    """The oracle: a critic that *is* the exact optimal value gives Hungarian on exact values,
+    and its dispatcher hands out what ``hungarian_myopic`` does (same values, same rule)."""
+    cfg = DeliveryConfig("delivery_5x5", n_agents=4)
+    critic = ExactValue(cfg, "onehot")
+    scenarios = random_scenarios(cfg, 3, 2)
+    cells = flat_cells(scenarios, cfg.grid.width)
+    assert np.allclose(
+        critic_value_matrix(critic, cfg, *cells, "onehot"),
+        exact_value_matrix(cfg, *cells),
+        atol=1e-5,
+    )
+    tables = ExactTables(cfg.with_(shared_cells=True))
+    rng = np.random.default_rng(0)
+    free = free_flat(cfg)
+    for _ in range(5):
+        idle = rng.choice(free, 3, replace=False)
+        fuel = rng.integers(1, cfg.f_max + 1, 3)
+        packets = rng.choice(free, 4, replace=False)
+        dests = np.array([rng.choice(free[free != p]) for p in packets])
+        got = ValueDispatcher(critic, "onehot")(idle, fuel, packets, dests, tables)
+        want = hungarian_myopic(idle, fuel, packets, dests, tables)
+        values = tables.task_values(idle, fuel, packets, dests)
+        assert values[got].sum() == pytest.approx(values[want].sum(), abs=1e-5)
+
+
+def test_value_matrices_of_a_batch_are_each_scenarios_own(net, critic):
     scenarios = random_scenarios(BASE.with_(n_agents=5), 3, 7)
     starts, packets, dests = flat_cells(scenarios, BASE.grid.width)
     batch = policy_value_matrix(net, BASE, starts, packets, dests, OBS)
-    q_batch = q_value_matrix(net, BASE, starts, packets, dests, OBS)
+    critic_batch = critic_value_matrix(critic, BASE, starts, packets, dests, OBS)
     for s in range(3):
         one = policy_value_matrix(net, BASE, starts[s], packets[s], dests[s], OBS)
         assert np.allclose(batch[s], one) and one.shape == (5, 5)
-        q_one = q_value_matrix(net, BASE, starts[s], packets[s], dests[s], OBS)
-        assert np.allclose(q_batch[s], q_one, atol=1e-6)
+        critic_one = critic_value_matrix(critic, BASE, starts[s], packets[s], dests[s], OBS)
+        assert np.allclose(critic_batch[s], critic_one, atol=1e-6)
         values = greedy_start_values(net, BASE.with_(n_agents=1), packets[s], dests[s], OBS)
         assert np.allclose(one, values[:, starts[s]].T)
 
@@ -221,9 +273,12 @@ def test_noise_free_ga_fitness_is_the_sum_of_the_matrix_entries():
 
 
 # -------------------------------------------------------------------------- dispatchers
-def test_q_dispatcher_never_hands_out_a_packet_on_the_drones_own_cell(net):
+def test_value_dispatcher_never_hands_out_a_packet_on_the_drones_own_cell(net, critic):
     cfg = BASE.with_(n_agents=3)
-    dispatch = QDispatcher(net, OBS)
+    eager = copy.deepcopy(critic)  # every pair worth about 1: the dispatcher hands them out
+    with torch.no_grad():
+        eager.net[-1].bias.fill_(1.0)
+    dispatch = ValueDispatcher(eager, OBS)
     result = simulate(cfg, 2, 30, 0.3, dispatch=dispatch, policy=QPolicy(net, cfg, OBS), seed=0)
     assert result.arrived.sum() > 0 and (result.packet_drone >= 0).any()
     tables = ExactTables(cfg.with_(shared_cells=True))

@@ -36,11 +36,18 @@ def network(obs="onehot", seed=0):
     return QNetwork(obs_size(obs, g.width, g.height, BASE.f_max), 5, (16,)).eval()
 
 
+def critic_network(obs="onehot", seed=1):
+    torch.manual_seed(seed)
+    g = BASE.grid
+    return QNetwork(obs_size(obs, g.width, g.height, BASE.f_max), 1, (16,)).eval()
+
+
 @pytest.fixture(scope="module")
 def three_drones():
     scenarios = random_scenarios(BASE.with_(n_agents=3), 6, seed=4)
     q = network()
-    result = compare_methods(q, BASE, scenarios, GAConfig(seed=1, generations=6), seed=2)
+    ga = GAConfig(seed=1, generations=6)
+    result = compare_methods(q, BASE, scenarios, ga, critic=critic_network(), seed=2)
     return q, scenarios, result
 
 
@@ -79,7 +86,8 @@ def test_methods_are_permutations_and_bounded_by_the_references(three_drones):
 
 def test_compare_methods_is_deterministic(three_drones):
     q, scenarios, result = three_drones
-    again = compare_methods(q, BASE, scenarios, GAConfig(seed=1, generations=6), seed=2)
+    ga = GAConfig(seed=1, generations=6)
+    again = compare_methods(q, BASE, scenarios, ga, critic=critic_network(), seed=2)
     for method in result["perms"]:
         assert np.array_equal(again["perms"][method], result["perms"][method])
 
@@ -118,8 +126,12 @@ def test_expected_returns_match_monte_carlo():
 
 def test_scenario_episodes_flies_every_method():
     scenario = random_scenarios(BASE.with_(n_agents=3), 1, seed=5)[0]
-    out = scenario_episodes(network(), BASE, scenario, GAConfig(generations=2), seed=0)
+    ga = GAConfig(generations=2)
+    out = scenario_episodes(network(), BASE, scenario, ga, seed=0, critic=critic_network())
     assert set(out["methods"]) == {*METHODS, "policy_optimal"}
+    # Without a critic, every method but Hungarian on its values.
+    out = scenario_episodes(network(), BASE, scenario, ga, seed=0)
+    assert set(out["methods"]) == {*METHODS, "policy_optimal"} - {"hungarian_value"}
     for run in out["methods"].values():
         assert len(run["rewards"]) == len(run["states"]) - 1
         assert run["expected"] <= out["optimum"] + 1e-9

@@ -9,14 +9,16 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from dronelib.assign.dispatch import FuelAwareDispatcher, simulate
 from dronelib.assign.ga import common_noise
 from dronelib.assign.ga import simulate as ga_simulate
 from dronelib.assign.scenario import Scenario, exact_policy_for
 from dronelib.env.delivery import DeliveryConfig
+from dronelib.env.encoders import obs_size
 from dronelib.env.spaces import states_per_agent
-from dronelib.learn.dqn import DQNConfig
+from dronelib.learn.dqn import DQNConfig, QNetwork
 from dronelib.learn.policy import save_q_network
 from dronelib.solve.exact import assignment_value, exact_value_matrix, optimal_assignment
 from dronelib.solve.fuel_aware import least_risk, map_tasks, throughput_upper_bound
@@ -30,6 +32,17 @@ BASE = DeliveryConfig("delivery_10x10")
 def model_path(net, tmp_path_factory):
     path = tmp_path_factory.mktemp("models") / "net.pt"
     save_q_network(path, net, BASE, DQNConfig(hidden=(16,)), OBS)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def critic_path(tmp_path_factory):
+    """An untrained critic (one output) saved as ``study.drone_policy`` saves a fitted one."""
+    torch.manual_seed(1)
+    g = BASE.grid
+    critic = QNetwork(obs_size(OBS, g.width, g.height, BASE.f_max), 1, (16,)).eval()
+    path = tmp_path_factory.mktemp("models") / "critic.pt"
+    save_q_network(path, critic, BASE, {"hidden": [16]}, OBS, learner="critic", outputs=1)
     return str(path)
 
 
@@ -62,8 +75,8 @@ def test_training_costs_read_the_results_files_and_say_what_is_missing(tmp_path)
     assert rows["ppo_policy"]["wall_s"] == 3.0 and rows["dqn_policy"]["wall_s"] == 2.0
 
 
-def test_fleet_run_rows_have_every_method_and_the_reference_is_the_best(model_path):
-    config = scaling.FleetConfig(6, model_path, ga_generations=3)
+def test_fleet_run_rows_have_every_method_and_the_reference_is_the_best(model_path, critic_path):
+    config = scaling.FleetConfig(6, model_path, critic_path, ga_generations=3)
     row = scaling.fleet_run(config, 0)
     for method in scaling.METHODS:
         assert row[f"{method}_s"] > 0
@@ -76,10 +89,16 @@ def test_fleet_run_rows_have_every_method_and_the_reference_is_the_best(model_pa
         assert row["policy_optimal_fraction"] is None
     assert row["shared_cells"] is False and row["n_agents"] == 6
     # Shared cells: every method runs, the paper's GA up to ga_max_agents.
-    big = scaling.fleet_configs((40,), model_path, ga_max_agents=30, ga_generations=2)[0]
-    assert "ga" not in big.methods
+    big = scaling.fleet_configs(
+        (40,), model_path, ga_max_agents=30, ga_generations=2, critic=critic_path
+    )[0]
+    assert "ga" not in big.methods and "hungarian_value" in big.methods
+    no_critic = scaling.fleet_configs((40,), model_path, ga_max_agents=30, ga_generations=2)[0]
+    assert "hungarian_value" not in no_critic.methods
     assert scaling.fleet_run(big, 1)["shared_cells"] is True
-    shared = scaling.fleet_run(scaling.FleetConfig(40, model_path, ga_generations=2), 0)
+    shared = scaling.fleet_run(
+        scaling.FleetConfig(40, model_path, critic_path, ga_generations=2), 0
+    )
     assert shared["shared_cells"] is True and shared["ga_generations_run"] <= 2
     assert shared["ga_return"] <= shared["policy_optimal_return"] + 1e-9
     with pytest.raises(ValueError, match="methods must be among"):
@@ -91,7 +110,9 @@ def test_fleet_run_rows_have_every_method_and_the_reference_is_the_best(model_pa
     row = scaling.fleet_run(cheap, 0)
     assert row["hungarian_exact_exact_return"] >= row["greedy_nearest_exact_return"] - 1e-9
     with pytest.raises(ValueError, match="model: "):
-        scaling.fleet_run(scaling.FleetConfig(3, "", methods=("hungarian_q",)), 0)
+        scaling.fleet_run(scaling.FleetConfig(3, "", methods=("hungarian_value",)), 0)
+    with pytest.raises(ValueError, match="critic: "):
+        scaling.fleet_run(scaling.FleetConfig(3, model_path, methods=("hungarian_value",)), 0)
 
 
 def test_fleet_table_groups_by_size_and_method():

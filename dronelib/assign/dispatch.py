@@ -28,7 +28,8 @@ Dispatchers
     Myopic baselines, which never refuel: ``greedy_nearest`` pairs by Manhattan distance;
     ``hungarian_myopic`` maximizes the total exact value of the new tasks in the paper's task
     MDP (nothing counts after a delivery); ``GADispatcher`` searches the same with the paper's
-    GA; ``QDispatcher`` runs Hungarian on a network's own Q estimates. Fuel-aware:
+    GA; ``ValueDispatcher`` runs the same Hungarian on a critic's estimate of the flying
+    policy's values (``learn.critic``). Fuel-aware:
     ``FuelAwareDispatcher`` (``"hungarian_fuel_aware"``) runs Hungarian on the fuel-aware values
     of ``dronelib.solve.fuel_aware`` (serve the task, then get to a station; a stranded drone
     costs ``stranded``) and sends idle drones to refuel where that pays.
@@ -72,9 +73,8 @@ from dronelib.assign.baselines import greedy_nearest_pairs
 from dronelib.assign.ga import GAConfig, evolve_on_values
 from dronelib.common.checks import check_bool, check_float, check_indices, check_int
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import drone_states
 from dronelib.env.moves import NOOP
-from dronelib.learn.policy import QPolicy
+from dronelib.learn.critic import start_states, state_values
 from dronelib.solve.exact import best_pairs
 from dronelib.solve.fuel_aware import STRANDED, FuelAwareModel, map_tasks
 from dronelib.solve.single_drone import SingleDroneModel
@@ -277,33 +277,30 @@ def _not_own_cell(idle_cells, packet_cells) -> np.ndarray:
 
 
 @dataclass
-class QDispatcher:
-    """Dispatcher by Hungarian on a network's ``max_a Q`` of each (idle drone with its fuel,
-    waiting packet) pair, flown by that network (``learn.policy.QPolicy``). Every possible pair
-    is made (no threshold: the network's scale is its own), never the packet on the drone's
-    own cell."""
+class ValueDispatcher:
+    """Dispatcher by Hungarian on a critic's value (``learn.critic``) of each (idle drone with
+    its fuel, waiting packet) pair: what the flying policy is estimated to earn on that task.
+    The same rule as ``hungarian_myopic`` with the estimate in place of the exact value: a
+    drone may stay idle, so no pair the critic values at <= 0 is handed out, and never the
+    packet on the drone's own cell. The drones are flown by the policy the critic values."""
 
-    q_network: torch.nn.Module
+    critic: torch.nn.Module
     obs: str = "relative"
-    _policy: QPolicy | None = field(default=None, repr=False)
 
     def __call__(self, idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
-        cfg = tables.config
-        if self._policy is None:
-            self._policy = QPolicy(self.q_network, cfg.with_(n_agents=1), self.obs)
+        cfg = tables.config.with_(n_agents=1)
         idle_cells = np.asarray(idle_cells, np.int64)
         packet_cells = np.asarray(packet_cells, np.int64)
         k, m = idle_cells.size, packet_cells.size
-        states = drone_states(
-            cfg.grid.width,
+        states = start_states(
+            cfg,
             np.repeat(idle_cells, m),
-            np.repeat(np.asarray(idle_fuel, np.int64), m),
             np.tile(packet_cells, k),
             np.tile(np.asarray(dest_cells, np.int64), k),
-            False,
+            fuel=np.repeat(np.asarray(idle_fuel, np.int64), m),
         )
-        q = self._policy.q_of_states(states)[:, 1:].max(axis=1).reshape(k, m).astype(np.float64)
-        return best_pairs(q, _not_own_cell(idle_cells, packet_cells))
+        values = state_values(self.critic, cfg, self.obs, states).reshape(k, m)
+        return best_pairs(values, _not_own_cell(idle_cells, packet_cells), idle=True)
 
 
 @dataclass

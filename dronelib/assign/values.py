@@ -4,8 +4,9 @@ start cell, with full fuel) is worth carrying packet j.
 - ``solve.exact.exact_value_matrix``: the exact optimum's values;
 - ``policy_value_matrix``: the exact expected return of a network's greedy policy (what the
   assignment is worth when that network flies it);
-- ``q_value_matrix``: the network's own estimate ``max_a Q(s0, a)``, what a planner without
-  rollouts or a model would use.
+- ``critic_value_matrix``: a critic's estimate of the flying policy's value (``learn.critic``),
+  what a planner without rollouts or a model would use. (A policy network's own outputs are
+  not values: an actor's logits only rank moves.)
 
 Each is ``solve.exact.value_matrix`` over the distinct tasks of its (n,) or (B, n) flat cells, so
 a fleet of 1,000 drones costs what its distinct tasks cost, not 10^6 pairs.
@@ -18,8 +19,8 @@ import functools
 import numpy as np
 
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.env.encoders import drone_states
-from dronelib.learn.policy import QPolicy, greedy_start_values
+from dronelib.learn.critic import start_states, state_values
+from dronelib.learn.policy import greedy_start_values
 from dronelib.solve.exact import value_matrix
 
 
@@ -33,26 +34,22 @@ def policy_value_matrix(q_network, config: DeliveryConfig, starts, packets, dest
     return value_matrix(config, starts, packets, dests, values)
 
 
-def q_start_values(
-    q_network, config: DeliveryConfig, packets, dests, cells, obs="onehot", chunk=32768
-):
-    """(K, len(cells)) the network's ``max`` over moves of ``Q(s0, a)`` for each task from each
-    start cell with full fuel (a fresh drone may only move), ``chunk`` states a forward pass."""
+def critic_start_values(
+    critic, config: DeliveryConfig, packets, dests, cells, obs="relative", chunk=32768
+) -> np.ndarray:
+    """(K, len(cells)) the critic's value (``learn.critic``) of each task from each start cell
+    with full fuel, ``chunk`` states a forward pass."""
     packets, dests = np.asarray(packets, np.int64), np.asarray(dests, np.int64)
     cells = np.asarray(cells, np.int64)
+    one = config.with_(n_agents=1)
     c = np.tile(cells, packets.size)
     p, d = np.repeat(packets, cells.size), np.repeat(dests, cells.size)
-    policy = QPolicy(q_network, config.with_(n_agents=1), obs)
-    q = np.empty(c.size, np.float64)
-    for lo in range(0, c.size, chunk):
-        part = slice(lo, lo + chunk)
-        states = drone_states(config.grid.width, c[part], config.f_max, p[part], d[part], False)
-        q[part] = policy.q_of_states(states)[:, 1:].max(axis=1)
-    return q.reshape(packets.size, cells.size)
+    states = start_states(one, c, p, d)
+    return state_values(critic, one, obs, states, chunk).reshape(packets.size, cells.size)
 
 
-def q_value_matrix(q_network, config: DeliveryConfig, starts, packets, dests, obs="onehot"):
-    """(..., n, n) the network's own estimate ``max_a Q(s0, a)`` for drone i starting out with
-    packet j (``q_start_values`` over the distinct tasks and start cells)."""
-    values = functools.partial(q_start_values, q_network, config, obs=obs)
+def critic_value_matrix(critic, config: DeliveryConfig, starts, packets, dests, obs="relative"):
+    """(..., n, n) the critic's estimate of the flying policy's value, drone i starting out with
+    packet j (``critic_start_values`` over the distinct tasks and start cells)."""
+    values = functools.partial(critic_start_values, critic, config, obs=obs)
     return value_matrix(config, starts, packets, dests, values)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from dataclasses import asdict, fields
 from pathlib import Path
 
@@ -40,6 +41,8 @@ from dronelib.learn.tasks import RendezvousTask, joint_action_digits, joint_acti
 from dronelib.solve.single_drone import SingleDroneModel
 from dronelib.solve.table_policy import TablePolicy, distinct_tasks, task_keys
 from dronelib.solve.value_iteration import evaluate_policy
+
+log = logging.getLogger(__name__)
 
 
 def _device(module: nn.Module) -> torch.device:
@@ -284,20 +287,33 @@ def config_hash(payload: dict) -> str:
 
 
 def save_q_network(
-    path, q_network: nn.Module, delivery: DeliveryConfig, dqn_config, obs="onehot", **extra
+    path,
+    q_network: nn.Module,
+    delivery: DeliveryConfig,
+    dqn_config,
+    obs="onehot",
+    critic: nn.Module | None = None,
+    **extra,
 ):
     """Save a single-drone network with what rebuilds it: its DQNConfig (as a dict), the
     delivery problem it was trained on, the observation kind, ``extra`` (JSON-able notes) and
-    ``config_hash`` of the two configs. Returns the metadata written."""
+    ``config_hash`` of the two configs. ``critic``: a value network kept beside it (a PPO
+    run's, read back by ``load_critic``). Returns the metadata written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     dqn = asdict(dqn_config) if not isinstance(dqn_config, dict) else dict(dqn_config)
     meta = {"dqn_config": dqn, "delivery": _delivery_fields(delivery), "obs": obs, **extra}
     meta["config_hash"] = network_hash(dqn, delivery)
-    state = {k: v.detach().cpu() for k, v in q_network.state_dict().items()}
+    saved = {"meta": meta, "state_dict": _cpu_state(q_network)}
+    if critic is not None:
+        saved["critic_state_dict"] = _cpu_state(critic)
     # Atomic: a reader (another notebook, a parallel test) sees the old file or the new one.
-    atomic_write(path, lambda f: torch.save({"meta": meta, "state_dict": state}, f), binary=True)
+    atomic_write(path, lambda f: torch.save(saved, f), binary=True)
     return meta
+
+
+def _cpu_state(module: nn.Module) -> dict:
+    return {k: v.detach().cpu() for k, v in module.state_dict().items()}
 
 
 def learner_of(meta: dict) -> str:
@@ -338,9 +354,36 @@ def load_q_network(
         delivery = DeliveryConfig(**meta["delivery"])
         g = delivery.grid
         obs_dim = obs_size(meta["obs"], g.width, g.height, delivery.f_max)
-        net = QNetwork(obs_dim, N_ACTIONS, tuple(meta["dqn_config"]["hidden"]))
+        hidden = tuple(meta["dqn_config"]["hidden"])
+        net = QNetwork(obs_dim, int(meta.get("outputs", N_ACTIONS)), hidden)
         net.load_state_dict(saved["state_dict"])
     except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as error:
         reason = f"its contents do not rebuild the network ({type(error).__name__}: {error})"
         raise CorruptFileError(path, what, reason, **kw) from error
     return net.eval(), delivery, meta
+
+
+def load_critic(path, what: str = "PPO actor file") -> nn.Module | None:
+    """The critic a ``save_q_network(..., critic=...)`` file keeps beside its network (eval
+    mode), or None when it keeps none (a file saved before PPO runs kept theirs: a warning
+    says so). A file whose critic does not rebuild raises ``CorruptFileError``."""
+    path = Path(path)
+    saved = load_torch(path, what, keys=("meta", "state_dict"))
+    if "critic_state_dict" not in saved:
+        log.warning(
+            "%s holds no critic (saved before PPO runs kept theirs): only its actor loads; "
+            "fit one to the frozen actor with dronelib.learn.critic.fit_critic",
+            path,
+        )
+        return None
+    try:
+        meta = saved["meta"]
+        delivery = DeliveryConfig(**meta["delivery"])
+        g = delivery.grid
+        obs_dim = obs_size(meta["obs"], g.width, g.height, delivery.f_max)
+        critic = QNetwork(obs_dim, 1, tuple(meta["dqn_config"]["hidden"]))
+        critic.load_state_dict(saved["critic_state_dict"])
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as error:
+        reason = f"its critic does not rebuild ({type(error).__name__}: {error})"
+        raise CorruptFileError(path, what, reason) from error
+    return critic.eval()

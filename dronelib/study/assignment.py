@@ -9,8 +9,9 @@ scored on that exact expectation (no rollout noise):
 - the policy's values ``[s, i, j]``: the exact expected return of the learned greedy policy
   when drone i of scenario s carries packet j (``assign.values.policy_value_matrix``);
 - the exact values: the same under the exact optimal policy (``solve.exact.exact_value_matrix``);
-- the Q estimates: the network's own ``max_a Q(s0, a)``, what a planner without rollouts or a
-  model would use (``assign.values.q_value_matrix``).
+- the critic's values: an estimate of the policy's values by its critic (``learn.critic``),
+  what a planner without rollouts or a model would use (``assign.values.critic_value_matrix``).
+  The actor's own outputs are logits, which only rank moves, so they value nothing.
 
 The GA itself searches with its fitness of K rollouts (paper 5.5), on a tabulated copy of the
 greedy policy (``learn.policy.greedy_table_policy``, the same actions as the network, looked up).
@@ -31,19 +32,20 @@ from dronelib.assign.scenario import (
     flat_cells,
     scenario_config,
 )
-from dronelib.assign.values import policy_value_matrix, q_value_matrix
+from dronelib.assign.values import critic_value_matrix, policy_value_matrix
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.rollout import rollout
+from dronelib.learn.critic import critic_tracking
 from dronelib.learn.policy import QPolicy, greedy_table_policy
 from dronelib.solve.exact import assignment_value, exact_value_matrix, optimal_assignment
 
-METHODS = ("as_given", "random", "greedy_nearest", "hungarian_q", "ga", "exact_assignment")
+METHODS = ("as_given", "random", "greedy_nearest", "hungarian_value", "ga", "exact_assignment")
 LABELS = {
     "as_given": "as given",
     "random": "random",
     "greedy_nearest": "greedy nearest",
-    "hungarian_q": "Hungarian on Q",
+    "hungarian_value": "Hungarian on the critic's values",
     "ga": "GA",
     "exact_assignment": "exact assignment",
     "policy_optimal": "best for this policy",
@@ -56,6 +58,7 @@ def compare_methods(
     config: DeliveryConfig,
     scenarios: list[Scenario],
     ga_config: GAConfig,
+    critic=None,
     seed: int = 0,
     obs: str = "onehot",
     progress=None,
@@ -76,7 +79,9 @@ def compare_methods(
     starts, packets, dests = flat_cells(scenarios, cfg.grid.width)
     exact_m = exact_value_matrix(cfg, starts, packets, dests)
     policy_m = policy_value_matrix(q_network, cfg, starts, packets, dests, obs)
-    q_m = q_value_matrix(q_network, cfg, starts, packets, dests, obs)
+    critic_m = None
+    if critic is not None:
+        critic_m = critic_value_matrix(critic, cfg, starts, packets, dests, obs)
     table = greedy_table_policy(q_network, cfg, packets, dests, obs)
     loop = progress(scenarios, desc=f"GA, {n} drones") if progress else scenarios
     ga_results = [evolve(s, table, ga_config, cfg) for s in loop]
@@ -89,11 +94,12 @@ def compare_methods(
         "as_given": np.tile(np.arange(n), (len(scenarios), 1)),
         "random": np.stack([rng.permutation(n) for _ in scenarios]),
         "greedy_nearest": np.stack([assignment.greedy_nearest(s, cfg) for s in scenarios]),
-        "hungarian_q": optimal_assignment(q_m)[0],
         "ga": np.stack([r.perm for r in ga_results]),
         "exact_assignment": optimal_assignment(exact_m)[0],
         "policy_optimal": optimal_assignment(policy_m)[0],
     }
+    if critic_m is not None:
+        perms["hungarian_value"] = optimal_assignment(critic_m)[0]
     if ga_exact:
         perms["ga_exact_policy"] = np.stack([r.perm for r in ga_exact])
     returns = {k: assignment_value(policy_m, p) for k, p in perms.items()}
@@ -106,6 +112,9 @@ def compare_methods(
         "optimum": optimum,
         "ga": ga_results,
         "ga_wall_s": np.array([r.wall_s for r in ga_results]),
+        "critic_tracking": None
+        if critic_m is None
+        else critic_tracking(critic_m.reshape(-1), policy_m.reshape(-1)),
     }
 
 
@@ -174,16 +183,26 @@ def counts_at(env: DeliveryEnv, states: list[dict], t: int) -> tuple[np.ndarray,
 
 
 def scenario_episodes(
-    q_network, config: DeliveryConfig, scenario: Scenario, ga_config: GAConfig, seed, obs="onehot"
+    q_network,
+    config: DeliveryConfig,
+    scenario: Scenario,
+    ga_config: GAConfig,
+    seed,
+    obs="onehot",
+    critic=None,
 ) -> dict:
-    """One scenario under every method's assignment, flown by the network with the same seed
-    (the widget of notebook 06). Returns ``methods`` (method -> ``perm``, ``env``, ``states``,
-    ``rewards`` (t,), ``expected`` (exact expected return of that assignment under the policy))
-    and ``optimum`` (the exact optimum)."""
-    result = compare_methods(q_network, config, [scenario], ga_config, seed=seed, obs=obs)
+    """One scenario under every method's assignment (``hungarian_value`` only with a
+    ``critic``), flown by the network with the same seed (the widget of notebook 06).
+
+    Returns ``methods`` (method -> ``perm``, ``env``, ``states``, ``rewards`` (t,),
+    ``expected`` (exact expected return of that assignment under the policy)) and ``optimum``
+    (the exact optimum)."""
+    result = compare_methods(
+        q_network, config, [scenario], ga_config, critic=critic, seed=seed, obs=obs
+    )
     policy = QPolicy(q_network, scenario_config(config, scenario.n), obs)
     methods = {}
-    for method in (*METHODS, "policy_optimal"):
+    for method in (m for m in (*METHODS, "policy_optimal") if m in result["perms"]):
         perm = result["perms"][method][:1]
         env = assigned_env(config, [scenario], perm, seed)
         recorded = rollout(env, policy, record=True)

@@ -28,11 +28,18 @@ import torch
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.learn.bench import BenchConfig, BenchTargets, exact_targets, fit_exact
+from dronelib.learn.critic import (
+    TRACKING_SEED_OFFSET,
+    CriticConfig,
+    fit_critic,
+    tracking_report,
+)
 from dronelib.learn.curriculum import EVAL_SEED
 from dronelib.learn.diagnostics import exact_scorer
 from dronelib.learn.policy import (
     check_learner,
     greedy_table,
+    load_critic,
     load_q_network,
     network_hash,
     save_q_network,
@@ -40,9 +47,10 @@ from dronelib.learn.policy import (
 from dronelib.learn.ppo import PPOConfig, train_ppo
 from dronelib.solve.analysis import regret_report
 from dronelib.solve.single_drone import SingleDroneModel
-from dronelib.study.profiles import ppo_config, sizes
+from dronelib.study.profiles import critic_config, ppo_config, sizes
 
 FORMAT = "dronelib.ppo/1"
+CRITIC_FORMAT = "dronelib.critic/1"
 log = logging.getLogger(__name__)
 
 
@@ -55,6 +63,8 @@ class PPORun:
     log: list[dict]
     wall_s: float
     loaded: bool
+    critic: torch.nn.Module | None = None
+    """PPO's own critic (the value of its sampling policy), None in a file saved without it."""
 
 
 def load_or_train_ppo(
@@ -69,7 +79,8 @@ def load_or_train_ppo(
         actor, _, meta = load_q_network(path)
         check_learner(path, meta, "ppo", "PPO actor file")
         if meta["config_hash"] == wanted:
-            return PPORun(config, actor, meta["log"], float(meta["train_wall_s"]), True)
+            critic = load_critic(path)
+            return PPORun(config, actor, meta["log"], float(meta["train_wall_s"]), True, critic)
         log.warning("%s holds another run's network: training it again and replacing it", path)
     result = train_ppo(config, delivery, eval_fn=scorer, progress=progress)
     save_q_network(
@@ -78,12 +89,77 @@ def load_or_train_ppo(
         delivery,
         asdict(config),
         config.obs,
+        critic=result.critic,
         format=FORMAT,
         learner="ppo",
         train_wall_s=result.wall_s,
         log=result.log,
     )
-    return PPORun(config, result.actor, result.log, result.wall_s, False)
+    return PPORun(config, result.actor, result.log, result.wall_s, False, result.critic)
+
+
+@dataclass
+class CriticRun:
+    """The drone policy's critic as the study uses it (``learn.critic.fit_critic``)."""
+
+    config: CriticConfig
+    critic: torch.nn.Module
+    log: list[dict]
+    """``fit_critic``'s rows; the last one's ``corr`` and ``rmse`` track the policy's exact
+    values on held-out tasks."""
+    wall_s: float
+    loaded: bool
+
+
+def load_or_fit_critic(
+    run: PPORun, config: CriticConfig, path, delivery: DeliveryConfig | None = None, progress=False
+) -> CriticRun:
+    """The critic of ``run``'s greedy actor saved in ``path`` when its hash is this fit's (of
+    ``config`` and the actor's run); else fitted and saved there. A file of another kind stops
+    with ``CorruptFileError`` and is left as it is."""
+    delivery = DeliveryConfig() if delivery is None else delivery.with_(n_agents=1)
+    path = Path(path)
+    fit = {**asdict(config), "actor_hash": network_hash(run.config, delivery)}
+    if path.exists():
+        critic, _, meta = load_q_network(path, "critic file")
+        check_learner(path, meta, "critic", "critic file")
+        if meta["config_hash"] == network_hash(fit, delivery):
+            return CriticRun(config, critic, meta["log"], float(meta["fit_wall_s"]), True)
+        log.warning("%s holds another fit's critic: fitting it again and replacing it", path)
+    result = fit_critic(run.actor, delivery, run.config.obs, config, progress=progress)
+    save_q_network(
+        path,
+        result.critic,
+        delivery,
+        fit,
+        run.config.obs,
+        format=CRITIC_FORMAT,
+        learner="critic",
+        outputs=1,
+        fit_wall_s=result.wall_s,
+        log=result.log,
+    )
+    return CriticRun(config, result.critic, result.log, result.wall_s, False)
+
+
+def critic_model_path(out_dir, seed: int) -> Path:
+    """Where the critic of PPO seed ``seed`` is kept:
+    ``<out_dir>/models/ppo_seed<seed>_critic.pt``."""
+    return Path(out_dir).resolve() / "models" / f"ppo_seed{int(seed)}_critic.pt"
+
+
+def critic_tracking_report(actor, critic, delivery, obs: str, config: CriticConfig) -> dict:
+    """``learn.critic.tracking_report`` on the fit's held-out tasks (``config.eval_tasks`` of
+    seed ``config.seed + TRACKING_SEED_OFFSET``)."""
+    seed = config.seed + TRACKING_SEED_OFFSET
+    return tracking_report(actor, critic, delivery, obs, config.eval_tasks, seed)
+
+
+def study_critic(profile: str, out_dir, run: PPORun, seed: int = 0, progress=False) -> CriticRun:
+    """The critic of the study's drone policy ``run`` (PPO seed ``seed``): ``critic_config``
+    of the ``profile``, kept at ``critic_model_path(out_dir, seed)``."""
+    path = critic_model_path(out_dir, seed)
+    return load_or_fit_critic(run, critic_config(profile), path, progress=progress)
 
 
 def ppo_model_path(out_dir, seed: int) -> Path:

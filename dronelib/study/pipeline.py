@@ -407,7 +407,11 @@ BENCHMARK_ROWS = {
         "s",
         "{:.3g}",
     ),
-    "hungarian_q_10_agents_s": ("Hungarian on the network's Q, 10 drones", "s", "{:.3g}"),
+    "hungarian_value_10_agents_s": (
+        "Hungarian on the critic's values, 10 drones",
+        "s",
+        "{:.3g}",
+    ),
     "inference_10_agents_ms": ("joint decision, 10 drones", "ms", "{:.3g}"),
     "inference_1000_agents_ms": ("joint decision, 1000 drones", "ms", "{:.3g}"),
     "inference_10000_agents_ms": (
@@ -420,8 +424,8 @@ BENCHMARK_ROWS = {
         "ms",
         "{:.3g}",
     ),
-    "hungarian_q_1000_agents_s": (
-        "Hungarian on the network's Q, 1000 drones, value matrix included (target 2)",
+    "hungarian_value_1000_agents_s": (
+        "Hungarian on the critic's values, 1000 drones, value matrix included (target 2)",
         "s",
         "{:.3g}",
     ),
@@ -575,7 +579,7 @@ def render_policy(results_dir) -> str:
 SCALING_START, SCALING_END = "<!-- scaling:start -->", "<!-- scaling:end -->"
 SCALING_METHODS = {
     "greedy_nearest": "greedy nearest",
-    "hungarian_q": "Hungarian on Q",
+    "hungarian_value": "Hungarian on the critic's values",
     "hungarian_exact": "Hungarian on exact values",
     "ga": "GA (paper)",
     "ga_noise_free": "GA, noise-free fitness",

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from dronelib.assign.ga import GAConfig
 from dronelib.common.checks import check_int
 from dronelib.learn.bench import BenchConfig
+from dronelib.learn.critic import CriticConfig
 from dronelib.learn.curriculum import STUDY_DQN, CurriculumConfig
 from dronelib.learn.ppo import PPOConfig
 
@@ -127,6 +128,12 @@ class CurriculumSizes(Sizes):
     """Tasks whose exact Q* the bench fits."""
     bench_eval_tasks: int
     """Held-out tasks that score each bench fit exactly."""
+    critic_train_tasks: int
+    """Tasks whose exact values of the drone policy its critic is fitted to (``critic_config``)."""
+    critic_steps: int
+    """Gradient steps of the critic's fit."""
+    critic_eval_tasks: int
+    """Held-out tasks the critic is tracked on."""
 
 
 @dataclass(frozen=True)
@@ -263,6 +270,9 @@ PROFILES = {
             bench_long_steps=40_000,
             bench_train_tasks=2_000,
             bench_eval_tasks=300,
+            critic_train_tasks=2_000,
+            critic_steps=10_000,
+            critic_eval_tasks=1_000,
         ),
         "smoke": CurriculumSizes(
             n_seeds=2,
@@ -283,6 +293,9 @@ PROFILES = {
             bench_long_steps=200,
             bench_train_tasks=50,
             bench_eval_tasks=30,
+            critic_train_tasks=50,
+            critic_steps=200,
+            critic_eval_tasks=30,
         ),
     },
     "04_correction": {
@@ -400,6 +413,18 @@ def ppo_config(profile: str, seed: int = 0) -> PPOConfig:
         num_steps=size.ppo_num_steps,
         minibatch_size=size.ppo_minibatch,
         threads=2 if profile == "full" else 1,
+    )
+
+
+def critic_config(profile: str) -> CriticConfig:
+    """The critic of the drone policy (``learn.critic``: fitted to the frozen greedy actor's
+    exact values) at the ``profile``'s sizes of notebook 05."""
+    size = sizes("05_curriculum", profile)
+    return CriticConfig(
+        train_tasks=size.critic_train_tasks,
+        gradient_steps=size.critic_steps,
+        eval_tasks=size.critic_eval_tasks,
+        eval_every=max(1, size.critic_steps // 4),
     )
 
 

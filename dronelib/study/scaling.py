@@ -50,7 +50,7 @@ from dronelib.assign.dispatch import (
 )
 from dronelib.assign.ga import GAConfig, evolve, evolve_on_values
 from dronelib.assign.scenario import Scenario
-from dronelib.assign.values import policy_value_matrix, q_value_matrix
+from dronelib.assign.values import critic_value_matrix, policy_value_matrix
 from dronelib.common.checks import check_int
 from dronelib.common.io import CorruptFileError, read_json
 from dronelib.common.stats import mean_ci95
@@ -82,7 +82,7 @@ TRAINING_RUNS = {
 
 METHODS = (
     "greedy_nearest",
-    "hungarian_q",
+    "hungarian_value",
     "hungarian_exact",
     "policy_optimal",
     "ga",
@@ -91,7 +91,7 @@ METHODS = (
 """The assignment methods of the fleet-size sweep."""
 LABELS = {
     "greedy_nearest": "greedy nearest",
-    "hungarian_q": "Hungarian on Q",
+    "hungarian_value": "Hungarian on the critic's values",
     "hungarian_exact": "Hungarian on exact values",
     "policy_optimal": "Hungarian on the policy's exact values",
     "ga": "GA (paper, K rollouts)",
@@ -202,6 +202,9 @@ class FleetConfig:
     """Drones (and packets) in the fleet."""
     model: str
     """Path of the drone network (``load_q_network``)."""
+    critic: str = ""
+    """Path of the drone network's critic (``study.drone_policy.load_or_fit_critic``'s file),
+    which ``hungarian_value`` reads."""
     map: str = "delivery_10x10"
     methods: tuple = METHODS
     """Methods to run (``METHODS``)."""
@@ -258,11 +261,14 @@ def fleet_run(config: FleetConfig, seed: int) -> dict:
         perms["greedy_nearest"], out["greedy_nearest_s"] = _timed(
             greedy_nearest_assignment, cfg.grid, starts, packets
         )
-    if "hungarian_q" in methods:
+    if "hungarian_value" in methods:
+        if not config.critic:
+            raise ValueError("critic: hungarian_value needs the drone network's critic file")
+        critic = load_q_network(config.critic, "critic file")[0]
         t0 = time.perf_counter()
-        q_m = q_value_matrix(q_network, cfg, starts, packets, dests, obs)
-        perms["hungarian_q"] = optimal_assignment(q_m)[0]
-        out["hungarian_q_s"] = time.perf_counter() - t0
+        critic_m = critic_value_matrix(critic, cfg, starts, packets, dests, obs)
+        perms["hungarian_value"] = optimal_assignment(critic_m)[0]
+        out["hungarian_value_s"] = time.perf_counter() - t0
     if "hungarian_exact" in methods:
         t0 = time.perf_counter()
         exact_m = exact_value_matrix(cfg, starts, packets, dests)[0]
@@ -301,16 +307,25 @@ def fleet_run(config: FleetConfig, seed: int) -> dict:
     return out
 
 
-def fleet_configs(sizes, model, ga_max_agents: int, ga_generations: int, full_max: int = 1000):
+def fleet_configs(
+    sizes, model, ga_max_agents: int, ga_generations: int, full_max: int = 1000, critic=""
+):
     """The sweep's configs: every method up to ``full_max`` drones (the paper's GA up to
-    ``ga_max_agents``), only greedy nearest and no reference above (time only)."""
+    ``ga_max_agents``; ``hungarian_value`` where a ``critic`` file is given), only greedy
+    nearest and no reference above (time only)."""
     out = []
     for n in sizes:
         if n > full_max:
             out.append(FleetConfig(n, str(model), methods=("greedy_nearest",), reference=False))
             continue
-        methods = tuple(m for m in METHODS if m != "ga" or n <= ga_max_agents)
-        out.append(FleetConfig(n, str(model), methods=methods, ga_generations=ga_generations))
+        methods = tuple(
+            m
+            for m in METHODS
+            if (m != "ga" or n <= ga_max_agents) and (m != "hungarian_value" or critic)
+        )
+        out.append(
+            FleetConfig(n, str(model), str(critic), methods=methods, ga_generations=ga_generations)
+        )
     return out
 
 

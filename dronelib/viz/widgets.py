@@ -232,14 +232,21 @@ def gridworld_explorer(
 
 
 def assignment_explorer(
-    q_network, config=None, obs: str = "onehot", n_agents: int = 10, seed: int = 0, ga_config=None
+    q_network,
+    config=None,
+    obs: str = "onehot",
+    n_agents: int = 10,
+    seed: int = 0,
+    ga_config=None,
+    critic=None,
 ) -> W.VBox:
     """Draw a random scenario and step through it under each assignment method (notebook 06).
 
-    Every method's assignment (as given, random, greedy nearest, Hungarian on Q, GA, exact
-    assignment, best for this policy) is flown by the frozen network ``q_network`` with the same
-    slip draws; the status line shows the realised return, the exact expected return of that
-    assignment under the policy, and the exact optimum. "new scenario" moves to the next seed.
+    Every method's assignment (as given, random, greedy nearest, Hungarian on the ``critic``'s
+    values when one is given, GA, exact assignment, best for this policy) is flown by the frozen
+    network ``q_network`` with the same slip draws; the status line shows the realised return,
+    the exact expected return of that assignment under the policy, and the exact optimum.
+    "new scenario" moves to the next seed.
     """
     from dronelib.assign.ga import GAConfig
     from dronelib.assign.scenario import random_scenarios
@@ -255,7 +262,11 @@ def assignment_explorer(
         "seed": W.IntText(seed, description="seed", style=style),
         "new_scenario": W.Button(description="new scenario", icon="refresh"),
         "method": W.Dropdown(
-            options=[(LABELS[key], key) for key in (*METHODS, "policy_optimal")],
+            options=[
+                (LABELS[key], key)
+                for key in (*METHODS, "policy_optimal")
+                if key != "hungarian_value" or critic is not None
+            ],
             value="ga",
             description="assignment",
             style=style,
@@ -291,7 +302,9 @@ def assignment_explorer(
         drawn = random_scenarios(cfg, 1, seed=int(c["seed"].value))[0]
         scenario.clear()
         scenario.update(
-            scenario_episodes(q_network, cfg, drawn, ga_config, int(c["seed"].value), obs)
+            scenario_episodes(
+                q_network, cfg, drawn, ga_config, int(c["seed"].value), obs, critic=critic
+            )
         )
         set_steps()
 
