@@ -12,7 +12,7 @@ import dronelib
 
 PACKAGE = Path(dronelib.__file__).parent
 #: Bottom first; a module may import from its own layer and the layers before it.
-LAYERS = ("common", "env", "solve", "learn", "assign", "study", "viz")
+LAYERS = ("common", "env", "solve", "learn", "assign", "benchmark", "study", "viz")
 
 
 def modules() -> list[Path]:

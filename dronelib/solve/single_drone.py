@@ -217,10 +217,14 @@ class SingleDroneModel:
         values = self._induction(packets, dests, unique_dests, dest_of_task, mean)
         return SingleAgentSolution(cfg, packets, dests, values, None)
 
-    def evaluate(self, packets, destinations, table, on_start=None) -> SingleAgentSolution:
+    def evaluate(
+        self, packets, destinations, table, on_start=None, noop_moves_randomly: bool = False
+    ) -> SingleAgentSolution:
         """The exact values of the policy ``table`` (module docstring: (K, 2, F+1, C) or
         (K, T, 2, F+1, C) actions) on tasks given as flat cells; ``on_start`` as in
-        ``optimal``."""
+        ``optimal``. ``noop_moves_randomly``: a do-nothing (0) where the drone has fuel is
+        allowed and means one of the four moves uniformly at random, as
+        ``DeliveryGymEnv(invalid_action="random")`` replaces that forbidden action."""
         cfg = self.config
         packets, dests = task_cells(packets, destinations, cfg.grid)
         table = np.asarray(table)
@@ -230,7 +234,8 @@ class SingleDroneModel:
         if table.shape != expected:
             raise ValueError(f"table must have shape {expected}, got {table.shape}")
         moves = table[..., 1:, :].astype(np.int64) - 1  # (K, [T,] 2, F, C) move index 0..3
-        if moves.min(initial=0) < 0 or moves.max(initial=0) > 3:
+        lowest = -1 if noop_moves_randomly else 0
+        if moves.min(initial=0) < lowest or moves.max(initial=0) > 3:
             raise ValueError("table must hold moves 1..4 wherever the drone has fuel")
         moves = np.moveaxis(moves, 0, -1)[..., None, :]  # ([T,] 2, F, C, 1, K)
         # The carrying phase: one column per distinct (delivery point, carrying table).
@@ -247,10 +252,13 @@ class SingleDroneModel:
             m0, m1 = (before[t], carry[t]) if timed else (before, carry)
             if t == 0 and on_start is not None:
                 on_start(q0, q1[..., carry_of_task.ravel()])
-            return (
-                np.take_along_axis(q0, m0, axis=2)[:, :, 0],
-                np.take_along_axis(q1, m1, axis=2)[:, :, 0],
-            )
+            return take(q0, m0), take(q1, m1)
+
+        def take(q, m):
+            taken = np.take_along_axis(q, np.maximum(m, 0), axis=2)[:, :, 0]
+            if noop_moves_randomly:  # -1: a do-nothing, replaced by a uniform move
+                taken = np.where(m[:, :, 0] < 0, q.mean(axis=2), taken)
+            return taken
 
         values = self._induction(packets, dests, dests[first], carry_of_task.ravel(), follow)
         return SingleAgentSolution(cfg, packets, dests, values, None)
