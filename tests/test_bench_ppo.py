@@ -89,7 +89,7 @@ def exact_value(actor):
     return {"value": float(greedy_policy_values(actor, CFG5, *TASKS, "relative").mean())}
 
 
-def small_ppo(seed=0):
+def small_ppo(seed=0, **changes):
     config = PPOConfig(
         seed=seed,
         total_env_steps=40_960,
@@ -104,6 +104,7 @@ def small_ppo(seed=0):
         threads=1,
         bf16=False,
     )
+    config = dataclasses.replace(config, **changes)
     return train_ppo(config, CFG5, eval_fn=exact_value, progress=False)
 
 
@@ -117,7 +118,21 @@ def test_ppo_learns_and_is_deterministic():
     assert last["value"] <= task_values(CFG5, *TASKS).mean() + 1e-9
 
 
+def test_sparse_input_ppo_is_the_same_learner():
+    """Hot slots and an embedding sum in place of the dense code: the same networks at the
+    start (the same init, the same outputs up to rounding), and a run that learns as well."""
+    sparse, dense = small_ppo(sparse_input=True), small_ppo()
+    first, last = sparse.log[0], sparse.log[-1]
+    assert first["value"] == pytest.approx(dense.log[0]["value"], abs=1e-6)
+    assert last["value"] > first["value"] + 0.2
+    assert abs(last["value"] - dense.log[-1]["value"]) < 0.1
+
+
 def test_ppo_config_names_bad_fields():
+    with pytest.raises(ValueError, match="sparse_input"):
+        PPOConfig(sparse_input=True, obs="raw")
+    with pytest.raises(ValueError, match="sparse_input"):
+        PPOConfig(sparse_input=1)
     with pytest.raises(ValueError, match="minibatch_size"):
         PPOConfig(num_envs=4, num_steps=4, minibatch_size=32)
     with pytest.raises(ValueError, match="minibatch_size"):

@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 
 from dronelib.common.checks import check_bool, check_float, check_int, check_positive
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import check_obs, encode, obs_size
+from dronelib.env.encoders import SPARSE_KINDS, check_obs, encode, hot_slots, obs_size
 from dronelib.env.moves import N_ACTIONS
 from dronelib.learn.dqn import QNetwork
 
@@ -85,6 +85,12 @@ class PPOConfig:
     bf16: bool = True
     """Run the networks' matrix products in bfloat16 (``torch.autocast``; weights, Adam and
     the losses stay float32): about 2.5x faster updates on CPUs with AMX or AVX512-BF16."""
+    sparse_input: bool = False
+    """Feed both networks the hot slots of their one-hot observation
+    (``encoders.hot_slots``, ``QNetwork.forward_slots``): the first layer sums a few weight
+    columns instead of a dense product with a mostly-zero code. The same function up to float
+    rounding, so a run differs from the dense one in its last bits and then its samples; only
+    for ``obs`` in ``encoders.SPARSE_KINDS``."""
 
     def __post_init__(self):
         for name in "total_env_steps num_envs num_steps epochs eval_every".split():
@@ -93,12 +99,17 @@ class PPOConfig:
         check_int("seed", self.seed, 0)
         check_int("threads", self.threads, 1)
         check_bool("bf16", self.bf16)
+        check_bool("sparse_input", self.sparse_input)
         object.__setattr__(
             self,
             "hidden",
             tuple(check_int(f"hidden[{i}]", h, 1) for i, h in enumerate(self.hidden)),
         )
         check_obs(self.obs)
+        if self.sparse_input and self.obs not in SPARSE_KINDS:
+            raise ValueError(
+                f"sparse_input needs obs in {SPARSE_KINDS} (a one-hot code), got {self.obs!r}"
+            )
         for name in ("lr", "lr_end", "clip", "max_grad_norm"):
             check_positive(name, getattr(self, name))
         for name in ("gamma", "gae_lambda"):
@@ -127,9 +138,16 @@ def _critic(obs_dim: int, hidden: tuple[int, ...]) -> nn.Module:
     return QNetwork(obs_dim, 1, hidden)
 
 
-def masked_logits(actor: nn.Module, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The actor's float32 logits with forbidden actions pushed to ``MASKED_LOGIT``."""
-    return actor(obs).float().masked_fill(~mask, MASKED_LOGIT)
+def masked_logits(
+    actor: nn.Module, obs: torch.Tensor, mask: torch.Tensor, sparse: bool = False
+) -> torch.Tensor:
+    """The actor's float32 logits with forbidden actions pushed to ``MASKED_LOGIT``
+    (``sparse``: ``obs`` holds hot slots, read by ``QNetwork.forward_slots``)."""
+    return _forward(actor, obs, sparse).float().masked_fill(~mask, MASKED_LOGIT)
+
+
+def _forward(net: nn.Module, obs: torch.Tensor, sparse: bool) -> torch.Tensor:
+    return net.forward_slots(obs) if sparse else net(obs)
 
 
 class _Rollout:
@@ -140,10 +158,16 @@ class _Rollout:
         g = delivery.grid
         self.shape = (g.width, g.height, delivery.f_max)
         self.obs_kind = config.obs
+        self.sparse = config.sparse_input
+
+    def encode(self, state: np.ndarray) -> np.ndarray:
+        """The networks' input: the observation code, or its hot slots."""
+        if self.sparse:
+            return hot_slots(state, self.obs_kind, *self.shape)
+        return encode(state, self.obs_kind, *self.shape)
 
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
-        state = self.env.state()[:, 0]
-        return encode(state, self.obs_kind, *self.shape), self.env.action_mask()[:, 0]
+        return self.encode(self.env.state()[:, 0]), self.env.action_mask()[:, 0]
 
     def step(self, actions: np.ndarray):
         """Step every episode; ended ones restart. Returns reward, terminated, truncated and
@@ -151,7 +175,7 @@ class _Rollout:
         reward, terminated, truncated, _ = self.env.step(actions[:, None])
         cut_obs = None
         if truncated.any():
-            cut_obs = encode(self.env.state()[truncated, 0], self.obs_kind, *self.shape)
+            cut_obs = self.encode(self.env.state()[truncated, 0])
         ended = terminated | truncated
         if ended.any():
             self.env.reset(mask=ended, observe=False)
@@ -198,7 +222,9 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
     batch = n * t_len
     iterations = -(-cfg.total_env_steps // batch)
     total = iterations * batch
-    obs_buf = torch.zeros((t_len, n, obs_dim))
+    sparse = cfg.sparse_input
+    width = rollout.encode(np.zeros((1, 7), np.int64)).shape[1]  # obs_dim, or the hot slots
+    obs_buf = torch.zeros((t_len, n, width), dtype=torch.long if sparse else torch.float32)
     mask_buf = torch.zeros((t_len, n, N_ACTIONS), dtype=torch.bool)
     act_buf = torch.zeros((t_len, n), dtype=torch.long)
     logp_buf = torch.zeros((t_len, n))
@@ -251,17 +277,17 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
             for t in range(t_len):
                 obs = torch.from_numpy(obs_np)
                 mask = torch.from_numpy(mask_np)
-                logits = masked_logits(actor, obs, mask)
+                logits = masked_logits(actor, obs, mask, sparse)
                 # Sampling from the softmax with the run's own generator (reproducible).
                 action = torch.multinomial(torch.softmax(logits, 1), 1, generator=torch_gen)[:, 0]
                 obs_buf[t], mask_buf[t], act_buf[t] = obs, mask, action
                 logp_buf[t] = torch.log_softmax(logits, 1).gather(1, action[:, None])[:, 0]
-                val_buf[t] = critic(obs)[:, 0].float()
+                val_buf[t] = _forward(critic, obs, sparse)[:, 0].float()
                 reward, terminated, truncated, cut_obs = rollout.step(action.numpy())
                 reward = torch.from_numpy(reward).float()
                 if cut_obs is not None:
                     # Cut at the horizon, not over: bootstrap from the state it was cut in.
-                    cut_value = critic(torch.from_numpy(cut_obs))[:, 0].float()
+                    cut_value = _forward(critic, torch.from_numpy(cut_obs), sparse)[:, 0].float()
                     reward[torch.from_numpy(truncated)] += cfg.gamma * cut_value
                 rew_buf[t] = reward
                 ended = terminated | truncated
@@ -270,7 +296,7 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
                 finished.extend(episode_return[ended].tolist())
                 episode_return[ended] = 0.0
                 obs_np, mask_np = rollout.observe()
-            next_value = critic(torch.from_numpy(obs_np))[:, 0].float()
+            next_value = _forward(critic, torch.from_numpy(obs_np), sparse)[:, 0].float()
             # GAE: the value after an ended episode is the new episode's, so it is cut.
             adv = torch.zeros((t_len, n))
             last = torch.zeros(n)
@@ -293,8 +319,8 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
             for lo in range(0, batch - cfg.minibatch_size + 1, cfg.minibatch_size):
                 idx = order[lo : lo + cfg.minibatch_size]
                 with autocast:
-                    logits = masked_logits(actor, b_obs[idx], b_mask[idx])
-                    values = critic(b_obs[idx])[:, 0].float()
+                    logits = masked_logits(actor, b_obs[idx], b_mask[idx], sparse)
+                    values = _forward(critic, b_obs[idx], sparse)[:, 0].float()
                 logp_all = torch.log_softmax(logits, 1)
                 logp = logp_all.gather(1, b_act[idx, None])[:, 0]
                 ratio = torch.exp(logp - b_logp[idx])
