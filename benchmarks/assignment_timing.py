@@ -25,6 +25,7 @@ Run: ``python benchmarks/assignment_timing.py [--scenarios 10] [--seed 0] [--mod
 from __future__ import annotations
 
 import argparse
+import datetime
 import os
 import time
 from dataclasses import replace
@@ -253,6 +254,7 @@ def main() -> None:
                 "exact_policy": {k: v for k, v in exact.items() if k != "rows"},
                 "model_hash": meta.get("curriculum_hash"),
                 "nproc": len(os.sched_getaffinity(0)),
+                "date": datetime.date.today().isoformat(),
             },
         },
     )

@@ -894,6 +894,22 @@ def test_results_06_ga(results_dir):
     assert_same(v, recorded["C12"])
 
 
+def test_results_06_and_07_read_the_critic_not_the_logits(results_dir):
+    """Hungarian on the policy's values reads the critic (``hungarian_value``), which tracks the
+    policy's exact values far better than the actor's logits; no logits variant is left."""
+    ga, scaling_run = load(results_dir, "06_ga"), load(results_dir, "07_scaling")
+    critic = ga["metrics"]["critic"]
+    assert critic["critic"]["corr"] > critic["logits"]["corr"]
+    assert critic["critic"]["rmse"] < critic["logits"]["rmse"]
+    for n, row in ga["metrics"]["assignment"].items():
+        assert "hungarian_value" in row and "hungarian_q" not in row, n
+        assert row["hungarian_value"]["return_mean"] <= row["policy_optimal"]["return_mean"] + 1e-9
+    methods = {r["method"] for r in scaling_run["metrics"]["fleet_size"]}
+    assert "hungarian_value" in methods and "hungarian_q" not in methods
+    dispatchers = {r["dispatcher"] for r in scaling_run["metrics"]["continuous_operation"]}
+    assert "hungarian_value" in dispatchers and "hungarian_q" not in dispatchers
+
+
 def test_results_07_continuous_operation(results_dir):
     """Notebook 07's continuous operation: every row has the run's length, the upper bound and
     its fraction, the windows of the run; the fuel-aware dispatchers are named so, and the

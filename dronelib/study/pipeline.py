@@ -396,6 +396,11 @@ BENCHMARK_ROWS = {
     "speedup_vs_sync_vector_env": ("speed-up over SyncVectorEnv", "x", "{:,.0f}"),
     "train_env_steps_per_s": ("DQN training, 10x10", "env steps/s", "{:,.0f}"),
     "train_gradient_steps_per_s": ("DQN training, 10x10", "gradient steps/s", "{:,.0f}"),
+    "ppo_env_steps_per_s": (
+        "PPO training with updates, 10x10 (the drone learner; target 150k)",
+        "env steps/s",
+        "{:,.0f}",
+    ),
     "ga_10_agents_s": ("GA assignment, 10 drones, learned policy", "s", "{:.3g}"),
     "ga_10_agents_fraction_of_optimum": (
         "GA assignment, 10 drones: expected return / exact optimum",
@@ -467,6 +472,8 @@ def render_benchmarks(results_dir) -> str:
         later = [
             f"{name} {part['date']}"
             for name, part in (
+                ("the assignment rows", data.get("assignment_timing")),
+                ("the PPO row", (data.get("ppo_throughput") or {}).get("setup")),
                 ("the scaling rows", data.get("scaling")),
                 ("the lockstep DQN rows", data.get("stacked_dqn_setup")),
             )
