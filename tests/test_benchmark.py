@@ -43,10 +43,12 @@ def test_published_suites_draw_the_published_tasks(name):
     starts, packets, dests = s.tasks()
     assert len(starts) == s.n_tasks and (packets != dests).all()
     assert s.optima().shape == (s.n_tasks,) and (s.optima() >= s.random_values() - 1e-9).all()
-    # The shipped references are the solver's.
-    solved = solve_references(s)
+    # The shipped references are the solver's (on 10x10, on every 25th task: a full solve
+    # takes half a minute).
+    index = slice(None) if s.config.grid.n_cells <= 25 else slice(None, None, 25)
+    solved = solve_references(s, index)
     for key in REFERENCES:
-        assert np.allclose(references(s)[key], solved[key], atol=1e-12), key
+        assert np.allclose(references(s)[key][index], solved[key], atol=1e-12), key
 
 
 def test_the_exact_policy_scores_one_and_the_random_policy_zero():

@@ -122,10 +122,10 @@ REFERENCES = ("optima", "random_values", "optimal_success")
 DATA = Path(__file__).parent / "data"
 
 
-def solve_references(suite: Suite) -> dict[str, np.ndarray]:
+def solve_references(suite: Suite, index=None) -> dict[str, np.ndarray]:
     """The suite's ``REFERENCES``, solved: backward induction over its tasks (a few tens of
-    seconds for 1000 tasks on 10x10)."""
-    starts, packets, dests = suite.tasks()
+    seconds for 1000 tasks on 10x10), or over the tasks ``index`` selects."""
+    starts, packets, dests = (a if index is None else a[index] for a in suite.tasks())
     model = SingleDroneModel.of(suite.config)
     optimal = model.optimal(packets, dests, with_policy=True)
     success = SingleDroneModel.of(success_config(suite.config))
