@@ -35,7 +35,7 @@ from dronelib.assign.values import critic_value_matrix, policy_value_matrix
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import drone_states, encode, obs_size
 from dronelib.learn.dqn import QNetwork
-from dronelib.learn.exact_q import TabularQ
+from dronelib.learn.exact_q import TabularV
 from dronelib.learn.policy import QPolicy, greedy_start_values
 from dronelib.solve.exact import (
     assignment_value,
@@ -56,17 +56,6 @@ def critic():
     torch.manual_seed(1)
     g = BASE.grid
     return QNetwork(obs_size(OBS, g.width, g.height, BASE.f_max), 1, (16,)).eval()
-
-
-class ExactValue(torch.nn.Module):
-    """The exact optimal value of one drone's observation (``TabularQ``'s best move)."""
-
-    def __init__(self, config, obs):
-        super().__init__()
-        self.q = TabularQ.optimal(config, obs)
-
-    def forward(self, x):
-        return self.q(x)[:, 1:].max(dim=1, keepdim=True).values
 
 
 def flat_scenario(n: int, seed: int):
@@ -220,7 +209,7 @@ def test_an_exact_critic_gives_the_exact_matrix_and_the_myopic_hungarian():
     """The oracle: a critic that *is* the exact optimal value gives Hungarian on exact values,
     and its dispatcher hands out what ``hungarian_myopic`` does (same values, same rule)."""
     cfg = DeliveryConfig("delivery_5x5", n_agents=4)
-    critic = ExactValue(cfg, "onehot")
+    critic = TabularV(cfg, "onehot")
     scenarios = random_scenarios(cfg, 3, 2)
     cells = flat_cells(scenarios, cfg.grid.width)
     assert np.allclose(

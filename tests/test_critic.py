@@ -23,7 +23,7 @@ from dronelib.learn.critic import (
     tracking_report,
 )
 from dronelib.learn.dqn import DQNConfig, QNetwork
-from dronelib.learn.exact_q import TabularQ
+from dronelib.learn.exact_q import TabularQ, TabularV
 from dronelib.learn.policy import load_critic, load_q_network, save_q_network
 from dronelib.learn.ppo import PPOConfig
 from dronelib.study.drone_policy import PPORun, load_or_fit_critic
@@ -41,17 +41,6 @@ FIT = CriticConfig(
 TINY = CriticConfig(hidden=(16,), train_tasks=20, gradient_steps=30, eval_tasks=10)
 
 
-class ExactValue(torch.nn.Module):
-    """The exact optimal value of one drone's observation (``TabularQ``'s best move)."""
-
-    def __init__(self, config, obs):
-        super().__init__()
-        self.q = TabularQ.optimal(config, obs)
-
-    def forward(self, x):
-        return self.q(x)[:, 1:].max(dim=1, keepdim=True).values
-
-
 def network(outputs: int, obs: str = OBS, seed: int = 0, config=SMALL) -> QNetwork:
     torch.manual_seed(seed)
     g = config.grid
@@ -66,7 +55,7 @@ def optimal_fit():
 
 def test_an_exact_critic_tracks_the_optimal_policy_perfectly():
     actor = TabularQ.optimal(SMALL, OBS)
-    report = tracking_report(actor, ExactValue(SMALL, OBS), SMALL, OBS, n_tasks=200, seed=5)
+    report = tracking_report(actor, TabularV(SMALL, OBS), SMALL, OBS, n_tasks=200, seed=5)
     assert report["critic"]["corr"] == pytest.approx(1.0, abs=1e-6)
     assert report["critic"]["rmse"] < 1e-4
     assert report["n_tasks"] == 200 and report["exact_mean"] > 0

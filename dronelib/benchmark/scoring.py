@@ -32,12 +32,12 @@ from torch import nn
 
 from dronelib.benchmark.suites import BENCHMARK_VERSION, Suite, success_config
 from dronelib.benchmark.suites import suite as get_suite
-from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import check_obs, drone_states, encode
 from dronelib.env.moves import N_ACTIONS, NOOP
 from dronelib.learn.dqn import QNetwork
 from dronelib.learn.policy import greedy_table, load_q_network
+from dronelib.solve.analysis import score_summary
 from dronelib.solve.single_drone import SingleDroneModel
 
 ALGOS = ("dqn", "ppo", "a2c", "maskable_ppo")
@@ -165,25 +165,20 @@ def score(policy, suite="delivery-10x10-v1", obs: str | None = None, algo: str |
     value = model.evaluate(packets, dests, table, noop_moves_randomly=True).start_value(starts)
     success = SingleDroneModel.of(success_config(cfg))
     p_policy = success.evaluate(packets, dests, table, noop_moves_randomly=True)
-    optimum, random_value = s.optima(), s.random_values()
-    regret = optimum - value
-    r_mean, r_lo, r_hi = mean_ci95(regret)
-    v, v_star, v_random = value.mean(), optimum.mean(), random_value.mean()
+    scores = score_summary(
+        value,
+        s.optima(),
+        s.random_values(),
+        p_policy.start_value(starts),
+        s.optimal_success(),
+    )
     return {
         "suite": s.name,
         "suite_hash": s.content_hash(),
         "benchmark_version": BENCHMARK_VERSION,
         "obs": obs,
         "n_tasks": s.n_tasks,
-        "return_mean": float(v),
-        "optimum_mean": float(v_star),
-        "random_mean": float(v_random),
-        "ratio_to_optimum": float(v / v_star),
-        "regret_mean": r_mean,
-        "regret_ci95": [r_lo, r_hi],
-        "normalized_score": float((v - v_random) / (v_star - v_random)),
-        "success_rate": float(p_policy.start_value(starts).mean()),
-        "optimal_success_rate": float(s.optimal_success().mean()),
+        **scores,
         "invalid_action_states": invalid,
-        "regret": regret.tolist(),
+        "regret": scores["regret"].tolist(),
     }

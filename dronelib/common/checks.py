@@ -12,6 +12,13 @@ def check_int(name: str, value, low: int) -> int:
     return int(value)
 
 
+def check_hidden(name: str, value) -> tuple[int, ...]:
+    """``value`` as a tuple of layer widths, each an int >= 1."""
+    if isinstance(value, str) or not hasattr(value, "__iter__"):
+        raise ValueError(f"{name} must be a tuple of layer widths >= 1, got {value!r}")
+    return tuple(check_int(f"{name}[{i}]", h, 1) for i, h in enumerate(value))
+
+
 def check_gamma(value, name: str = "gamma") -> float:
     """A discount factor in (0, 1]."""
     if isinstance(value, bool | str | bytes):

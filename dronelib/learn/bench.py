@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
-from dronelib.common.checks import check_choice, check_int, check_positive
+from dronelib.common.checks import check_choice, check_hidden, check_int, check_positive
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import check_obs, drone_states, encode, obs_size
 from dronelib.env.moves import N_ACTIONS
@@ -78,8 +78,7 @@ class BenchConfig:
             check_int(name, getattr(self, name), 1)
         check_int("seed", self.seed, 0)
         check_positive("lr", self.lr)
-        hidden = tuple(check_int(f"hidden[{i}]", h, 1) for i, h in enumerate(self.hidden))
-        object.__setattr__(self, "hidden", hidden)
+        object.__setattr__(self, "hidden", check_hidden("hidden", self.hidden))
 
 
 @dataclass

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
-from dronelib.common.checks import check_int, check_positive, check_type
+from dronelib.common.checks import check_hidden, check_int, check_positive, check_type
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import SPARSE_KINDS, check_obs, drone_states, encode, hot_slots, obs_size
 from dronelib.learn.dqn import QNetwork
@@ -68,8 +68,7 @@ class CriticConfig:
             check_int(name, getattr(self, name), 1)
         check_int("seed", self.seed, 0)
         check_positive("lr", self.lr)
-        hidden = tuple(check_int(f"hidden[{i}]", h, 1) for i, h in enumerate(self.hidden))
-        object.__setattr__(self, "hidden", hidden)
+        object.__setattr__(self, "hidden", check_hidden("hidden", self.hidden))
 
 
 @dataclass

@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 from dronelib.common.checks import (
     check_bool,
     check_float,
+    check_hidden,
     check_int,
     check_positive,
 )
@@ -132,10 +133,7 @@ class DQNConfig:
             check_int(name, getattr(self, name), 0 if name == "seed" else 1)
         for name in ("learning_starts", "eval_episodes", "checkpoint_every"):
             check_int(name, getattr(self, name), 0)
-        if isinstance(self.hidden, str) or not hasattr(self.hidden, "__iter__"):
-            raise ValueError(f"hidden must be a tuple of layer widths >= 1, got {self.hidden!r}")
-        hidden = tuple(check_int(f"hidden[{i}]", h, 1) for i, h in enumerate(self.hidden))
-        object.__setattr__(self, "hidden", hidden)
+        object.__setattr__(self, "hidden", check_hidden("hidden", self.hidden))
         if self.buffer_size < self.batch_size:
             raise ValueError(
                 f"buffer_size must be >= batch_size ({self.batch_size}), got {self.buffer_size}"

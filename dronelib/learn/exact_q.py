@@ -151,3 +151,15 @@ class TabularQ(nn.Module):
         carry = flying & carrying
         out[carry] = self._carry[self._carry_row[dest[carry]], fuel[carry], cell[carry]]
         return torch.from_numpy(out).to(obs.device)
+
+
+class TabularV(nn.Module):
+    """Exact ``V*(s)`` of one drone from its observation, (B, 1): ``TabularQ.optimal``'s best
+    move. The oracle critic: a value estimate that is the answer (``learn.critic``)."""
+
+    def __init__(self, config: DeliveryConfig, obs: str):
+        super().__init__()
+        self.q = TabularQ.optimal(config, obs)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.q(obs)[:, 1:].max(dim=1, keepdim=True).values

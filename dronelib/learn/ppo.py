@@ -31,7 +31,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from dronelib.common.checks import check_bool, check_float, check_int, check_positive
+from dronelib.common.checks import check_bool, check_float, check_hidden, check_int, check_positive
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import SPARSE_KINDS, check_obs, encode, hot_slots, obs_size
 from dronelib.env.moves import N_ACTIONS
@@ -100,11 +100,7 @@ class PPOConfig:
         check_int("threads", self.threads, 1)
         check_bool("bf16", self.bf16)
         check_bool("sparse_input", self.sparse_input)
-        object.__setattr__(
-            self,
-            "hidden",
-            tuple(check_int(f"hidden[{i}]", h, 1) for i, h in enumerate(self.hidden)),
-        )
+        object.__setattr__(self, "hidden", check_hidden("hidden", self.hidden))
         check_obs(self.obs)
         if self.sparse_input and self.obs not in SPARSE_KINDS:
             raise ValueError(

@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 
+from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.solve.single_drone import SingleDroneModel
 
@@ -223,4 +224,33 @@ def regret_report(config: DeliveryConfig, starts, packets, destinations, table) 
         **mine,
         **{f"optimal_{k}": v for k, v in best.items()},
         "summary": summary,
+    }
+
+
+def score_summary(value, optimum, random_value, success, optimal_success) -> dict:
+    """The exact scores of a policy from per-task (K,) arrays: its values, the optima, the
+    uniformly random policy's values, and the exact delivery probabilities of the policy and
+    of the optimal one. ``return_mean`` / ``return_ci95`` (interval over tasks),
+    ``optimum_mean``, ``random_mean``, ``ratio_to_optimum``, ``regret_mean`` / ``regret_ci95``
+    (optimum minus value, per task), ``normalized_score`` = (V - V_random) / (V* - V_random),
+    ``success_rate``, ``optimal_success_rate`` and ``regret`` (the (K,) array)."""
+    value, optimum, random_value = (
+        np.asarray(a, np.float64) for a in (value, optimum, random_value)
+    )
+    regret = optimum - value
+    mean, lo, hi = mean_ci95(value)
+    r_mean, r_lo, r_hi = mean_ci95(regret)
+    v, v_star, v_random = value.mean(), optimum.mean(), random_value.mean()
+    return {
+        "return_mean": mean,
+        "return_ci95": [lo, hi],
+        "optimum_mean": float(v_star),
+        "random_mean": float(v_random),
+        "ratio_to_optimum": float(v / v_star),
+        "regret_mean": r_mean,
+        "regret_ci95": [r_lo, r_hi],
+        "normalized_score": float((v - v_random) / (v_star - v_random)),
+        "success_rate": float(np.mean(success)),
+        "optimal_success_rate": float(np.mean(optimal_success)),
+        "regret": regret,
     }

@@ -45,7 +45,7 @@ from dronelib.learn.policy import (
     save_q_network,
 )
 from dronelib.learn.ppo import PPOConfig, train_ppo
-from dronelib.solve.analysis import regret_report
+from dronelib.solve.analysis import regret_report, score_summary
 from dronelib.solve.single_drone import SingleDroneModel
 from dronelib.study.profiles import critic_config, ppo_config, sizes
 
@@ -203,25 +203,14 @@ def policy_report(
     table = greedy_table(network, delivery, packets, dests, obs)
     report = regret_report(delivery, starts, packets, dests, table)
     random_value = SingleDroneModel.of(delivery).uniform_random(packets, dests).start_value(starts)
-    value, optimum, regret = report["value"], report["optimum"], report["regret"]
-    mean, lo, hi = mean_ci95(value)
-    r_mean, r_lo, r_hi = mean_ci95(regret)
-    v, v_star, v_random = value.mean(), optimum.mean(), random_value.mean()
-    return {
-        "return_mean": mean,
-        "return_ci95": [lo, hi],
-        "optimum_mean": float(v_star),
-        "random_mean": float(v_random),
-        "ratio_to_optimum": float(v / v_star),
-        "regret_mean": r_mean,
-        "regret_ci95": [r_lo, r_hi],
-        "normalized_score": float((v - v_random) / (v_star - v_random)),
-        "success_rate": float(report["delivered"].mean()),
-        "optimal_success_rate": float(report["optimal_delivered"].mean()),
-        "n_tasks": int(n_tasks),
-        "diagnostics": report["summary"],
-        "regret": regret,
-    }
+    scores = score_summary(
+        report["value"],
+        report["optimum"],
+        random_value,
+        report["delivered"],
+        report["optimal_delivered"],
+    )
+    return {**scores, "n_tasks": int(n_tasks), "diagnostics": report["summary"]}
 
 
 def seed_summary(values) -> dict:
