@@ -16,7 +16,7 @@ export MPLBACKEND := Agg
 export PYTHONHASHSEED := 0
 
 .DEFAULT_GOAL := help
-.PHONY: help all smoke test test-browser lint bench bench-stacked report lab lock clean
+.PHONY: help all smoke test test-browser test-packaging lint bench bench-stacked report lab lock clean
 
 help:  ## print this help
 	@echo "dronelib targets:"
@@ -44,6 +44,9 @@ test: $(STAMP) lint  ## ruff, then pytest (includes every notebook in the smoke 
 
 test-browser: $(STAMP)  ## opt-in: the widgets of notebooks 01, 04 and 07 in JupyterLab, driven in headless Chromium (about 3.5 min)
 	$(PY) -m pytest -m browser -q
+
+test-packaging: $(STAMP)  ## opt-in: build the wheel, install it into a clean venv, score a policy with its CLI (about 2 min)
+	$(PY) -m pytest -m packaging -q
 
 lint: $(STAMP)  ## ruff check and ruff format --check
 	$(VENV)/bin/ruff check .
