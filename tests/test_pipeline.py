@@ -368,6 +368,17 @@ def test_render_policy_tables(tmp_path):
     assert "`classification` on `uniform` states, 60000 gradient steps" in text
     assert "| GA | 0.8 |" in text and "| as given |  |" in text
     assert "| exact optimum (return) | 1.25 |" in text
+    assert "held-out tasks" not in text  # 06 without the metric: no critic line
+    critic = {
+        "n_tasks": 1000,
+        "critic": {"corr": 0.99, "rmse": 0.04},
+        "logits": {"corr": 0.05, "rmse": 10.0},
+    }
+    metrics06 = {"assignment": table, "critic": critic}
+    (tmp_path / "06_ga.json").write_text(json.dumps(results | {"metrics": metrics06}))
+    text = render_policy(tmp_path)
+    assert "on 1000 held-out tasks: correlation 0.99 with the policy's exact values" in text
+    assert "(RMSE 0.04); the actor's largest logit: 0.05 (RMSE 10)." in text
 
 
 def test_render_models_reads_each_network_s_training_time(tmp_path):

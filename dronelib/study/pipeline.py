@@ -557,6 +557,17 @@ def _assignment_lines(table: dict, results_dir: Path, labels: dict) -> list[str]
     return lines
 
 
+def _critic_lines(critic: dict, results_dir: Path) -> list[str]:
+    c, logits = critic["critic"], critic["logits"]
+    return [
+        "",
+        f"The drone policy's critic (`{results_dir.name}/06_ga.json`, metric `critic`), on "
+        f"{critic['n_tasks']} held-out tasks: correlation {format_value(c['corr'])} with the "
+        f"policy's exact values (RMSE {format_value(c['rmse'])}); the actor's largest logit: "
+        f"{format_value(logits['corr'])} (RMSE {format_value(logits['rmse'])}).",
+    ]
+
+
 def render_policy(results_dir) -> str:
     """The drone policy's quality (``05_curriculum.json``, metric ``policy``) and every
     assignment method as a fraction of the exact optimum (``06_ga.json``, ``assignment``)."""
@@ -575,6 +586,9 @@ def render_policy(results_dir) -> str:
         table = _metric(path, "assignment")
         if table:
             lines += _assignment_lines(table, results_dir, LABELS)
+        critic = _metric(path, "critic")
+        if critic:
+            lines += _critic_lines(critic, results_dir)
     except CorruptFileError:
         raise
     except (KeyError, TypeError, AttributeError, ValueError) as error:
