@@ -12,14 +12,13 @@ import pytest
 import torch
 
 from dronelib.common.io import CorruptFileError
-from dronelib.env.delivery import DeliveryConfig
+from dronelib.env.delivery import DeliveryConfig, single_drone_tasks
 from dronelib.env.encoders import encode, obs_size
 from dronelib.learn.critic import (
     CriticConfig,
     fit_critic,
     start_states,
     state_values,
-    task_draw,
     tracking_report,
 )
 from dronelib.learn.dqn import DQNConfig, QNetwork
@@ -82,7 +81,7 @@ def test_the_fit_is_deterministic():
 
 def test_state_values_match_the_forward_pass_and_refuse_a_policy_network():
     critic = network(1, "relative")
-    starts, packets, dests = task_draw(SMALL, 40, 3)
+    starts, packets, dests = single_drone_tasks(SMALL, 40, 3)
     states = start_states(SMALL, starts, packets, dests)
     g = SMALL.grid
     x = torch.from_numpy(encode(states, "relative", g.width, g.height, SMALL.f_max))

@@ -33,17 +33,17 @@ from torch import nn
 from dronelib.benchmark.suites import BENCHMARK_VERSION, Suite, success_config
 from dronelib.benchmark.suites import suite as get_suite
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.env.encoders import check_obs, drone_states, encode
+from dronelib.env.encoders import check_obs, encode
 from dronelib.env.moves import N_ACTIONS, NOOP
 from dronelib.learn.dqn import QNetwork
-from dronelib.learn.policy import greedy_table, load_q_network
+from dronelib.learn.policy import greedy_table, load_q_network, policy_table
 from dronelib.solve.analysis import score_summary
 from dronelib.solve.single_drone import SingleDroneModel
 
 ALGOS = ("dqn", "ppo", "a2c", "maskable_ppo")
 """``algo`` values for a Stable-Baselines3 / sb3-contrib ``.zip``."""
 CHUNK = 65_536
-"""States per call of a policy while tabulating it."""
+"""About how many states a call of a policy gets while it is tabulated."""
 
 
 def _sb3_class(algo: str):
@@ -114,23 +114,12 @@ def as_actor(policy, obs: str | None = None, algo: str | None = None):
 
 def action_table(act, config: DeliveryConfig, obs: str, packets, dests) -> tuple[np.ndarray, int]:
     """(K, 2, F + 1, C) ``act``'s actions at every active state of K tasks
-    (``SingleDroneModel.evaluate``'s table, do-nothing 0 where it chose one while flying), and
-    how many states it chose a forbidden action in."""
+    (``learn.policy.policy_table``; do-nothing 0 where it chose one while flying), and in how
+    many of the tasks' (phase, fuel >= 1, free cell) states it chose that forbidden action."""
     g = config.grid
-    f_max, n_cells, k = config.f_max, g.n_cells, len(packets)
-    free = np.flatnonzero(~g.blocked.reshape(-1))
-    fu, ce = (a.reshape(-1) for a in np.meshgrid(np.arange(1, f_max + 1), free, indexing="ij"))
-    table = np.zeros((k, 2, f_max + 1, n_cells), np.int8)
-    per_task = 2 * fu.size
-    invalid = 0
-    step = max(1, CHUNK // per_task)
-    for lo in range(0, k, step):
-        tasks = np.arange(lo, min(lo + step, k))
-        t = np.repeat(tasks, per_task)
-        phase = np.tile(np.repeat([0, 1], fu.size), len(tasks))
-        f, c = np.tile(fu, 2 * len(tasks)), np.tile(ce, 2 * len(tasks))
-        states = drone_states(g.width, c, f, packets[t], dests[t], phase == 1)
-        x = encode(states, obs, g.width, g.height, f_max) if obs != "raw" else states
+
+    def choose(states):
+        x = encode(states, obs, g.width, g.height, config.f_max) if obs != "raw" else states
         mask = np.ones((len(states), N_ACTIONS), bool)
         mask[:, NOOP] = False  # every tabulated drone flies
         actions = np.asarray(act(x, mask)).reshape(-1).astype(np.int64)
@@ -139,8 +128,12 @@ def action_table(act, config: DeliveryConfig, obs: str, packets, dests) -> tuple
                 f"policy: must return one action in 0..{N_ACTIONS - 1} per observation, got "
                 f"shape {actions.shape} with values in [{actions.min()}, {actions.max()}]"
             )
-        invalid += int((actions == NOOP).sum())
-        table[t, phase, f, c] = actions
+        return actions
+
+    tasks_a_call = max(1, CHUNK // (config.f_max * g.n_cells))
+    table = policy_table(choose, config, packets, dests, chunk=tasks_a_call, blocked=NOOP)
+    free = np.flatnonzero(~g.blocked.reshape(-1))
+    invalid = int((table[:, :, 1:][..., free] == NOOP).sum())
     return table, invalid
 
 

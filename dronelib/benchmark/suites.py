@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from dronelib.common.io import CorruptFileError, atomic_write
-from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.delivery import DeliveryConfig, single_drone_tasks
 from dronelib.solve.single_drone import SingleDroneModel
 
 BENCHMARK_VERSION = 1
@@ -104,8 +104,7 @@ class Suite:
 
 @functools.cache
 def _tasks(suite: Suite):
-    env = DeliveryEnv(suite.config, suite.n_tasks, suite.seed)
-    out = env.cell[:, 0].copy(), env.task_packet[:, 0].copy(), env.task_dest[:, 0].copy()
+    out = single_drone_tasks(suite.config, suite.n_tasks, suite.seed)
     for a in out:
         a.flags.writeable = False
     return out

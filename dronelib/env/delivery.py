@@ -489,3 +489,10 @@ class DeliveryEnv:
                 self.rng.bit_generator.state = v
             else:
                 setattr(self, k, np.array(v, copy=True))
+
+
+def single_drone_tasks(config: DeliveryConfig, n: int, seed) -> tuple[np.ndarray, ...]:
+    """``n`` one-drone tasks as ``DeliveryEnv(config with one drone, n, seed)`` draws them:
+    (starts, packets, destinations), each (n,) flat cells (``y * width + x``)."""
+    env = DeliveryEnv(config.with_(n_agents=1), n, seed)
+    return env.cell[:, 0].copy(), env.task_packet[:, 0].copy(), env.task_dest[:, 0].copy()

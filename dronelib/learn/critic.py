@@ -32,10 +32,10 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from dronelib.common.checks import check_hidden, check_int, check_positive, check_type
-from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
-from dronelib.env.encoders import SPARSE_KINDS, check_obs, drone_states, encode, hot_slots, obs_size
+from dronelib.env.delivery import DeliveryConfig, single_drone_tasks
+from dronelib.env.encoders import check_obs, drone_states, encode, obs_size
 from dronelib.learn.dqn import QNetwork
-from dronelib.learn.policy import greedy_table
+from dronelib.learn.policy import greedy_policy_values, greedy_table, outputs_of_states
 from dronelib.solve.single_drone import SingleDroneModel
 
 TRACKING_SEED_OFFSET = 10_000
@@ -86,13 +86,6 @@ def _one_drone(delivery: DeliveryConfig) -> DeliveryConfig:
     return delivery.with_(n_agents=1)
 
 
-def task_draw(delivery: DeliveryConfig, n: int, seed: int) -> tuple[np.ndarray, ...]:
-    """``n`` single-drone tasks of ``DeliveryEnv(delivery, n, seed)``: (starts, packets,
-    destinations) as flat cells."""
-    env = DeliveryEnv(_one_drone(delivery), n, seed)
-    return env.cell[:, 0].copy(), env.task_packet[:, 0].copy(), env.task_dest[:, 0].copy()
-
-
 def policy_values(actor: nn.Module, delivery: DeliveryConfig, packets, dests, obs: str):
     """(K, 2, F + 1, C) exact ``V^pi`` at t = 0 of ``actor``'s greedy policy on K tasks."""
     delivery = _one_drone(delivery)
@@ -105,23 +98,18 @@ def state_values(
 ) -> np.ndarray:
     """(K,) float64 critic values of (K, 7) single-drone states (``env.encoders.drone_states``),
     ``chunk`` states a forward pass (a ``QNetwork`` on a one-hot code reads the hot slots)."""
-    g, f_max = delivery.grid, delivery.f_max
-    sparse = isinstance(critic, QNetwork) and obs in SPARSE_KINDS
+    g = delivery.grid
+    shape = (g.width, g.height, delivery.f_max)
     out = np.empty(len(states), np.float64)
-    with torch.inference_mode():
-        for lo in range(0, len(states), chunk):
-            part = states[lo : lo + chunk]
-            if sparse:
-                slots = hot_slots(part, obs, g.width, g.height, f_max)
-                v = critic.forward_slots(torch.from_numpy(slots))
-            else:
-                v = critic(torch.from_numpy(encode(part, obs, g.width, g.height, f_max)))
-            if v.ndim != 2 or v.shape[1] != 1:
-                raise ValueError(
-                    f"the critic must map one drone's observation to 1 value, got output shape "
-                    f"{tuple(v.shape)}"
-                )
-            out[lo : lo + len(part)] = v[:, 0].double().numpy()
+    for lo in range(0, len(states), chunk):
+        part = states[lo : lo + chunk]
+        v = outputs_of_states(critic, obs, shape, part)
+        if v.ndim != 2 or v.shape[1] != 1:
+            raise ValueError(
+                f"the critic must map one drone's observation to 1 value, got output shape "
+                f"{tuple(v.shape)}"
+            )
+        out[lo : lo + len(part)] = v[:, 0]
     return out
 
 
@@ -153,11 +141,9 @@ def tracking_report(
     the same for the actor's largest allowed logit (``logits``: what reading a policy network as
     a value function gives). Also ``n_tasks`` and ``exact_mean``."""
     delivery = _one_drone(delivery)
-    starts, packets, dests = task_draw(delivery, check_int("n_tasks", n_tasks, 2), seed)
-    states = start_states(delivery, starts, packets, dests)
-    exact = policy_values(actor, delivery, packets, dests, obs)[
-        np.arange(n_tasks), 0, delivery.f_max, starts
-    ]
+    tasks = single_drone_tasks(delivery, check_int("n_tasks", n_tasks, 2), seed)
+    states = start_states(delivery, *tasks)
+    exact = greedy_policy_values(actor, delivery, *tasks, obs)
     g = delivery.grid
     with torch.inference_mode():
         x = torch.from_numpy(encode(states, obs, g.width, g.height, delivery.f_max))
@@ -184,15 +170,11 @@ def fit_critic(
     obs = check_obs(obs)
     g, f_max = delivery.grid, delivery.f_max
     rng = np.random.default_rng(cfg.seed)
-    _, packets, dests = task_draw(delivery, cfg.train_tasks, cfg.seed)
+    _, packets, dests = single_drone_tasks(delivery, cfg.train_tasks, cfg.seed)
     values = policy_values(actor, delivery, packets, dests, obs).astype(np.float32)
-    e_starts, e_packets, e_dests = task_draw(
-        delivery, cfg.eval_tasks, cfg.seed + TRACKING_SEED_OFFSET
-    )
-    e_states = start_states(delivery, e_starts, e_packets, e_dests)
-    e_exact = policy_values(actor, delivery, e_packets, e_dests, obs)[
-        np.arange(cfg.eval_tasks), 0, f_max, e_starts
-    ]
+    held_out = single_drone_tasks(delivery, cfg.eval_tasks, cfg.seed + TRACKING_SEED_OFFSET)
+    e_states = start_states(delivery, *held_out)
+    e_exact = greedy_policy_values(actor, delivery, *held_out, obs)
     free = np.flatnonzero(~g.blocked.reshape(-1))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)

@@ -52,6 +52,21 @@ def _device(module: nn.Module) -> torch.device:
         return torch.device("cpu")
 
 
+def outputs_of_states(net: nn.Module, obs: str, shape: tuple, states: np.ndarray) -> np.ndarray:
+    """A single-drone network's float32 outputs for (K, 7) eq. 16 states, in one forward pass
+    of their ``obs`` code (``shape`` = (width, height, f_max)); a ``QNetwork`` on a one-hot code
+    reads the hot slots (``forward_slots``). The network is only read."""
+    sparse = isinstance(net, QNetwork) and obs in SPARSE_KINDS and isinstance(net.net[0], nn.Linear)
+    if sparse:
+        x = torch.from_numpy(hot_slots(states, obs, *shape))
+    else:
+        x = torch.from_numpy(encode(states, obs, *shape))
+    device = _device(net)
+    x = x if device.type == "cpu" else x.to(device)
+    with torch.inference_mode():
+        return (net.forward_slots(x) if sparse else net(x)).cpu().numpy()
+
+
 class QPolicy:
     """Greedy policy of a single-drone Q-network (5 outputs), applied to every drone.
 
@@ -69,22 +84,8 @@ class QPolicy:
         self._shape = (g.width, g.height, config.f_max)
 
     def q_of_states(self, states: np.ndarray) -> np.ndarray:
-        """(K, 5) float32 Q-values of (K, 7) eq. 16 states: one forward pass (for a
-        ``QNetwork`` on a one-hot code, ``forward_slots`` on the hot slots)."""
-        net = self.q_network
-        sparse = (
-            isinstance(net, QNetwork)
-            and self.obs in SPARSE_KINDS
-            and isinstance(net.net[0], nn.Linear)
-        )
-        if sparse:
-            x = torch.from_numpy(hot_slots(states, self.obs, *self._shape))
-        else:
-            x = torch.from_numpy(encode(states, self.obs, *self._shape))
-        device = _device(net)
-        x = x if device.type == "cpu" else x.to(device)
-        with torch.inference_mode():
-            q = (net.forward_slots(x) if sparse else net(x)).cpu().numpy()
+        """(K, 5) float32 Q-values of (K, 7) eq. 16 states (``outputs_of_states``)."""
+        q = outputs_of_states(self.q_network, self.obs, self._shape, states)
         if q.shape != (len(states), N_ACTIONS):
             raise ValueError(
                 f"the network must map one drone's observation to {N_ACTIONS} Q-values, "
@@ -147,15 +148,15 @@ class JointQPolicy:
 
 
 # ------------------------------------------------------------------- exact policy evaluation
-def _greedy_moves(policy: QPolicy, cfg: DeliveryConfig, packets, dests, chunk: int):
-    """(F, C, K) greedy moves (0..3 for up..right) at every active (fuel, cell) of K tasks.
+def _table_moves(choose, cfg: DeliveryConfig, packets, dests, chunk: int, blocked: int):
+    """(F, C, K) ``choose``'s actions at every active (fuel, cell) of K tasks.
 
     ``packets[k] = -1`` means the packet is picked up (the carrying phase: the drone sees the
-    picked sentinel). Blocked cells keep a dummy move; they are never reached.
+    picked sentinel). Blocked cells hold ``blocked``; they are never reached.
     """
     g = cfg.grid
     n_cells, f_max, k = g.n_cells, cfg.f_max, len(packets)
-    table = np.zeros((f_max, n_cells, k), np.int64)
+    table = np.full((f_max, n_cells, k), blocked, np.int64)
     free = np.flatnonzero(~g.blocked.reshape(-1))
     fu, ce = (a.reshape(-1) for a in np.meshgrid(np.arange(1, f_max + 1), free, indexing="ij"))
     for start in range(0, k, chunk):
@@ -163,27 +164,43 @@ def _greedy_moves(policy: QPolicy, cfg: DeliveryConfig, packets, dests, chunk: i
         t = np.repeat(tasks, fu.size)
         f, c = np.tile(fu, len(tasks)), np.tile(ce, len(tasks))
         states = drone_states(g.width, c, f, packets[t], dests[t], packets[t] < 0)
-        table[f - 1, c, t] = policy.q_of_states(states)[:, 1:].argmax(axis=1)
+        table[f - 1, c, t] = choose(states)
+    return table
+
+
+def policy_table(
+    choose, config: DeliveryConfig, packets, destinations, chunk=256, blocked: int = 1
+) -> np.ndarray:
+    """(K, 2, F + 1, C) the actions ``choose((M, 7) states) -> (M,) actions`` takes at every
+    active state of K tasks (flat cells): the policy table of ``dronelib.solve.single_drone``
+    for any policy that is a function of one drone's observation. The carrying phase sees only
+    the delivery point (the picked sentinel), so it is asked once per distinct one; ``chunk``
+    tasks a call. Blocked cells, never reached, hold the action ``blocked`` (a move by
+    default, as ``SingleDroneModel.evaluate`` wants wherever there is fuel)."""
+    cfg = config
+    packets = np.asarray(packets, np.int64).reshape(-1)
+    dests = np.asarray(destinations, np.int64).reshape(-1)
+    unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
+    before = _table_moves(choose, cfg, packets, dests, chunk, blocked)  # (F, C, K)
+    picked = np.full(len(unique_dests), -1)
+    carrying = _table_moves(choose, cfg, picked, unique_dests, chunk, blocked)
+    table = np.zeros((len(packets), 2, cfg.f_max + 1, cfg.grid.n_cells), np.int8)
+    table[:, 0, 1:] = before.transpose(2, 0, 1)
+    table[:, 1, 1:] = carrying[:, :, dest_of_task].transpose(2, 0, 1)
     return table
 
 
 def greedy_table(
     q_network: nn.Module, config: DeliveryConfig, packets, destinations, obs="onehot", chunk=256
 ) -> np.ndarray:
-    """(K, 2, F + 1, C) the network's greedy actions for K tasks (flat cells): the policy
-    table of ``dronelib.solve.single_drone``. The carrying phase sees only the delivery point
-    (the picked sentinel), so it is tabulated once per distinct one."""
-    cfg = config
-    packets = np.asarray(packets, np.int64).reshape(-1)
-    dests = np.asarray(destinations, np.int64).reshape(-1)
-    policy = QPolicy(q_network, cfg.with_(n_agents=1), obs)
-    unique_dests, dest_of_task = np.unique(dests, return_inverse=True)
-    before = _greedy_moves(policy, cfg, packets, dests, chunk)  # (F, C, K)
-    carrying = _greedy_moves(policy, cfg, np.full(len(unique_dests), -1), unique_dests, chunk)
-    table = np.zeros((len(packets), 2, cfg.f_max + 1, cfg.grid.n_cells), np.int8)
-    table[:, 0, 1:] = before.transpose(2, 0, 1) + 1
-    table[:, 1, 1:] = carrying[:, :, dest_of_task].transpose(2, 0, 1) + 1
-    return table
+    """(K, 2, F + 1, C) the network's greedy actions (its best move) for K tasks (flat
+    cells): ``policy_table`` of ``QPolicy``'s argmax over the four moves."""
+    policy = QPolicy(q_network, config.with_(n_agents=1), obs)
+
+    def best_move(states):
+        return policy.q_of_states(states)[:, 1:].argmax(axis=1) + 1
+
+    return policy_table(best_move, config, packets, destinations, chunk)
 
 
 def greedy_table_policy(

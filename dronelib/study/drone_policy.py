@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from dronelib.common.stats import mean_ci95
-from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
+from dronelib.env.delivery import DeliveryConfig, single_drone_tasks
 from dronelib.learn.bench import BenchConfig, BenchTargets, exact_targets, fit_exact
 from dronelib.learn.critic import (
     TRACKING_SEED_OFFSET,
@@ -198,8 +198,7 @@ def policy_report(
     ``regret``: the (K,) per-task regrets (for a histogram).
     """
     delivery = delivery.with_(n_agents=1)
-    env = DeliveryEnv(delivery, n_tasks, seed)
-    starts, packets, dests = env.cell[:, 0], env.task_packet[:, 0], env.task_dest[:, 0]
+    starts, packets, dests = single_drone_tasks(delivery, n_tasks, seed)
     table = greedy_table(network, delivery, packets, dests, obs)
     report = regret_report(delivery, starts, packets, dests, table)
     random_value = SingleDroneModel.of(delivery).uniform_random(packets, dests).start_value(starts)
