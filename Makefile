@@ -55,6 +55,7 @@ lint: $(STAMP)  ## ruff check and ruff format --check
 bench: $(STAMP)  ## throughput benchmarks into results/benchmarks.json
 	$(PY) benchmarks/env_throughput.py
 	$(PY) benchmarks/train_throughput.py
+	$(PY) benchmarks/ppo_throughput.py
 	$(PY) benchmarks/assignment_timing.py
 	$(PY) benchmarks/scaling.py
 
