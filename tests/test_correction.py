@@ -434,7 +434,7 @@ def test_penalty_is_l2_of_delta_outputs_from_the_same_pass():
     obs = torch.from_numpy(DeliveryTask(cfg, 16, seed=2, obs="onehot").observe())
     q, penalty = net.q_and_penalty(obs)
     torch.testing.assert_close(q, net(obs))
-    torch.testing.assert_close(penalty, 3.0 * delta(obs).square().mean())
+    torch.testing.assert_close(penalty, 3.0 * delta(obs).square().sum(dim=1).mean())
     assert CorrectedQ(decomposed, delta).q_and_penalty(obs)[1] is None
     with pytest.raises(ValueError, match="delta_l2"):
         CorrectedQ(decomposed, delta, delta_l2=-1.0)
@@ -569,10 +569,10 @@ def test_the_tuning_record_chooses_the_coefficient_and_the_margin_by_the_mean_ov
         for l2 in DELTA_L2_SPACE
         for kind in ("dqn", "exact")
     ]
-    # The DQN base gains most at l2 = 10 without a margin, but the oracle loses there; margin
-    # 0.03 at l2 = 1 is best on average, l2 = 100 ties it, and the earlier trial wins.
-    dqn_gains = {(10.0, 0.0): 0.06, (1.0, 0.03): 0.03, (100.0, 0.03): 0.03}
-    exact_gains = {(10.0, 0.0): -0.05}
+    # The DQN base gains most at l2 = 0.1 without a margin, but the oracle loses there; margin
+    # 0.03 at l2 = 0.01 is best on average, l2 = 1 ties it, and the earlier trial wins.
+    dqn_gains = {(0.1, 0.0): 0.06, (0.01, 0.03): 0.03, (1.0, 0.03): 0.03}
+    exact_gains = {(0.1, 0.0): -0.05}
 
     def gain(l2, margin, kind):
         return (dqn_gains if kind == "dqn" else exact_gains).get((l2, margin), 0.0)
@@ -587,7 +587,7 @@ def test_the_tuning_record_chooses_the_coefficient_and_the_margin_by_the_mean_ov
             for s in (100, 101)
         ]
     record = check_record(tuning_record(protocol, configs, rows))
-    assert record["chosen"] == {"delta_l2": 1.0, "margin": 0.03}
+    assert record["chosen"] == {"delta_l2": 0.01, "margin": 0.03}
     assert record["space"] == {"delta_l2": list(DELTA_L2_SPACE), "margin": list(MARGIN_SPACE)}
     assert len(record["trials"]) == len(DELTA_L2_SPACE) * len(MARGIN_SPACE)
     best = next(t for t in record["trials"] if t["settings"] == record["chosen"])

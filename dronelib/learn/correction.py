@@ -209,10 +209,13 @@ def correction_network(obs_dim: int, n_actions: int, hidden: tuple[int, ...]) ->
 class CorrectedQ(nn.Module):
     """``Q(s, a) = Q_lo(s, a) + weight * delta(s, a)`` (eq. 26); only ``delta`` learns.
 
-    ``delta_l2`` > 0 adds ``delta_l2 * mean(delta(s, .)**2)`` over the batch's joint actions to
-    the TD loss (``q_and_penalty``, which ``learn.dqn`` calls when a network has it): delta
-    stays at 0 wherever the data does not ask for more, so the decomposition is kept unless the
-    TD error says otherwise.
+    ``delta_l2`` > 0 adds ``delta_l2 * sum_a delta(s, a)**2``, averaged over the batch's
+    states, to the TD loss (``q_and_penalty``, which ``learn.dqn`` calls when a network has
+    it): delta stays at 0 wherever the data does not ask for more, so the decomposition is kept
+    unless the TD error says otherwise. The sum over the 5**n joint actions gives every joint
+    action the same pull towards 0 whatever the number of drones; a mean over them would weaken
+    the penalty 5**n-fold (125-fold with 3 drones, 3125-fold with 5), while each state's TD
+    error still lands on one action.
     """
 
     def __init__(
@@ -237,7 +240,7 @@ class CorrectedQ(nn.Module):
         with torch.no_grad():
             low = self.decomposed(obs)
         delta = self.delta(obs)
-        penalty = self.delta_l2 * delta.square().mean() if self.delta_l2 > 0 else None
+        penalty = self.delta_l2 * delta.square().sum(dim=1).mean() if self.delta_l2 > 0 else None
         return low + self.weight * delta, penalty
 
 
@@ -308,9 +311,10 @@ replay whose importance weights are full from the start (beta = 1), little explo
 the decomposition is a good policy to start from, and lr 1e-5. The joint baseline uses
 ``JOINT_DQN``."""
 
-DELTA_L2 = 1.0
-"""The default L2 coefficient on delta's outputs; notebook 04 chooses the one it reports by an
-ablation on tuning seeds (``study.correction.DELTA_L2_SPACE``)."""
+DELTA_L2 = 0.01
+"""The default L2 coefficient on delta's outputs (per joint action, ``CorrectedQ``); notebook
+04 chooses the one it reports by an ablation on tuning seeds (``study.correction.DELTA_L2_SPACE``).
+"""
 
 JOINT_DQN = dataclasses.replace(CORRECTION_DQN, lr=5e-4, eps_start=1.0, eps_end=0.05, per_beta0=0.4)
 """The joint DQN+PER baseline from scratch: the same budget, a from-scratch learning rate, full

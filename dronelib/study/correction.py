@@ -63,8 +63,9 @@ BASE_KINDS = ("exact", "dqn", "ppo")
 BASE_LABELS = {"exact": "exact Q* (oracle)", "dqn": "DQN (the paper's base)", "ppo": "PPO's Q^pi"}
 BASE_SEEDS = 3
 """Base networks per kind (the committed models hold seeds 0-2)."""
-DELTA_L2_SPACE = (0.0, 0.1, 1.0, 10.0, 100.0)
-"""The L2 coefficients the tuning sweep tries."""
+DELTA_L2_SPACE = (0.0, 0.001, 0.01, 0.1, 1.0)
+"""The L2 coefficients the tuning sweep tries (per joint action, ``learn.correction.CorrectedQ``;
+with 3 drones, 0.008 is a mean-over-actions coefficient of 1)."""
 MARGIN_SPACE = (0.0, 0.01, 0.03, 0.1)
 """The trust-region margins the tuning sweep scores (``learn.correction.TrustRegionPolicy``;
 0: the plain greedy policy)."""
