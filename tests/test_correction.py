@@ -18,6 +18,7 @@ from dronelib.env.encoders import encode, obs_size
 from dronelib.env.rollout import RandomPolicy
 from dronelib.learn.correction import (
     CORRECTION_DQN,
+    BaseValuedTask,
     CorrectedQ,
     CorrectionConfig,
     DecomposedQ,
@@ -204,29 +205,34 @@ def test_trust_region_settings_are_checked_and_scored_at_the_end():
     assert final[margin_key(1e6)] == out["log"][0]["ratio_to_optimum"]  # the decomposition
 
 
-def test_target_copy_shares_the_frozen_part_and_reuses_its_last_table():
-    """DQN's target network (``copy.deepcopy``) shares the decomposition; a second call on the
-    same unchanged tensor reuses the table, a changed or new tensor is recomputed."""
+@pytest.mark.parametrize("fusion", ["sum", "min"])
+def test_base_valued_observations_give_the_same_q_with_one_base_pass(fusion):
+    """``BaseValuedTask`` puts the base's per-drone values into each observation; the corrected
+    network reads them instead of running the base, and gives the same Q as on the plain joint
+    observation. DQN's target network (``copy.deepcopy``) shares the frozen base."""
     cfg = DeliveryConfig("delivery_5x5", n_agents=2)
-    _, decomposed, full = corrected(cfg, "relative")
+    _, decomposed, full = corrected(cfg, "relative", fusion=fusion)
     target = copy.deepcopy(full)
-    assert target.decomposed is full.decomposed
-    assert target.delta is not full.delta
+    assert target.decomposed is full.decomposed and target.delta is not full.delta
+    task = BaseValuedTask(cfg, 16, seed=6, obs="relative", decomposed=decomposed)
+    plain = DeliveryTask(cfg, 16, seed=6, obs="relative")
+    rng = np.random.default_rng(0)
+    for _ in range(6):  # some drones deliver or run dry: their values are 0
+        keys = np.where(plain.action_mask(), rng.random((16, 25)), -1.0)
+        actions = keys.argmax(axis=1)  # a random allowed joint action
+        task.step(actions), plain.step(actions)
+    raw = plain.observe()
+    valued = task.observe()
+    assert valued.shape == (16, task.obs_dim) and task.obs_dim == raw.shape[1] + 2 * 5
+    np.testing.assert_array_equal(valued[:, : raw.shape[1]], raw)
     calls = []
     decomposed.single.register_forward_hook(lambda *_: calls.append(1))
-    env = random_states(cfg, 16, 5, seed=6)
-    x = torch.from_numpy(encode(env.state(), "relative", 5, 5, cfg.f_max).reshape(16, -1))
     with torch.no_grad():
-        first = full(x)
-        assert torch.equal(target(x), first) and len(calls) == 1
-        y = x.clone()
-        assert torch.equal(full(y), first) and len(calls) == 2  # another tensor
-        y[0] = 0.0  # the same tensor, changed in place
-        assert not torch.equal(full(y), first) and len(calls) == 3
-    with torch.inference_mode():
-        z = x.clone()
-        full(z), full(z)
-    assert len(calls) == 5  # inference tensors are never cached
+        from_values = full(torch.from_numpy(valued))
+        assert calls == []  # read, not recomputed
+        torch.testing.assert_close(from_values, full(torch.from_numpy(raw)))
+    with pytest.raises(ValueError, match="joint observation has"):
+        full(torch.zeros(3, 7))
 
 
 def test_min_fusion_ignores_drones_that_are_done():

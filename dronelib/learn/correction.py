@@ -136,9 +136,8 @@ class DecomposedQ(nn.Module):
     It is frozen here (``requires_grad=False``, kept in eval mode).
 
     Being frozen, it is never copied: ``copy.deepcopy`` of a network holding it (DQN's target
-    network) shares it. It keeps its last output: a double-DQN step asks the online and the
-    target network for the same next observations, and the second call reuses the first's
-    table (the same tensor, unchanged since, through the same weights: the same numbers).
+    network) shares it. In training its values come with the observations
+    (``BaseValuedTask``, read by ``split``), so it runs once per observed state.
     """
 
     def __init__(self, single: nn.Module, config: DeliveryConfig, obs: str, fusion: str = "sum"):
@@ -154,7 +153,6 @@ class DecomposedQ(nn.Module):
         self.single = single
         self.single.requires_grad_(False)
         self.single.eval()
-        self._last = None  # (input, output, their versions) of the last call
 
     def __deepcopy__(self, memo):
         return self
@@ -173,28 +171,70 @@ class DecomposedQ(nn.Module):
         return q.masked_fill(done[..., None], 0.0), done
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        # Inference tensors (acting, evaluation) keep no version counter: never cached.
-        cacheable = not obs.is_inference() and not torch.is_inference_mode_enabled()
-        last = self._last
-        if (
-            cacheable
-            and last is not None
-            and last[0] is obs
-            and last[2] == (obs._version, last[1]._version)
-        ):
-            return last[1]
-        joint = self._joint_q(obs)
-        self._last = (obs, joint, (obs._version, joint._version)) if cacheable else None
-        return joint
+        """(B, 5**n) ``Q_lo`` of (B, n * d) joint observations."""
+        return self.fuse(*self.per_drone_q(obs))
 
-    def _joint_q(self, obs: torch.Tensor) -> torch.Tensor:
-        q, done = self.per_drone_q(obs)
+    def fuse(self, q: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+        """(B, 5**n) ``Q_lo`` from the (B, n, 5) per-drone values and the (B, n) done flags."""
         if self.fusion == "sum":
             return joint_q(q, "sum")
         # A drone that is done takes no part in the min (it cannot limit the joint value);
         # when all are done the joint value is 0.
         joint = joint_q(q.masked_fill(done[..., None], torch.inf), "min")
         return joint.masked_fill(done.all(dim=1, keepdim=True), 0.0)
+
+    @property
+    def raw_dim(self) -> int:
+        """Floats of a joint observation: n drones' encodings."""
+        return self.n_agents * self.per_drone_dim
+
+    def split(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(Q_lo, joint observation)`` of a batch of joint observations, or of observations
+        that carry the base's per-drone values (``BaseValuedTask``): those are read, not
+        recomputed."""
+        if obs.shape[-1] == self.raw_dim:
+            return self(obs), obs
+        if obs.shape[-1] != self.raw_dim + self.n_agents * N_ACTIONS:
+            raise ValueError(
+                f"a joint observation has {self.raw_dim} floats ({self.n_agents} drones), or "
+                f"{self.raw_dim + self.n_agents * N_ACTIONS} with the base's values; got "
+                f"{obs.shape[-1]}"
+            )
+        raw = obs[:, : self.raw_dim]
+        q = obs[:, self.raw_dim :].reshape(len(obs), self.n_agents, N_ACTIONS)
+        chunks = raw.reshape(len(obs), self.n_agents, self.per_drone_dim)
+        return self.fuse(q, done_drones(chunks, self.obs, *self.shape)), raw
+
+
+class BaseValuedTask(DeliveryTask):
+    """The joint delivery task (``learn.tasks.DeliveryTask``) whose observations also carry the
+    frozen base's per-drone values: ``[joint observation, Q_1(s_1, .), ..., Q_n(s_n, .)]``
+    (0 for a drone that is done), ``n * d + 5n`` floats.
+
+    Why: the base never changes, so its values of a state are computed once, when the state is
+    observed, and the replay keeps them beside it. A gradient step then reads ``Q_lo`` of its
+    batch's states and next states (``DecomposedQ.split``) instead of running the base on them
+    again; with replay ratio r each stored state is read about r times (about 30 in notebook
+    04). The numbers are the same base outputs, computed in other batches.
+    """
+
+    def __init__(self, config, batch_size: int, seed, obs: str, decomposed: DecomposedQ):
+        super().__init__(config, batch_size, seed, obs=obs)
+        check_type("decomposed", decomposed, DecomposedQ)
+        if decomposed.raw_dim != self.obs_dim:
+            raise ValueError(
+                f"decomposed reads {decomposed.raw_dim}-float joint observations; this task "
+                f"gives {self.obs_dim}"
+            )
+        self.decomposed = decomposed
+        self.obs_dim = self.obs_dim + config.n_agents * N_ACTIONS
+
+    def observe(self) -> np.ndarray:
+        joint = super().observe()
+        with torch.inference_mode():
+            q, _ = self.decomposed.per_drone_q(torch.from_numpy(joint))
+        values = q.reshape(len(joint), -1).numpy().astype(joint.dtype, copy=False)
+        return np.concatenate([joint, values], axis=1)
 
 
 def correction_network(obs_dim: int, n_actions: int, hidden: tuple[int, ...]) -> QNetwork:
@@ -230,16 +270,18 @@ class CorrectedQ(nn.Module):
         self.delta_l2 = check_finite("delta_l2", check_float("delta_l2", delta_l2, 0, math.inf))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """``Q`` of joint observations, or of ``BaseValuedTask`` observations (which carry
+        ``Q_lo``'s per-drone values; delta reads the joint observation either way)."""
         with torch.no_grad():
-            low = self.decomposed(obs)
-        return low + self.weight * self.delta(obs)
+            low, joint = self.decomposed.split(obs)
+        return low + self.weight * self.delta(joint)
 
     def q_and_penalty(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``forward(obs)`` and the L2 penalty on delta's outputs (None when ``delta_l2`` is 0),
         from one pass through delta."""
         with torch.no_grad():
-            low = self.decomposed(obs)
-        delta = self.delta(obs)
+            low, joint = self.decomposed.split(obs)
+        delta = self.delta(joint)
         penalty = self.delta_l2 * delta.square().sum(dim=1).mean() if self.delta_l2 > 0 else None
         return low + self.weight * delta, penalty
 
@@ -423,19 +465,25 @@ def decomposition_scores(single: nn.Module, config: CorrectionConfig, tasks: Tas
     }
 
 
-def network_factory(config: CorrectionConfig, single: nn.Module | None):
-    """``network_fn(obs_dim, n_actions)`` for ``learn.dqn.train``: the corrected network on a
-    frozen copy of ``single``, or a plain ``QNetwork`` for the joint baseline."""
+def frozen_base(config: CorrectionConfig, single: nn.Module) -> DecomposedQ:
+    """The decomposition of ``config``'s drones on a frozen copy of ``single`` (a copy: freezing
+    it must not touch the caller's network)."""
+    return DecomposedQ(copy.deepcopy(single).cpu(), config.delivery(), config.obs, config.fusion)
+
+
+def network_factory(config: CorrectionConfig, single: nn.Module | None, base=None):
+    """``network_fn(obs_dim, n_actions)`` for ``learn.dqn.train``: the corrected network on
+    ``base`` (``frozen_base(config, single)`` when None), or a plain ``QNetwork`` for the joint
+    baseline. Delta reads the joint observation, also when the task's observations carry the
+    base's values (``BaseValuedTask``)."""
     if config.method == "joint":
         return None
     if single is None:
         raise ValueError("method='correction' needs the single-drone network (single=...)")
-    delivery = config.delivery()
 
     def build(obs_dim: int, n_actions: int) -> CorrectedQ:
-        # A copy: freezing it must not touch the caller's network.
-        frozen = DecomposedQ(copy.deepcopy(single).cpu(), delivery, config.obs, config.fusion)
-        delta = correction_network(obs_dim, n_actions, config.dqn.hidden)
+        frozen = frozen_base(config, single) if base is None else base
+        delta = correction_network(frozen.raw_dim, n_actions, config.dqn.hidden)
         return CorrectedQ(frozen, delta, config.weight, config.delta_l2)
 
     return build
@@ -475,6 +523,8 @@ def train_correction(
                 f"{g.width}x{g.height}) to {N_ACTIONS} Q-values, got {first.in_features} -> "
                 f"{last.out_features}"
             )
+    if config.method == "correction" and single is None:
+        raise ValueError("method='correction' needs the single-drone network (single=...)")
     tasks = evaluation_tasks(delivery, config.eval_tasks, config.eval_seed)
 
     def scores(q_network, margin):
@@ -485,13 +535,15 @@ def train_correction(
         row = scores(q_network, config.margin)
         return {k: row[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
 
-    result = train(
-        config.dqn,
-        functools.partial(DeliveryTask, delivery, obs=config.obs),
-        eval_fn=eval_fn,
-        progress=progress,
-        network_fn=network_factory(config, single),
-    )
+    if config.method == "joint":
+        make_task, network_fn = functools.partial(DeliveryTask, delivery, obs=config.obs), None
+    else:
+        # One frozen base for the task, which puts its values into the observations the replay
+        # keeps, and for the network, which reads them back.
+        base = frozen_base(config, single)
+        make_task = functools.partial(BaseValuedTask, delivery, obs=config.obs, decomposed=base)
+        network_fn = network_factory(config, single, base)
+    result = train(config.dqn, make_task, eval_fn=eval_fn, progress=progress, network_fn=network_fn)
     final = result.log[-1]
     with torch.no_grad():  # the margins' ablation: the final network under other policies
         for margin in config.margins:

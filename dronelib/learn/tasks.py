@@ -188,7 +188,7 @@ class DeliveryTask(_EnvTask):
 
     def observe(self) -> np.ndarray:
         state = self.env.state()
-        return encode(state, self.obs, *self._shape).reshape(self.batch_size, self.obs_dim)
+        return encode(state, self.obs, *self._shape).reshape(self.batch_size, -1)
 
     def action_mask(self) -> np.ndarray:
         return joint_action_mask(self.env.action_mask(), self._digits)
