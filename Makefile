@@ -31,9 +31,10 @@ $(STAMP): environment.lock pyproject.toml
 	$(PY) -c "import site, pathlib; pathlib.Path(site.getsitepackages()[0], 'dronelib.pth').write_text('$(CURDIR)\\n')"
 	touch $(STAMP)
 
-all: $(STAMP)  ## run the whole study (full profile): figures/, results/, README table
+all: $(STAMP)  ## run the whole study (full profile): figures/, results/, docs/ (the notebooks as HTML), README tables
 	$(PY) -m dronelib.study run --profile full
 	$(MAKE) --no-print-directory bench
+	$(PY) -m dronelib.study html
 	$(PY) -m dronelib.study report
 
 smoke: $(STAMP)  ## run every notebook with the small smoke profile into build/smoke

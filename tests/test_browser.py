@@ -473,3 +473,31 @@ def check_notebook_04(lab, page, tmp_path):
     assert status.inner_text() != first_status, "a new episode, but the same returns and optimum"
     assert_no_errors(notebook)
     finish(page, explorer, "04_correction", start)
+
+
+def test_rendered_study_pages_show_their_figures(page):
+    """``docs/index.html`` as a reader opens it from a clone: every notebook listed, and one
+    rendered notebook whose figures (inline PNGs) all load and whose printed results show."""
+    index = REPO_ROOT / "docs" / "index.html"
+    if not index.is_file():
+        pytest.skip("no rendered study yet (make all writes docs/)")
+    errors = []
+    page.on("pageerror", lambda err: errors.append(str(err)))
+    page.goto(index.as_uri())
+    items = page.locator("li")
+    notebooks = sorted((REPO_ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+    assert items.count() == len(notebooks)
+    links = page.locator("li a")
+    assert links.count() >= 1, "the index links no rendered notebook"
+    href = links.first.get_attribute("href")
+    links.first.click()
+    page.wait_for_load_state("load")
+    assert page.url.endswith(href)
+    figures = page.locator("img[src^='data:image/png']")
+    assert figures.count() >= 1, f"{href} shows no figure"
+    loaded = figures.evaluate_all("imgs => imgs.map(i => i.complete && i.naturalWidth > 0)")
+    assert all(loaded), f"{loaded.count(False)} of {len(loaded)} figures of {href} did not load"
+    assert page.locator(".jp-OutputArea-output pre").count() >= 1, "no printed output"
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=SCREENSHOTS / "docs-page.png")
+    assert errors == [], errors

@@ -325,7 +325,8 @@ def test_corrupt_results_file_stops_the_report(copy, how, notebooks, capsys):
         (lambda d: d | {"claims": {"C1": d["claims"]["C1"] | {"verdict": "ok"}}}, "verdict 'ok'"),
         (lambda d: d | {"claims": ["C1"]}, "claims are not a JSON object"),
         (lambda d: {k: v for k, v in d.items() if k != "seeds"}, r"lacks the key\(s\) \['seeds'"),
-        (lambda d: d | {"metrics": {"policy": [1]}}, "metrics are malformed"),
+        (lambda d: d | {"metrics": {"policy": [1]}}, r"metrics\.policy must be a dict"),
+        (lambda d: d | {"notebook": "01_mdp", "metrics": {}}, "holds the results of '01_mdp'"),
     ],
 )
 def test_malformed_results_file_stops_the_report(copy, notebooks, edit, reason):
@@ -336,7 +337,8 @@ def test_malformed_results_file_stops_the_report(copy, notebooks, edit, reason):
     path = path.rename(path.with_name("05_curriculum.json"))
     (notebooks / "05_curriculum.ipynb").write_text("{}")
     (notebooks / "01_mdp.ipynb").unlink()
-    path.write_text(json.dumps(edit(json.loads(path.read_text()))))
+    data = json.loads(path.read_text()) | {"notebook": "05_curriculum", "metrics": {}}
+    path.write_text(json.dumps(edit(data)))
     kept = snapshot(path.parent)
     with pytest.raises(CorruptFileError, match=f"{names(path)}.*{reason}"):
         update_readme(readme, path.parent, notebooks_dir=notebooks)

@@ -360,7 +360,8 @@ def test_render_policy_tables(tmp_path):
     (tmp_path / "05_curriculum.json").write_text(json.dumps(results | {"metrics": metrics}))
     row = {"fraction_of_optimum": 0.8, "return_mean": 1.0}
     table = {"3": {"ga": row, "optimum": {"return_mean": 1.25}}}
-    (tmp_path / "06_ga.json").write_text(json.dumps(results | {"metrics": {"assignment": table}}))
+    results06 = results | {"notebook": "06_ga"}
+    (tmp_path / "06_ga.json").write_text(json.dumps(results06 | {"metrics": {"assignment": table}}))
     text = render_policy(tmp_path)
     cells = "| 0.1 (0.05 to 0.15) | 0.2 | 0.5 | 0.02 | 0.9 | 0.6 | 0.7 | 400 s | 4.8e+07 |"
     assert f"| PPO (the drone policy) {cells}" in text
@@ -375,7 +376,7 @@ def test_render_policy_tables(tmp_path):
         "logits": {"corr": 0.05, "rmse": 10.0},
     }
     metrics06 = {"assignment": table, "critic": critic}
-    (tmp_path / "06_ga.json").write_text(json.dumps(results | {"metrics": metrics06}))
+    (tmp_path / "06_ga.json").write_text(json.dumps(results06 | {"metrics": metrics06}))
     text = render_policy(tmp_path)
     assert "on 1000 held-out tasks: correlation 0.99 with the policy's exact values" in text
     assert "(RMSE 0.04); the actor's largest logit: 0.05 (RMSE 10)." in text

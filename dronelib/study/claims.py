@@ -14,7 +14,7 @@ The rules, one line each ("interval" is a 95% t-interval of the mean unless said
   seed of each reaches it; not reproduced when a network has no seed that does.
 - C2 (02): the paper's best configuration ranked by mean final MSE: rank 1 reproduced, ranks 2-6
   partly, lower not reproduced.
-- C3 (03): ``per.trend_verdict`` (re-used, not re-expressed) on the Bellman updates to 95% of V*
+- C3 (03): ``trend_verdict`` (which ``study.per`` uses as well) on the Bellman updates to 95% of V*
   by alpha, runs that never get there counted as the budget: a slope below 0 beyond its interval
   and alpha 1's interval below alpha 0's is reproduced; one of them, or any alpha's interval
   below alpha 0's, partly; neither, not reproduced.
@@ -61,10 +61,12 @@ import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+from scipy import stats
+
 from dronelib.common.checks import check_int
-from dronelib.common.stats import welch_difference
-from dronelib.study.per import trend_verdict
-from dronelib.study.results import VERDICTS
+from dronelib.common.stats import mean_ci95, welch_difference
+from dronelib.study.results import CLAIM_IDS, VERDICTS
 
 PAPER_C2_BEST = {"batch": 32, "buffer": 128, "hidden": 64, "epochs": 16}
 """The paper's best grid-search configuration (Table 2)."""
@@ -109,6 +111,93 @@ class Verdict:
             if len(self.ci95) != 2:
                 raise ValueError(f"ci95 must be (lo, hi) or None, got {self.ci95!r}")
             object.__setattr__(self, "ci95", tuple(self.ci95))
+
+
+CLAIMS = {
+    "C1": (
+        "a DQN with 56% and one with 15% of the tabular parameter count both learn the 5x5 "
+        "rendezvous; the smaller one later",
+        "Fig. 8",
+    ),
+    "C2": (
+        "grid search of 36 configs (batch 16/32, buffer 128/512/4096, hidden 16/32/64, "
+        "epochs 1/16); best: batch 32, buffer 128, hidden 64, epochs 16",
+        "Table 2, Fig. 9",
+    ),
+    "C3": ("PER converges faster as alpha goes from 0 to 1", "Fig. 10"),
+    "C4": ("deep correction learns 5x5 delivery for 1-4 agents", "Fig. 11"),
+    "C5": (
+        "single agent 10x10 with DQN+PER converges, after 1.2e9 Bellman updates",
+        "Fig. 12a",
+    ),
+    "C6": (
+        "10x10, 3 agents: DQN+PER fails; deep correction converges in < 2e6 Bellman updates",
+        "Fig. 12b",
+    ),
+    "C7": ("10x10, 5 agents: deep correction converges at about 3.5e7 Bellman updates", "Fig. 12b"),
+    "C8": ("curriculum learning beats plain DQN", "Fig. 13"),
+    "C9": (
+        "GA packet distribution beats as-given and random assignment for 2, 3 and 4 agents",
+        "Figs. 14, 15",
+    ),
+    "C10": ("10 agents: GA improves the return by about 15%", "Fig. 16"),
+    "C11": ("GA assignment for 10 agents takes 5.74 min; inference takes milliseconds", "Fig. 17"),
+    "C12": ("10 agents on 10x10 at t = 14: all packets picked, 8 of 10 delivered", "Fig. 18"),
+}
+"""STUDY.md's claims, id -> (the paper's claim, where the paper shows it): the text the README's
+table gives beside each rule's verdict."""
+assert tuple(CLAIMS) == CLAIM_IDS
+
+
+def trend_verdict(summary: dict, counter: str, budget: float) -> dict:
+    """The C3 rule: does the number of steps to the threshold fall as alpha goes 0 -> 1?
+
+    Runs that never reach the threshold count as ``budget`` (a lower bound on their true
+    steps). Two tests on the per-seed steps of ``summary[alpha][counter]`` (``summary`` as
+    ``dronelib.study.curves.summarize_steps`` gives it):
+
+    - slope: the least-squares slope of steps against alpha, with its 95% t-interval;
+    - ends: the 95% interval of alpha = 1 lies entirely below that of alpha = 0 (the last and
+      first keys of ``summary``).
+
+    ``reproduced`` when both hold (slope < 0 beyond its interval, and the ends separated);
+    ``partly`` when one of them holds, or when some alpha > 0 is separated below alpha = 0;
+    ``not reproduced`` otherwise. Returns the verdict and the numbers behind it.
+    """
+    alphas = list(summary)
+    filled = {
+        a: [budget if v is None else float(v) for v in summary[a][counter]["values"]]
+        for a in alphas
+    }
+    xs = np.concatenate([[float(a)] * len(filled[a]) for a in alphas])
+    ys = np.concatenate([filled[a] for a in alphas])
+    if np.ptp(ys) == 0:  # every run the same (e.g. none reached): no trend, no spread
+        slope, slope_ci = 0.0, [0.0, 0.0]
+    else:
+        fit = stats.linregress(xs, ys)
+        half = stats.t.ppf(0.975, len(xs) - 2) * fit.stderr
+        slope, slope_ci = float(fit.slope), [fit.slope - half, fit.slope + half]
+    ci = {a: mean_ci95(filled[a]) for a in alphas}  # (mean, lo, hi), censored as the budget
+    first, last = alphas[0], alphas[-1]
+    ends = ci[last][2] < ci[first][1]
+    slope_down = slope_ci[1] < 0
+    some_faster = [a for a in alphas[1:] if ci[a][2] < ci[first][1]]
+    if slope_down and ends:
+        verdict = "reproduced"
+    elif slope_down or ends or some_faster:
+        verdict = "partly"
+    else:
+        verdict = "not reproduced"
+    return {
+        "verdict": verdict,
+        "slope": slope,
+        "slope_ci95": slope_ci,
+        "ends_separated": bool(ends),
+        "faster_than_uniform": some_faster,
+        "mean_censored": {a: ci[a][0] for a in alphas},
+        "ci95_censored": {a: [ci[a][1], ci[a][2]] for a in alphas},
+        "ratio_last_first": ci[last][0] / ci[first][0],
+    }
 
 
 # ------------------------------------------------------------------------ boundary checks

@@ -7,7 +7,8 @@ come from ``dronelib.study.curves``; this module adds:
 
 - ``alpha_configs``: Fig. 10's runs of one setting of ``rendezvous.TUNING_SPACE``, one per
   alpha, and ``alpha_summary``: their steps to 95% of V* and the trend verdict.
-- ``trend_verdict``: the rule that turns steps-to-threshold by alpha into a verdict on C3.
+- ``trend_verdict`` (from ``study.claims``, where the claim rules live): steps-to-threshold by
+  alpha into a verdict on C3.
 - ``train_single_agent``: DQN on one-drone delivery, scored during training by ``QPolicy`` on
   a fixed ``TaskSet`` against the exact optimum of those tasks; ``load_or_train_single_agent``
   keeps that run (network, log, training time) in a file and reads it back when the config,
@@ -29,7 +30,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig
@@ -45,6 +45,7 @@ from dronelib.learn.policy import (
 )
 from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
+from dronelib.study.claims import trend_verdict
 from dronelib.study.curves import summarize_steps
 from dronelib.study.rendezvous import RendezvousConfig, dqn_changes
 from dronelib.study.tuning import TuningProtocol, check_knobs, load_or_tune, trial_scores
@@ -100,57 +101,6 @@ def alpha_summary(rows: list[dict], alphas) -> dict:
         "steps": steps,
         "budget": budget,
         "trend": trend_verdict(steps, "bellman_updates", budget=budget),
-    }
-
-
-def trend_verdict(summary: dict, counter: str, budget: float) -> dict:
-    """The C3 rule: does the number of steps to the threshold fall as alpha goes 0 -> 1?
-
-    Runs that never reach the threshold count as ``budget`` (a lower bound on their true
-    steps). Two tests on the per-seed steps of ``summary[alpha][counter]`` (``summary`` as
-    ``dronelib.study.curves.summarize_steps`` gives it):
-
-    - slope: the least-squares slope of steps against alpha, with its 95% t-interval;
-    - ends: the 95% interval of alpha = 1 lies entirely below that of alpha = 0 (the last and
-      first keys of ``summary``).
-
-    ``reproduced`` when both hold (slope < 0 beyond its interval, and the ends separated);
-    ``partly`` when one of them holds, or when some alpha > 0 is separated below alpha = 0;
-    ``not reproduced`` otherwise. Returns the verdict and the numbers behind it.
-    """
-    alphas = list(summary)
-    filled = {
-        a: [budget if v is None else float(v) for v in summary[a][counter]["values"]]
-        for a in alphas
-    }
-    xs = np.concatenate([[float(a)] * len(filled[a]) for a in alphas])
-    ys = np.concatenate([filled[a] for a in alphas])
-    if np.ptp(ys) == 0:  # every run the same (e.g. none reached): no trend, no spread
-        slope, slope_ci = 0.0, [0.0, 0.0]
-    else:
-        fit = stats.linregress(xs, ys)
-        half = stats.t.ppf(0.975, len(xs) - 2) * fit.stderr
-        slope, slope_ci = float(fit.slope), [fit.slope - half, fit.slope + half]
-    ci = {a: mean_ci95(filled[a]) for a in alphas}  # (mean, lo, hi), censored as the budget
-    first, last = alphas[0], alphas[-1]
-    ends = ci[last][2] < ci[first][1]
-    slope_down = slope_ci[1] < 0
-    some_faster = [a for a in alphas[1:] if ci[a][2] < ci[first][1]]
-    if slope_down and ends:
-        verdict = "reproduced"
-    elif slope_down or ends or some_faster:
-        verdict = "partly"
-    else:
-        verdict = "not reproduced"
-    return {
-        "verdict": verdict,
-        "slope": slope,
-        "slope_ci95": slope_ci,
-        "ends_separated": bool(ends),
-        "faster_than_uniform": some_faster,
-        "mean_censored": {a: ci[a][0] for a in alphas},
-        "ci95_censored": {a: [ci[a][1], ci[a][2]] for a in alphas},
-        "ratio_last_first": ci[last][0] / ci[first][0],
     }
 
 

@@ -2,6 +2,7 @@
 
     python -m dronelib.study run --profile full|smoke [--only 01 02 ...]
     python -m dronelib.study report [--results-dir results] [--readme README.md] [--partial]
+    python -m dronelib.study html [--executed build/full/notebooks] [--docs docs]
 
 Each notebook gets three papermill parameters: ``profile``, ``INTERACTIVE = False`` (no widgets
 headless) and ``out_dir`` (an absolute path:
@@ -13,6 +14,10 @@ results file per ``notebooks/NN_*.ipynb``, each one readable and in the contract
 README with the markers. Otherwise it names the missing or broken file, exits with status 1
 and leaves the README as it is; ``--partial`` reports from the results files that are there
 ("not run yet" for the others), never from a missing folder or a broken file.
+
+``html`` renders the executed notebooks as pages under ``docs/`` with an index
+(``dronelib.study.html``); the reproduction table links each claim's rendered notebook when its
+page is there.
 """
 
 from __future__ import annotations
@@ -27,7 +32,10 @@ import time
 from pathlib import Path
 
 from dronelib.common.io import CorruptFileError, atomic_write, read_json
-from dronelib.study.results import CLAIM_IDS, PROFILES, VERDICTS
+from dronelib.study.claims import CLAIMS
+from dronelib.study.html import export
+from dronelib.study.results import PROFILES, VERDICTS
+from dronelib.study.schema import SchemaError, check_metrics
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOK_FILE = re.compile(r"^(\d{2})_\w+\.ipynb$")
@@ -42,40 +50,6 @@ CONFIG_DIRS = {
     "JUPYTER_DATA_DIR": "jupyter-data",
     "JUPYTER_RUNTIME_DIR": "jupyter-runtime",
 }
-
-# STUDY.md's claims table: id -> (the paper's claim, where the paper shows it).
-CLAIMS = {
-    "C1": (
-        "a DQN with 56% and one with 15% of the tabular parameter count both learn the 5x5 "
-        "rendezvous; the smaller one later",
-        "Fig. 8",
-    ),
-    "C2": (
-        "grid search of 36 configs (batch 16/32, buffer 128/512/4096, hidden 16/32/64, "
-        "epochs 1/16); best: batch 32, buffer 128, hidden 64, epochs 16",
-        "Table 2, Fig. 9",
-    ),
-    "C3": ("PER converges faster as alpha goes from 0 to 1", "Fig. 10"),
-    "C4": ("deep correction learns 5x5 delivery for 1-4 agents", "Fig. 11"),
-    "C5": (
-        "single agent 10x10 with DQN+PER converges, after 1.2e9 Bellman updates",
-        "Fig. 12a",
-    ),
-    "C6": (
-        "10x10, 3 agents: DQN+PER fails; deep correction converges in < 2e6 Bellman updates",
-        "Fig. 12b",
-    ),
-    "C7": ("10x10, 5 agents: deep correction converges at about 3.5e7 Bellman updates", "Fig. 12b"),
-    "C8": ("curriculum learning beats plain DQN", "Fig. 13"),
-    "C9": (
-        "GA packet distribution beats as-given and random assignment for 2, 3 and 4 agents",
-        "Figs. 14, 15",
-    ),
-    "C10": ("10 agents: GA improves the return by about 15%", "Fig. 16"),
-    "C11": ("GA assignment for 10 agents takes 5.74 min; inference takes milliseconds", "Fig. 17"),
-    "C12": ("10 agents on 10x10 at t = 14: all packets picked, 8 of 10 delivered", "Fig. 18"),
-}
-assert tuple(CLAIMS) == CLAIM_IDS
 
 
 class StudyRunError(RuntimeError):
@@ -115,7 +89,8 @@ def find_notebooks(notebooks_dir: Path, only=None) -> list[Path]:
 @contextlib.contextmanager
 def kernel_environment(repo_root: Path):
     """Let kernels import the working tree's dronelib and keep their state out of ``$HOME``
-    (the state folders under ``build/`` are created first)."""
+    (the state folders under ``build/`` are created first); figures inline, no progress
+    widgets."""
     saved = dict(os.environ)
     # The repo under run first, then the tree this runner comes from (they differ in tests).
     paths = [str(repo_root), str(REPO_ROOT), *os.environ.get("PYTHONPATH", "").split(os.pathsep)]
@@ -128,6 +103,11 @@ def kernel_environment(repo_root: Path):
             # IPython only creates its folder when the parent exists; else it warns "not a
             # writable location" and falls back to a temp directory.
             where.mkdir(parents=True, exist_ok=True)
+    # The executed notebook is what docs/ renders: figures as inline PNG outputs (matplotlib's
+    # inline backend; MPLBACKEND=Agg, which make exports, would show none), and no progress
+    # widgets, which a page can only show frozen at 0% (papermill's bar shows the run's progress).
+    os.environ["MPLBACKEND"] = "module://matplotlib_inline.backend_inline"
+    os.environ["TQDM_DISABLE"] = "1"
     try:
         yield
     finally:
@@ -296,6 +276,12 @@ def read_results_file(path: Path) -> dict:
         if claim.get("verdict") not in VERDICTS:
             found = "no verdict" if "verdict" not in claim else f"verdict {claim['verdict']!r}"
             raise bad(f"claim {cid} has {found}; it needs one of {list(VERDICTS)}")
+    if RESULTS_FILE.match(path.name) and data["notebook"] != path.stem:
+        raise bad(f"it holds the results of {data['notebook']!r}, not of {path.stem!r}")
+    try:
+        check_metrics(path.stem, data["metrics"])
+    except SchemaError as error:
+        raise bad(f"its metrics do not fit the schema: {error}") from error
     return data
 
 
@@ -370,6 +356,9 @@ def render_table(results_dir) -> str:
         if cid in claims:
             notebook = Path(sources[cid]).stem
             source = f"`{results_dir.name}/{sources[cid]}` from `notebooks/{notebook}.ipynb`"
+            page = results_dir.parent / "docs" / f"{notebook}.html"
+            if page.is_file():
+                source += f" ([rendered](docs/{page.name}))"
         lines.append(claim_row(cid, claims.get(cid), source))
     files = [
         f"`{results_dir.name}/{path.name}` ({data.get('profile')}, "
@@ -826,10 +815,23 @@ def main(argv=None) -> int:
         action="store_true",
         help='report from the results files that are there ("not run yet" for the others)',
     )
+    pages = commands.add_parser("html", help="render the executed notebooks into docs/")
+    pages.add_argument(
+        "--executed",
+        type=Path,
+        default=REPO_ROOT / "build" / "full" / "notebooks",
+        help="the executed notebooks (make all's full run writes them here)",
+    )
+    pages.add_argument("--docs", type=Path, default=REPO_ROOT / "docs")
+    pages.add_argument("--notebooks-dir", type=Path, default=REPO_ROOT / "notebooks")
     args = parser.parse_args(argv)
     try:
         if args.command == "run":
             run_notebooks(args.profile, only=args.only)
+        elif args.command == "html":
+            written = export(args.executed, args.docs, args.notebooks_dir)
+            for path in written:
+                print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
         else:
             before = args.readme.read_bytes() if args.readme.is_file() else None
             missing = update_readme(

@@ -19,6 +19,7 @@ from typing import Any
 
 from dronelib.common.checks import check_int
 from dronelib.common.io import to_jsonable, write_json_atomically
+from dronelib.study.schema import check_metric
 
 PROFILES = ("smoke", "full")
 VERDICTS = ("reproduced", "partly", "not reproduced")
@@ -70,10 +71,15 @@ class StudyRun:
         return path
 
     def metric(self, name: str, value: Any) -> Any:
-        """Record a named number, list or dict; a second call with the same name replaces it."""
+        """Record a named number, list or dict; a second call with the same name replaces it.
+
+        The name must be one the notebook declares and the value must fit its type
+        (``study.schema``): a SchemaError names the metric and the key otherwise."""
         if not name:
             raise ValueError("metric name must not be empty")
-        self.metrics[name] = to_jsonable(value)
+        stored = to_jsonable(value)
+        check_metric(self.notebook, name, stored)
+        self.metrics[name] = stored
         return self.metrics[name]
 
     def claim(
