@@ -300,7 +300,7 @@ PROFILES = {
     },
     "04_correction": {
         "full": CorrectionSizes(
-            n_seeds=3,
+            n_seeds=5,
             tuning_seeds=(100, 101),
             base_env_steps=1_000_000,
             base_eval_every=100_000,
