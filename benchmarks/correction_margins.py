@@ -1,4 +1,5 @@
-"""Notebook 04's 5-drone and oracle settings at the full profile (L2 1), each final network also
+"""Notebook 04's 5-drone and oracle settings at the full profile (the default L2 coefficient,
+``learn.correction.DELTA_L2``), each final network also
 scored under trust-region margins 0.01 and 0.03 on the same tasks and draws: what the margin does
 where the 5x5 tuning task cannot show it. Prints one line per setting and seed.
 
@@ -10,7 +11,7 @@ import sys
 
 import torch
 
-from dronelib.learn.correction import margin_key
+from dronelib.learn.correction import DELTA_L2, margin_key
 from dronelib.study.correction import run_any, settings
 from dronelib.study.profiles import sizes
 from dronelib.study.sweeps import run_sweep
@@ -21,7 +22,7 @@ def main():
     torch.set_num_threads(1)
     S = sizes("04_correction", "full")
     keys = ("10x10_n5_oracle", "5x5_n4_oracle", "10x10_n5")
-    found = {s.key: s for s in settings(S, out_dir, out_dir, 1.0)}
+    found = {s.key: s for s in settings(S, out_dir, out_dir, DELTA_L2)}
     runs = [found[k].run for k in keys]
     runs = [
         type(r)(r.correction.with_(margins=(0.0, 0.01, 0.03)), r.base, r.base_kind) for r in runs

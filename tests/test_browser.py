@@ -1,6 +1,7 @@
 """End-to-end: the notebooks' widgets in a real JupyterLab, driven by headless Chromium, as a
 person sees them: notebook 01 (the grid-world and delivery explorers), notebook 04 (the deep
-correction explorer) and notebook 07 (the continuous-operation explorer with its queue).
+correction explorer) and notebook 07 (the continuous-operation explorer with its queue); and
+the rendered study (``docs/index.html`` and one notebook's page, figures loaded).
 
 Opt-in (``pytest -m browser`` or ``make test-browser``); the default run deselects it. It needs
 Debian's ``chromium`` (``apt-get install chromium``) and the ``playwright`` package, and skips
