@@ -255,13 +255,12 @@ def check_value(value, kind, where: str) -> None:
         return
     origin = typing.get_origin(kind)
     if origin in (typing.Union, types.UnionType):
-        errors = []
         for option in typing.get_args(kind):
             try:
                 check_value(value, option, where)
                 return
-            except SchemaError as error:
-                errors.append(error)
+            except SchemaError:
+                continue
         raise SchemaError(f"{where} must be {_describe(kind)}, got {type(value).__name__}")
     if kind is type(None):
         if value is not None:
