@@ -576,6 +576,18 @@ def test_c4_branches():
     edge = c4({1: (0.9, 0.8, 1.0), 2: (0.9, 0.8, 1.0)})  # exactly the bar is in (inclusive)
     assert edge.verdict == "reproduced"
     assert "2 drones: 0.900 [0.800, 1.000] (decomposition alone 0.800" in edge.note
+    ratios = {1: good, 2: fair}
+    kept = claims.c4_verdict(
+        ratios=ratios,
+        decomposition={2: fair},
+        gains={2: (0.0, -0.1, 0.1)},
+        n_seeds=3,
+        updates={1: 2e6, 2: 1e6},
+        kept=True,
+    )
+    assert kept.note.startswith("kept network's (best on validation tasks) greedy return")
+    assert "1 drone: 0.950 [0.920, 0.980] after 2e+06" in kept.note
+    assert "in runs of 1e+06 Bellman updates" in kept.note
 
 
 def test_c4_one_seed_and_inputs():
@@ -618,6 +630,17 @@ def test_c6_branches():
     v = c6(None, low, fails)  # the budget ended before 2e6
     assert v.verdict == "partly" and "at the end (3e+06)" in v.note and v.ours == 0.3
     assert c6(good, good, fails, n_seeds=1).verdict == "partly"
+    kept = claims.c6_verdict(
+        correction_at_paper=good,
+        correction_final=low,
+        joint_final=fails,
+        gain=(0.0, -0.1, 0.1),
+        decomposition=0.33,
+        budget=3e6,
+        n_seeds=3,
+        kept=True,
+    )
+    assert "kept network (best on validation tasks, runs of 3e+06 updates) 0.300" in kept.note
     with pytest.raises(ValueError, match="joint_final"):
         c6(good, good, (0.1, 0.2, 0.0))
 
@@ -641,6 +664,16 @@ def test_c7_branches():
     assert v.verdict == "partly" and "12x short of the paper's 3.5e7" in v.note
     assert c7(None, (0.3, 0.2, 0.4), flat).verdict == "not reproduced"
     assert c7(None, (0.3, 0.2, 0.4), (0.05, 0.0, 0.1)).verdict == "not reproduced"  # touches 0
+    kept = claims.c7_verdict(
+        correction_at_paper=None,
+        correction_final=(0.3, 0.2, 0.4),
+        gain=up,
+        decomposition=0.2,
+        budget=3e6,
+        n_seeds=3,
+        kept=True,
+    )
+    assert kept.note.startswith("deep correction's kept network (best on validation tasks, runs")
 
 
 def test_every_rule_returns_a_known_verdict():
@@ -780,6 +813,7 @@ def test_results_04_correction(results_dir):
         return other_bases(settings, prefix)
 
     n_seeds = len(data["seeds"])
+    kept = "last" in settings["10x10_n3"]  # the figures are each run's kept network
     v = claims.c4_verdict(
         ratios={
             1: mean_ci95(base["exact_ratio"]["values"]),
@@ -799,6 +833,7 @@ def test_results_04_correction(results_dir):
             for n in (2, 3, 4)
             for label, value in others(f"5x5_n{n}").items()
         },
+        kept=kept,
     )
     assert_same(v, recorded["C4"])
     three = settings["10x10_n3"]
@@ -811,6 +846,7 @@ def test_results_04_correction(results_dir):
         budget=three["bellman_updates"],
         n_seeds=n_seeds,
         other_bases=others("10x10_n3"),
+        kept=kept,
     )
     assert_same(v, recorded["C6"])
     five = settings["10x10_n5"]
@@ -822,6 +858,7 @@ def test_results_04_correction(results_dir):
         budget=five["bellman_updates"],
         n_seeds=n_seeds,
         other_bases=others("10x10_n5"),
+        kept=kept,
     )
     assert_same(v, recorded["C7"])
 

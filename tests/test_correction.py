@@ -26,6 +26,7 @@ from dronelib.learn.correction import (
     corrected_policy,
     correction_network,
     done_drones,
+    evaluation_tasks,
     joint_q,
     margin_key,
     network_factory,
@@ -186,7 +187,7 @@ def test_a_wide_trust_region_flies_the_decomposition_and_a_zero_one_plain_greedy
     assert type(corrected_policy(full, cfg, "relative")) is JointQPolicy
 
 
-def test_trust_region_settings_are_checked_and_scored_at_the_end():
+def test_trust_region_settings_are_checked_and_scored_on_the_kept_network():
     with pytest.raises(ValueError, match="margin"):
         CorrectionConfig("delivery_5x5", n_agents=2, margin=-0.1)
     with pytest.raises(ValueError, match="margins"):
@@ -200,9 +201,73 @@ def test_trust_region_settings_are_checked_and_scored_at_the_end():
     cfg = cfg.with_(dqn=dict(total_env_steps=1_000, learning_starts=200, eval_every=500))
     out = train_correction(cfg, TabularQ.optimal(cfg.delivery(), cfg.obs))
     final = out["log"][-1]
-    assert final is out["final"] and margin_key(0.0) not in out["log"][0]
+    assert final is out["final"] is out["kept"] and out["kept_row"] == len(out["log"]) - 1
+    assert margin_key(0.0) not in out["log"][0]
     assert final[margin_key(0.0)] == final["ratio_to_optimum"]  # margin 0: the plain policy
     assert final[margin_key(1e6)] == out["log"][0]["ratio_to_optimum"]  # the decomposition
+
+
+def test_the_kept_network_is_the_first_best_row_on_the_validation_tasks():
+    """With validation tasks, every row scores them too; the run keeps the network of the first
+    best row. Its state_dict scores exactly that row's ratio on the evaluation tasks, and the
+    margins' ablation scores it, not the last network."""
+    with pytest.raises(ValueError, match="validation_seed"):
+        CorrectionConfig(
+            "delivery_5x5", n_agents=2, validation_tasks=4, validation_seed=1, eval_seed=1
+        )
+    with pytest.raises(ValueError, match="validation_tasks"):
+        CorrectionConfig("delivery_5x5", n_agents=2, validation_tasks=-1)
+    cfg = CorrectionConfig(
+        "delivery_5x5", n_agents=2, obs="onehot", eval_tasks=32, validation_tasks=32, margins=(1e6,)
+    )
+    cfg = cfg.with_(
+        dqn=dict(
+            total_env_steps=2048,
+            num_envs=16,
+            learning_starts=64,
+            hidden=(16,),
+            lr=3e-3,
+            eval_every=256,
+        )
+    )
+    single = single_network(cfg.delivery().with_(n_agents=1), "onehot")
+    out = train_correction(cfg, single)
+    log = out["log"]
+    validation = [row["validation_ratio_to_optimum"] for row in log]
+    assert out["kept_row"] == int(np.argmax(validation)) and out["kept"] is log[out["kept_row"]]
+    assert len(set(validation)) > 1  # the rows differ, so the choice means something
+    assert out["kept"][margin_key(1e6)] == log[0]["ratio_to_optimum"]  # the decomposition
+    assert margin_key(1e6) not in log[-1] or out["kept_row"] == len(log) - 1
+    net = network_factory(cfg, single)(2 * obs_size("onehot", 5, 5, 5), 25)
+    net.load_state_dict(out["state_dict"])
+    net.eval()
+    tasks = evaluation_tasks(cfg.delivery(), cfg.eval_tasks, cfg.eval_seed)
+    with torch.no_grad():
+        again = tasks.evaluate(corrected_policy(net, cfg.delivery(), cfg.obs), optimal=False)
+    assert again["ratio_to_optimum"] == pytest.approx(out["kept"]["ratio_to_optimum"], abs=1e-12)
+
+
+def test_runs_on_one_base_share_its_exact_scoring(monkeypatch):
+    """``study.correction.run_correction`` scores a base's decomposition once per process and
+    tasks; the runs on it get the same numbers as a run that scores it itself."""
+    from dronelib.study import correction as study
+
+    calls = []
+    real = study.decomposition_scores
+
+    def counted(*args):
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(study, "decomposition_scores", counted)
+    monkeypatch.setattr(study, "_DECOMPOSITIONS", {})
+    cfg = CorrectionConfig("delivery_5x5", n_agents=2, eval_tasks=8, eval_seed=77)
+    cfg = cfg.with_(dqn=dict(total_env_steps=256, num_envs=16, learning_starts=64, hidden=(8,)))
+    run = study.CorrectionRunConfig(cfg, None, "exact")
+    first, second = study.run_correction(run, 0), study.run_correction(run, 1)
+    assert len(calls) == 1 and first["decomposition"] == second["decomposition"]
+    alone = train_correction(cfg.with_(dqn={"seed": 0}), run.single(0))
+    assert alone["decomposition"] == first["decomposition"]
 
 
 @pytest.mark.parametrize("fusion", ["sum", "min"])
@@ -547,11 +612,42 @@ def test_a_trust_region_setting_also_scores_and_summarizes_the_plain_greedy_poli
         }
         for seed in range(3)
     ]
+    for row in rows:
+        row["kept"] = row["log"][-1]
     plain = setting_summary(rows, y_key=margin_key(0.0))
     assert plain["gain"]["values"] == pytest.approx([-0.1, -0.09, -0.08])
     assert plain["corrected_ratio"]["mean"] == pytest.approx(0.8 - 0.09)
     assert plain["updates_to_95pct_of_final"] is None
     assert setting_summary(rows)["gain"]["mean"] == pytest.approx(0.05)
+
+
+def test_a_setting_summarizes_its_kept_networks_beside_its_last_ones():
+    from dronelib.study.correction import setting_summary
+
+    def run(seed, kept_row):
+        log = [
+            {"ratio_to_optimum": 0.7, "bellman_updates": 0},
+            {"ratio_to_optimum": 0.8, "bellman_updates": 50},
+            {"ratio_to_optimum": 0.6 + 0.01 * seed, "bellman_updates": 100},
+        ]
+        return {
+            "seed": seed,
+            "wall_s": 1.0,
+            "bellman_updates": 100,
+            "decomposition": {"exact_ratio_to_optimum": 0.9},
+            "log": log,
+            "kept": log[kept_row],
+        }
+
+    summary = setting_summary([run(0, 1), run(1, 0), run(2, 1)])
+    assert summary["final_ratio"]["values"] == pytest.approx([0.8, 0.7, 0.8])
+    assert summary["gain"]["values"] == pytest.approx([0.1, 0.0, 0.1])
+    assert summary["corrected_ratio"]["values"] == pytest.approx([1.0, 0.9, 1.0])
+    assert summary["kept_bellman_updates"] == [50, 0, 50]
+    last = summary["last"]
+    assert last["final_ratio"]["values"] == pytest.approx([0.6, 0.61, 0.62])
+    assert last["gain"]["values"] == pytest.approx([-0.1, -0.09, -0.08])
+    assert last["corrected_ratio"]["mean"] == pytest.approx(0.9 - 0.09)
 
 
 def test_the_tuning_record_chooses_the_coefficient_and_the_margin_by_the_mean_over_bases():
@@ -589,7 +685,7 @@ def test_the_tuning_record_chooses_the_coefficient_and_the_margin_by_the_mean_ov
             margin_key(m): 0.5 + gain(c.correction.delta_l2, m, c.base_kind) for m in MARGIN_SPACE
         }
         rows += [
-            {"config_index": i, "seed": s, "log": [{"ratio_to_optimum": 0.5}, last]}
+            {"config_index": i, "seed": s, "log": [{"ratio_to_optimum": 0.5}, last], "kept": last}
             for s in (100, 101)
         ]
     record = check_record(tuning_record(protocol, configs, rows))

@@ -46,8 +46,13 @@ Choices, against Bouton et al. (AAMAS 2018) and their DeepCorrections.jl
       the gradient's scale, so the hidden layers move at about lr whatever the weight; a small
       weight with their lr 1e-4 collapses fastest here. Notebook 04 keeps an lr 1e-4 curve as
       an ablation.
-    - **The last network is scored**, not the best evaluated one: the evaluation tasks would
-      otherwise choose the model they score.
+    - **The kept network is chosen on validation tasks** (``CorrectionConfig.validation_tasks``).
+      DeepCorrections.jl keeps the best-evaluated network, scored on the tasks it reports.
+      Here every log row also scores fixed validation tasks of another seed. The run keeps the
+      network of the row that does best on them, and the first such row on a tie, so row 0
+      (``delta = 0``, the decomposition itself) is kept unless a later row beats it. The
+      evaluation tasks then score that network without having chosen it. The last network is
+      logged beside it, and with ``validation_tasks=0`` the last network is kept.
 
 Why it can only repair: the drones do not interact and rewards add up, so for fixed tasks the
 exact joint ``Q*`` is exactly ``sum_i Q_i*``; the sum fusion is exact when each ``Q_i`` is. What
@@ -90,6 +95,8 @@ METHODS = ("correction", "joint")
 scratch (the baseline)."""
 EVAL_SEED = 20_241_104
 """Seed of the fixed joint evaluation tasks."""
+VALIDATION_SEED = 20_241_105
+"""Seed of the fixed joint validation tasks, which choose the kept network."""
 
 
 # -------------------------------------------------------------------------- pure pieces
@@ -386,8 +393,8 @@ class CorrectionConfig:
     0: the plain greedy policy of ``Q``."""
     margins: tuple[float, ...] = ()
     """Further trust-region margins the final network is also scored with, under
-    ``margin_key(m)`` in the last log row (the margin's ablation: one trained network, several
-    policies, on the same tasks and draws)."""
+    ``margin_key(m)`` in the kept network's log row (the margin's ablation: one trained network,
+    several policies, on the same tasks and draws)."""
     obs: str = "relative"
     """Observation encoding of each drone (the single-drone network's)."""
     dqn: DQNConfig = CORRECTION_DQN
@@ -396,6 +403,12 @@ class CorrectionConfig:
     """Fixed joint tasks every log row scores the greedy joint policy on."""
     eval_seed: int = EVAL_SEED
     """Seed of those tasks."""
+    validation_tasks: int = 0
+    """Fixed joint tasks of seed ``validation_seed`` that every log row also scores
+    (``validation_ratio_to_optimum``); the run keeps the network of the row that scores best
+    on them, the earliest on a tie (module docstring). 0: the last network is kept."""
+    validation_seed: int = VALIDATION_SEED
+    """Seed of the validation tasks; it must differ from ``eval_seed``."""
 
     def __post_init__(self):
         check_type("map", self.map, str)
@@ -420,6 +433,13 @@ class CorrectionConfig:
         check_type("dqn", self.dqn, DQNConfig)
         check_int("eval_tasks", self.eval_tasks, 1)
         check_int("eval_seed", self.eval_seed, 0)
+        check_int("validation_tasks", self.validation_tasks, 0)
+        check_int("validation_seed", self.validation_seed, 0)
+        if self.validation_tasks and self.validation_seed == self.eval_seed:
+            raise ValueError(
+                f"validation_seed must differ from eval_seed ({self.eval_seed}): the tasks that "
+                "choose the kept network must not be the ones that score it"
+            )
         self.delivery()  # the map and n_agents must make a valid problem
 
     def delivery(self) -> DeliveryConfig:
@@ -436,11 +456,11 @@ class CorrectionConfig:
         return to_jsonable(dataclasses.asdict(self))
 
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=16)
 def evaluation_tasks(delivery: DeliveryConfig, n_tasks: int, seed: int) -> TaskSet:
-    """The fixed joint tasks a run's log rows score on. Their exact optimum is solved once per
-    process: the runs of one sweep worker share them (``TaskSet.rollout`` always starts them
-    afresh, with the same draws)."""
+    """The fixed joint tasks a run's log rows score on (evaluation or validation tasks). Their
+    exact optimum is solved once per process: the runs of one sweep worker share them
+    (``TaskSet.rollout`` always starts them afresh, with the same draws)."""
     return TaskSet(delivery, n_tasks, seed=seed)
 
 
@@ -490,16 +510,25 @@ def network_factory(config: CorrectionConfig, single: nn.Module | None, base=Non
 
 
 def train_correction(
-    config: CorrectionConfig, single: nn.Module | None = None, progress: bool = False
+    config: CorrectionConfig,
+    single: nn.Module | None = None,
+    progress: bool = False,
+    decomposition: dict | None = None,
 ) -> dict:
     """Train one run of ``config`` (its ``dqn.seed`` is the run's seed) and score it.
 
     ``single``: the frozen single-drone network (``method="correction"``). Every log row adds
     ``ratio_to_optimum`` (greedy joint rollouts on ``eval_tasks`` fixed tasks, the same random
-    draws at every row, over their exact joint optimum), ``return_mean`` and ``success_rate``.
+    draws at every row, over their exact joint optimum), ``return_mean`` and ``success_rate``,
+    and with ``validation_tasks`` the same ratio on the validation tasks
+    (``validation_ratio_to_optimum``). ``decomposition``: ``decomposition_scores(single,
+    config, evaluation_tasks(config.delivery(), config.eval_tasks, config.eval_seed))`` when
+    the caller already has it (the runs on one base share it); computed here when None.
+
     Returns ``log``, ``wall_s`` (training seconds, evaluations excluded), ``final`` (the last
-    row), ``decomposition`` (``decomposition_scores``; None for the joint baseline),
-    ``bellman_updates`` and the network's ``state_dict``.
+    row), ``kept_row`` (the index of the kept network's row: the best on the validation tasks,
+    or the last without them), ``kept`` (that row), ``decomposition`` (None for the joint
+    baseline), ``bellman_updates`` (of the last row) and the kept network's ``state_dict``.
     """
     check_type("config", config, CorrectionConfig)
     delivery = config.delivery()
@@ -525,15 +554,32 @@ def train_correction(
             )
     if config.method == "correction" and single is None:
         raise ValueError("method='correction' needs the single-drone network (single=...)")
+    if decomposition is not None:
+        check_type("decomposition", decomposition, dict)
     tasks = evaluation_tasks(delivery, config.eval_tasks, config.eval_seed)
+    validation = None
+    if config.validation_tasks:
+        validation = evaluation_tasks(delivery, config.validation_tasks, config.validation_seed)
 
-    def scores(q_network, margin):
+    def scores(q_network, margin, on=tasks):
         policy = corrected_policy(q_network, delivery, config.obs, margin)
-        return tasks.evaluate(policy, optimal=False)
+        return on.evaluate(policy, optimal=False)
+
+    kept = {"row": -1, "score": -math.inf, "state": None}
+    rows_scored = 0
 
     def eval_fn(q_network):
+        nonlocal rows_scored
         row = scores(q_network, config.margin)
-        return {k: row[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
+        out = {k: row[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
+        if validation is not None:
+            score = scores(q_network, config.margin, validation)["ratio_to_optimum"]
+            out["validation_ratio_to_optimum"] = score
+            if score > kept["score"]:  # strictly: the earliest of equal rows is kept
+                state = {k: v.detach().clone() for k, v in q_network.state_dict().items()}
+                kept.update(row=rows_scored, score=score, state=state)
+        rows_scored += 1
+        return out
 
     if config.method == "joint":
         make_task, network_fn = functools.partial(DeliveryTask, delivery, obs=config.obs), None
@@ -544,19 +590,26 @@ def train_correction(
         make_task = functools.partial(BaseValuedTask, delivery, obs=config.obs, decomposed=base)
         network_fn = network_factory(config, single, base)
     result = train(config.dqn, make_task, eval_fn=eval_fn, progress=progress, network_fn=network_fn)
-    final = result.log[-1]
-    with torch.no_grad():  # the margins' ablation: the final network under other policies
+    network = result.q_network
+    if validation is None:
+        kept_row = len(result.log) - 1
+    else:
+        kept_row = kept["row"]
+        network.load_state_dict(kept["state"])
+    with torch.no_grad():  # the margins' ablation: the kept network under other policies
         for margin in config.margins:
-            final[margin_key(margin)] = scores(result.q_network, margin)["ratio_to_optimum"]
-    decomposition = None
-    if config.method == "correction":
+            result.log[kept_row][margin_key(margin)] = scores(network, margin)["ratio_to_optimum"]
+    if config.method == "correction" and decomposition is None:
         decomposition = decomposition_scores(single, config, tasks)
-    state = result.q_network.state_dict()
+    final = result.log[-1]
+    state = network.state_dict()
     return {
         "log": result.log,
         "wall_s": result.wall_s,
-        "final": result.log[-1],
-        "decomposition": decomposition,
-        "bellman_updates": int(result.log[-1]["bellman_updates"]),
+        "final": final,
+        "kept_row": kept_row,
+        "kept": result.log[kept_row],
+        "decomposition": decomposition if config.method == "correction" else None,
+        "bellman_updates": int(final["bellman_updates"]),
         "state_dict": {k: v.detach().cpu() for k, v in state.items()},
     }

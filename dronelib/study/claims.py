@@ -480,7 +480,9 @@ def _other_bases_note(other_bases) -> str:
     return "; on other bases: " + "; ".join(parts)
 
 
-def c4_verdict(*, ratios, decomposition, gains, n_seeds, updates, other_bases=None) -> Verdict:
+def c4_verdict(
+    *, ratios, decomposition, gains, n_seeds, updates, other_bases=None, kept=False
+) -> Verdict:
     """C4: deep correction learns 5x5 delivery for 1-4 drones.
 
     ``ratios``: {drones: (mean, lo, hi)} of the final greedy policy's return as a fraction of
@@ -489,7 +491,8 @@ def c4_verdict(*, ratios, decomposition, gains, n_seeds, updates, other_bases=No
     ``gains``: {drones: (mean, lo, hi)} of the decomposition alone and of the paired gain of the
     correction over it (2-4 drones); ``updates``: {drones: Bellman updates of the run}. ``ours``
     is the smallest mean ratio over the drone counts. ``other_bases`` ({label: (ratio, gain)},
-    the same runs on other bases) goes into the note only.
+    the same runs on other bases) goes into the note only. ``kept``: the 2-4 drone figures are
+    each run's kept network (chosen on validation tasks), not its last; the note says so.
     """
     ratios = _by_drones("ratios", ratios)
     decomposition = _by_drones("decomposition", decomposition, allow_empty=True)
@@ -509,9 +512,13 @@ def c4_verdict(*, ratios, decomposition, gains, n_seeds, updates, other_bases=No
         text = f"{n} drone{'s' if n != 1 else ''}: {_fmt(r)}"
         if n in gains:
             text += f" (decomposition alone {_fmt(decomposition[n])}, gain {_fmt(gains[n])})"
-        parts.append(text + f" after {float(updates[n]):.3g} Bellman updates")
+        parts.append(
+            text + f" {'in runs of' if kept and n in gains else 'after'} "
+            f"{float(updates[n]):.3g} Bellman updates"
+        )
+    which = "kept network's (best on validation tasks)" if kept else "final"
     note = (
-        f"final greedy return / exact joint optimum, {n_seeds} seeds; "
+        f"{which} greedy return / exact joint optimum, {n_seeds} seeds; "
         + "; ".join(parts)
         + f" (rule: every drone count >= {C4_RATIO:g} reproduced; one of them, or all "
         f">= {C4_PARTLY_RATIO:g}, partly)" + _other_bases_note(other_bases)
@@ -534,6 +541,7 @@ def c6_verdict(
     budget,
     n_seeds,
     other_bases=None,
+    kept=False,
 ) -> Verdict:
     """C6: 10x10 with 3 drones, joint DQN+PER fails and deep correction converges in fewer than
     2e6 Bellman updates.
@@ -543,7 +551,8 @@ def c6_verdict(
     budget ended before), ``correction_final`` and ``joint_final`` at the end of the ``budget``
     (Bellman updates), ``gain``: the correction's paired gain over the decomposition alone, whose
     ratio is ``decomposition``. Converged: at least ``C5_RATIO`` of the optimum at 2e6; failed:
-    the joint DQN's interval below ``C6_FAIL_RATIO``. ``other_bases`` as in ``c4_verdict``.
+    the joint DQN's interval below ``C6_FAIL_RATIO``. ``other_bases`` and ``kept`` (the final
+    figures are the kept networks', chosen on validation tasks) as in ``c4_verdict``.
     """
     at_paper = _check_optional("correction_at_paper", correction_at_paper)
     final = _mean_interval("correction_final", correction_final)
@@ -557,10 +566,19 @@ def c6_verdict(
     beats = final[1] > joint[2] and gain[2] >= 0
     verdict = _by_rule(fails and converged, fails and beats)
     shown = at_paper if at_paper is not None else final
-    where = "at 2e6 Bellman updates" if at_paper is not None else f"at the end ({budget:.3g})"
+    end = (
+        f"kept network (best on validation tasks, runs of {budget:.3g} updates)"
+        if kept
+        else f"at the end ({budget:.3g} updates)"
+    )
+    where = (
+        "at 2e6 Bellman updates"
+        if at_paper is not None
+        else (end if kept else f"at the end ({budget:.3g})")
+    )
     note = (
-        f"deep correction {where}: {_fmt(shown)} of the exact optimum; at the end "
-        f"({budget:.3g} updates) {_fmt(final)}, the decomposition alone {decomposition:.3f}, "
+        f"deep correction {where}: {_fmt(shown)} of the exact optimum; {end} "
+        f"{_fmt(final)}, the decomposition alone {decomposition:.3f}, "
         f"gain {_fmt(gain)}; joint DQN+PER {_fmt(joint)}; {n_seeds} seeds (rule: joint DQN "
         f"below {C6_FAIL_RATIO:g} and the correction >= {C5_RATIO:g} by 2e6 reproduced; joint "
         "DQN below and the correction above it without losing to the decomposition partly)"
@@ -572,13 +590,22 @@ def c6_verdict(
 
 
 def c7_verdict(
-    *, correction_at_paper, correction_final, gain, decomposition, budget, n_seeds, other_bases=None
+    *,
+    correction_at_paper,
+    correction_final,
+    gain,
+    decomposition,
+    budget,
+    n_seeds,
+    other_bases=None,
+    kept=False,
 ):
     """C7: 10x10 with 5 drones, deep correction converges at about 3.5e7 Bellman updates.
 
     As ``c6_verdict``: ``correction_at_paper`` at 3.5e7 updates (None when the ``budget`` ended
     before), ``correction_final`` at the end, ``gain`` over the ``decomposition`` alone.
     Converged (by 3.5e7, or within a shorter budget): at least ``C5_RATIO`` of the optimum.
+    ``other_bases`` and ``kept`` as in ``c4_verdict``.
     """
     at_paper = _check_optional("correction_at_paper", correction_at_paper)
     final = _mean_interval("correction_final", correction_final)
@@ -589,8 +616,13 @@ def c7_verdict(
     shown = at_paper if at_paper is not None else final
     converged = shown[0] >= C5_RATIO
     verdict = _by_rule(converged, gain[1] > 0)
+    which = (
+        f"'s kept network (best on validation tasks, runs of {budget:.3g} Bellman updates)"
+        if kept
+        else f" after {budget:.3g} Bellman updates"
+    )
     note = (
-        f"deep correction after {budget:.3g} Bellman updates: {_fmt(final)} of the exact optimum, "
+        f"deep correction{which}: {_fmt(final)} of the exact optimum, "
         f"the decomposition alone {decomposition:.3f}, gain {_fmt(gain)}; {n_seeds} seeds"
     )
     if at_paper is None:

@@ -37,6 +37,8 @@ from dronelib.learn.correction import (
     CORRECTION_DQN,
     JOINT_DQN,
     CorrectionConfig,
+    decomposition_scores,
+    evaluation_tasks,
     margin_key,
     train_correction,
 )
@@ -111,7 +113,8 @@ class CorrectionRunConfig:
         """
         if self.correction.method == "joint":
             return None
-        delivery = self.correction.delivery()
+        # One drone's problem: the 3- and 5-drone runs of a worker share its solved tasks.
+        delivery = self.correction.delivery().with_(n_agents=1)
         if self.base_kind == "exact":
             return _tabular(delivery, self.correction.obs)
         path = self.base_path(seed)
@@ -135,11 +138,29 @@ def _tabular(delivery, obs: str, ppo_file: Path | None = None) -> TabularQ:
     return TabularQ.of_policy(actor, delivery, obs)
 
 
+_DECOMPOSITIONS: dict = {}
+"""``decomposition_scores`` per (base, its file's size and time, evaluation tasks), kept per
+process: the runs of one worker on the same base and tasks (every oracle run, and seeds s and
+s + BASE_SEEDS) share one exact scoring of it."""
+
+
 def run_correction(config: CorrectionRunConfig, seed: int) -> dict:
     """One correction (or joint-DQN) run for ``dronelib.study.sweeps.run_sweep``: the result of
     ``learn.correction.train_correction`` with seed ``seed``, on its base (``single``)."""
     cfg = config.correction.with_(dqn={"seed": int(seed)})
-    return train_correction(cfg, config.single(seed))
+    single = config.single(seed)
+    if cfg.method == "joint":
+        return train_correction(cfg, single)
+    file = None
+    if config.base is not None:
+        stat = config.base_path(seed).stat()
+        file = (str(config.base_path(seed).resolve()), stat.st_size, stat.st_mtime_ns)
+    delivery = cfg.delivery()
+    key = (config.base_kind, file, delivery, cfg.obs, cfg.eval_tasks, cfg.eval_seed)
+    if key not in _DECOMPOSITIONS:
+        tasks = evaluation_tasks(delivery, cfg.eval_tasks, cfg.eval_seed)
+        _DECOMPOSITIONS[key] = decomposition_scores(single, cfg, tasks)
+    return train_correction(cfg, single, decomposition=dict(_DECOMPOSITIONS[key]))
 
 
 def run_cost(config) -> float:
@@ -233,6 +254,7 @@ def small_correction(sizes: CorrectionSizes, n_agents: int, delta_l2: float, **d
         dqn=dqn,
         delta_l2=delta_l2,
         eval_tasks=sizes.small_eval_tasks,
+        validation_tasks=sizes.validation_tasks,
     )
 
 
@@ -261,7 +283,12 @@ def settings(
         )
     )
     every = sizes.large_eval_every
-    large = dict(map="delivery_10x10", eval_tasks=sizes.large_eval_tasks, delta_l2=delta_l2)
+    large = dict(
+        map="delivery_10x10",
+        eval_tasks=sizes.large_eval_tasks,
+        validation_tasks=sizes.validation_tasks,
+        delta_l2=delta_l2,
+    )
     # The paper's 3-drone network on 10x10 is 64x256x64 (Section 6, widened for 5 drones).
     paper = dict(batch_size=128, hidden=(64, 256, 64))
     three = CorrectionConfig(
@@ -297,7 +324,7 @@ def settings(
 
 def tuning_settings(sizes: CorrectionSizes, out_dir) -> list[CorrectionRunConfig]:
     """The tuning runs: 5x5 with 3 drones on the DQN and the exact base, for each coefficient
-    of ``DELTA_L2_SPACE`` (run on ``sizes.tuning_seeds``); each run's final network is also
+    of ``DELTA_L2_SPACE`` (run on ``sizes.tuning_seeds``); each run's kept network is also
     scored at every margin of ``MARGIN_SPACE``."""
     files = _base_files(out_dir, out_dir)
     return [
@@ -313,18 +340,22 @@ def tuning_settings(sizes: CorrectionSizes, out_dir) -> list[CorrectionRunConfig
 
 def tuning_protocol(sizes: CorrectionSizes, tuning_seeds, seeds) -> TuningProtocol:
     """The declared search for the L2 coefficient and the trust-region margin: every pair of
-    ``DELTA_L2_SPACE`` x ``MARGIN_SPACE``; a trial's score on a tuning seed is its paired gain
-    over the decomposition (final minus step 0, on the same tasks and draws), averaged over the
-    DQN and the exact base; the best mean over the tuning seeds wins, the earlier trial (the
-    smaller coefficient, then the smaller margin) on a tie."""
+    ``DELTA_L2_SPACE`` x ``MARGIN_SPACE``; a trial's score on a tuning seed is the paired gain
+    of the run's kept network over the decomposition (its row minus step 0, on the same tasks
+    and draws; the network is kept on the validation tasks), averaged over the DQN and the
+    exact base; the best mean over the tuning seeds wins, the earlier trial (the smaller
+    coefficient, then the smaller margin) on a tie."""
     return TuningProtocol(
         claim="delta_l2",
         space={"delta_l2": DELTA_L2_SPACE, "margin": MARGIN_SPACE},
         budget=(
             f"{sizes.small_env_steps:,} env steps of a 5x5 3-drone correction per base and "
-            "tuning seed; each margin scores the same final network"
+            "tuning seed; each margin scores the same kept network"
         ),
-        metric="paired gain over the decomposition, mean of the DQN and the exact base",
+        metric=(
+            "paired gain of the kept network over the decomposition, mean of the DQN and the "
+            "exact base"
+        ),
         tuning_seeds=tuple(tuning_seeds),
         seeds=tuple(seeds),
     )
@@ -349,7 +380,7 @@ def tuning_record(protocol: TuningProtocol, configs: list[CorrectionRunConfig], 
         log = row["log"]
         for margin in protocol.space["margin"]:
             key = (run.correction.delta_l2, margin, run.base_kind)
-            gain = log[-1][margin_key(margin)] - log[0]["ratio_to_optimum"]
+            gain = row["kept"][margin_key(margin)] - log[0]["ratio_to_optimum"]
             gains.setdefault(key, {})[int(row["seed"])] = float(gain)
     kinds = sorted({run.base_kind for run in configs})
     by_trial = []
@@ -424,45 +455,57 @@ def _ci(values) -> dict:
 
 
 def setting_summary(rows: list[dict], y_key: str = "ratio_to_optimum") -> dict:
-    """One setting's numbers over its seeds (``run_correction`` rows): the decomposition alone
-    (exact and by rollouts; None for the joint baseline), the final greedy ratio, the paired gain
-    over the decomposition (final minus step 0, on the same tasks and random draws), the share of
-    the decomposition's gap to the optimum that the gain closes, the Bellman updates to 95% of the
-    final level, the budget and the training wall time; each with its 95% interval. With a
-    base, ``corrected_ratio`` is the decomposition's exact ratio plus the paired gain (a control
-    variate: the corrected policy's ratio without the rollouts' noise in the decomposition's
-    part). ``y_key``: the final row's ratio to summarize (``margin_key(0)``: the plain greedy
-    policy of a run scored under a trust region, ``CorrectionConfig.margins``)."""
+    """One setting's numbers over its seeds (``run_correction`` rows), for each run's kept
+    network (``learn.correction.train_correction``): the decomposition alone (exact and by
+    rollouts; None for the joint baseline), the kept network's greedy ratio (``final_ratio``),
+    its paired gain over the decomposition (its row minus step 0, on the same tasks and random
+    draws), the share of the decomposition's gap to the optimum that the gain closes, the Bellman
+    updates of the kept rows and to 95% of the final level, the budget and the training wall
+    time; each with its 95% interval. With a base, ``corrected_ratio`` is the decomposition's
+    exact ratio plus the paired gain (a control variate: the corrected policy's ratio without
+    the rollouts' noise in the decomposition's part). ``last`` gives the same three numbers for
+    the last network. ``y_key``: the kept row's ratio to summarize (``margin_key(0)``: the
+    plain greedy policy of a run scored under a trust region, ``CorrectionConfig.margins``)."""
     if not rows:
         raise ValueError("setting_summary needs at least one run")
     logs = [r["log"] for r in rows]
-    final = [log[-1][y_key] for log in logs]
     start = [log[0]["ratio_to_optimum"] for log in logs]
+    plain = y_key == "ratio_to_optimum"  # another policy's ratio is scored on the kept row only
     out = {
         "seeds": [int(r["seed"]) for r in rows],
-        "final_ratio": _ci(final),
+        "final_ratio": _ci([r["kept"][y_key] for r in rows]),
         "wall_s": _ci([r["wall_s"] for r in rows]),
         "bellman_updates": int(min(r["bellman_updates"] for r in rows)),
+        "kept_bellman_updates": [int(r["kept"]["bellman_updates"]) for r in rows],
         "updates_to_95pct_of_final": [updates_to_final_level(log) for log in logs]
-        if y_key == "ratio_to_optimum"
-        else None,  # another policy's ratio is scored at the end only
+        if plain
+        else None,
         "decomposition": None,
         "gain": None,
         "gap_closed": None,
         "corrected_ratio": None,
+        "last": {"final_ratio": _ci([log[-1][y_key] for log in logs])} if plain else None,
     }
     if rows[0]["decomposition"] is not None:
         exact = [r["decomposition"]["exact_ratio_to_optimum"] for r in rows]
-        gains = np.subtract(final, start)
-        gaps = [1.0 - s for s in start]
         out["decomposition"] = {
             "exact_ratio": _ci(exact),
             "rollout_ratio": _ci(start),
         }
-        out["gain"] = _ci(gains)
-        out["gap_closed"] = _ci([g / gap for g, gap in zip(gains, gaps, strict=True)])
-        # E[rollout(corrected) - rollout(decomposition)] on the same draws is the exact
-        # difference of their values, so the exact decomposition plus the paired gain is an
-        # unbiased estimate of the corrected policy's ratio without the rollouts' own noise.
-        out["corrected_ratio"] = _ci(np.add(exact, gains))
+
+        def paired(final):
+            gains = np.subtract(final, start)
+            # E[rollout(corrected) - rollout(decomposition)] on the same draws is the exact
+            # difference of their values, so the exact decomposition plus the paired gain is an
+            # unbiased estimate of the corrected policy's ratio without the rollouts' own noise.
+            return _ci(gains), _ci(np.add(exact, gains))
+
+        out["gain"], out["corrected_ratio"] = paired([r["kept"][y_key] for r in rows])
+        gaps = [1.0 - s for s in start]
+        out["gap_closed"] = _ci(
+            [g / gap for g, gap in zip(out["gain"]["values"], gaps, strict=True)]
+        )
+        if plain:
+            last = out["last"]
+            last["gain"], last["corrected_ratio"] = paired([log[-1][y_key] for log in logs])
     return out

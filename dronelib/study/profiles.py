@@ -164,6 +164,9 @@ class CorrectionSizes(Sizes):
     """Fixed 5x5 joint tasks each log row scores the greedy joint policy on."""
     large_eval_tasks: int
     """Fixed 10x10 joint tasks each log row scores the greedy joint policy on."""
+    validation_tasks: int
+    """Fixed joint tasks of another seed each log row also scores, on either map: the kept
+    network is the row that does best on them (``CorrectionConfig.validation_tasks``)."""
 
 
 @dataclass(frozen=True)
@@ -312,6 +315,7 @@ PROFILES = {
             large_eval_every=8_250,
             small_eval_tasks=1_000,
             large_eval_tasks=1_000,
+            validation_tasks=500,
         ),
         "smoke": CorrectionSizes(
             n_seeds=2,
@@ -326,6 +330,7 @@ PROFILES = {
             large_eval_every=256,
             small_eval_tasks=16,
             large_eval_tasks=8,
+            validation_tasks=8,
         ),
     },
     "06_ga": {

@@ -132,6 +132,14 @@ class TrainingCost(TypedDict):
 # ------------------------------------------------------------------- 04: deep correction
 
 
+class LastNetwork(TypedDict):
+    """A setting's last networks, beside the kept ones (``study.correction.setting_summary``)."""
+
+    final_ratio: Interval
+    gain: NotRequired[Interval]
+    corrected_ratio: NotRequired[Interval]
+
+
 class CorrectionSetting(TypedDict):
     """One setting of notebook 04 over its seeds (``study.correction.setting_summary``)."""
 
@@ -141,6 +149,8 @@ class CorrectionSetting(TypedDict):
     decomposition: dict[str, Any] | None
     gain: Interval | None
     corrected_ratio: Interval | None
+    kept_bellman_updates: NotRequired[list[int]]
+    last: NotRequired[LastNetwork | None]
 
 
 # ------------------------------------------------------------------- one per notebook
