@@ -382,30 +382,6 @@ def test_render_policy_tables(tmp_path):
     assert "(RMSE 0.04); the actor's largest logit: 0.05 (RMSE 10)." in text
 
 
-def test_render_models_reads_each_network_s_training_time(tmp_path):
-    import torch
-
-    from dronelib.study.pipeline import render_models
-
-    models = tmp_path / "models"
-    models.mkdir()
-    log = [{"env_steps": 0}, {"env_steps": 48_000_000}]
-    meta = {"learner": "ppo", "log": log, "train_wall_s": 811.0}
-    torch.save({"meta": meta, "state_dict": {}}, models / "ppo_seed2.pt")
-    torch.save(
-        {"meta": {**meta, "train_wall_s": 1168.0}, "state_dict": {}}, models / "ppo_seed0.pt"
-    )
-    torch.save({"meta": {"train_wall_s": 332.0}, "state_dict": {}}, models / "dqn.pt")
-    text = render_models(models)
-    # One line per run, its seeds' files together, each seed's time in seed order.
-    assert "| `models/ppo_seed{0,2}.pt` | PPO | 48,000,000 | 1168, 811 s |" in text
-    assert "| `models/dqn.pt` | DQN |  | 332 s |" in text
-    assert len(text.splitlines()) == 4
-    (models / "broken.pt").write_bytes(b"x")
-    with pytest.raises(CorruptFileError, match="broken.pt"):
-        render_models(models)
-
-
 def test_render_benchmarks_shows_the_stacked_speedups(tmp_path):
     from dronelib.study.pipeline import render_benchmarks
 

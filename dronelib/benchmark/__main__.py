@@ -1,10 +1,10 @@
 """The benchmark's command line: ``python -m dronelib.benchmark {list, score, export}``.
 
 - ``list``: every published suite, its task count and content hash.
-- ``score --suite S --policy PATH [--algo A] [--obs KIND] [--out FILE]``: the exact report of a
-  dronelib network file (``.pt``) or an SB3 / sb3-contrib ``.zip`` (``--algo`` one of
-  ``ALGOS``) on suite S, printed, and written as JSON to ``--out`` (never over an existing file
-  unless ``--force``).
+- ``score --suite S --policy PATH [--algo A] [--obs KIND] [--first N] [--out FILE]``: the exact
+  report of a dronelib network file (``.pt``) or an SB3 / sb3-contrib ``.zip`` (``--algo`` one
+  of ``ALGOS``) on suite S (on its first N tasks only: a quick look), printed, and written as
+  JSON to ``--out`` (never over an existing file unless ``--force``).
 - ``export --suite S --out DIR``: the suite with its optima as ``DIR/S.npz`` and ``DIR/S.json``.
 """
 
@@ -32,6 +32,7 @@ def main(argv=None) -> int:
     p_score.add_argument(
         "--obs", choices=OBS_KINDS, help="the observation it reads (a .pt file says its own)"
     )
+    p_score.add_argument("--first", type=int, help="score only the suite's first N tasks")
     p_score.add_argument("--out", type=Path, help="write the JSON report here")
     p_score.add_argument("--force", action="store_true", help="replace an existing --out")
     p_export = sub.add_parser("export", help="write a suite and its optima to .npz and .json")
@@ -50,7 +51,7 @@ def main(argv=None) -> int:
     if args.out is not None and args.out.exists() and not args.force:
         parser.error(f"--out: {args.out} exists (pass --force to replace it)")
     try:
-        report = score(args.policy, args.suite, obs=args.obs, algo=args.algo)
+        report = score(args.policy, args.suite, obs=args.obs, algo=args.algo, first=args.first)
     except (FileNotFoundError, ValueError, TypeError, ImportError) as error:
         parser.error(str(error))
     lo, hi = report["regret_ci95"]

@@ -32,6 +32,7 @@ from torch import nn
 
 from dronelib.benchmark.suites import BENCHMARK_VERSION, Suite, success_config
 from dronelib.benchmark.suites import suite as get_suite
+from dronelib.common.checks import check_int
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import check_obs, encode
 from dronelib.env.moves import N_ACTIONS, NOOP
@@ -137,8 +138,17 @@ def action_table(act, config: DeliveryConfig, obs: str, packets, dests) -> tuple
     return table, invalid
 
 
-def score(policy, suite="delivery-10x10-v1", obs: str | None = None, algo: str | None = None):
+def score(
+    policy,
+    suite="delivery-10x10-v1",
+    obs: str | None = None,
+    algo: str | None = None,
+    first: int | None = None,
+):
     """The exact report of ``policy`` (module docstring) on ``suite`` (a name of ``SUITES``).
+
+    ``first``: score only the suite's first ``first`` tasks (a quick look; a published figure
+    uses all of them, the default).
 
     ``ratio_to_optimum`` (mean value over mean optimum), ``regret_mean`` / ``regret_ci95`` (per
     task, the optimum minus the policy's value), ``normalized_score`` (0 the uniformly random
@@ -148,8 +158,11 @@ def score(policy, suite="delivery-10x10-v1", obs: str | None = None, algo: str |
     """
     s: Suite = get_suite(suite)
     cfg = s.config
+    n = s.n_tasks if first is None else check_int("first", first, 1)
+    if n > s.n_tasks:
+        raise ValueError(f"first must be at most the suite's {s.n_tasks} tasks, got {n}")
     act, obs = as_actor(policy, obs, algo)
-    starts, packets, dests = s.tasks()
+    starts, packets, dests = (a[:n] for a in s.tasks())
     if isinstance(act, QNetwork):
         table, invalid = greedy_table(act, cfg, packets, dests, obs), 0
     else:
@@ -160,17 +173,17 @@ def score(policy, suite="delivery-10x10-v1", obs: str | None = None, algo: str |
     p_policy = success.evaluate(packets, dests, table, noop_moves_randomly=True)
     scores = score_summary(
         value,
-        s.optima(),
-        s.random_values(),
+        s.optima()[:n],
+        s.random_values()[:n],
         p_policy.start_value(starts),
-        s.optimal_success(),
+        s.optimal_success()[:n],
     )
     return {
         "suite": s.name,
         "suite_hash": s.content_hash(),
         "benchmark_version": BENCHMARK_VERSION,
         "obs": obs,
-        "n_tasks": s.n_tasks,
+        "n_tasks": n,
         **scores,
         "invalid_action_states": invalid,
         "regret": scores["regret"].tolist(),

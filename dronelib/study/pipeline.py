@@ -671,54 +671,65 @@ def render_scaling(results_dir) -> str:
     return "\n".join(lines)
 
 
-README_HINT = "it was left as it is; restore it (e.g. from git) and run the report again"
+LEADERBOARD_START, LEADERBOARD_END = "<!-- leaderboard:start -->", "<!-- leaderboard:end -->"
 
 
-MODELS_START, MODELS_END = "<!-- models:start -->", "<!-- models:end -->"
+def _steps(value) -> str:
+    if value is None:
+        return "-"
+    return f"{value / 1e6:.3g}M" if value >= 100_000 else f"{value:,}"
 
 
-def render_models(models_dir) -> str:
-    """One line per run under ``models_dir`` (``*.pt``; the files of one run's seeds,
-    ``..._seed<k>.pt``, share a line): its learner, the env steps it trained for and each
-    seed's training wall time, read from the metadata the files keep (what retraining costs on
-    the machine that trained it)."""
-    from dronelib.common.io import load_torch  # torch only for this table
-
-    models_dir = Path(models_dir)
-    runs: dict[str, list] = {}
-    for path in sorted(models_dir.glob("*.pt")):
-        meta = load_torch(path, "trained network", keys=("meta",))["meta"]
-        log = meta.get("log") or [{}]
-        match = SEED_FILE.fullmatch(path.name)
-        family = path.name if match is None else f"{match['run']}_seed*.pt"
-        seed = None if match is None else int(match["seed"])
-        runs.setdefault(family, []).append(
-            (seed, str(meta.get("learner", "dqn")).upper(), log[-1].get("env_steps"), meta)
+def render_leaderboard(results_dir) -> str:
+    """Notebook 08's leaderboard (``08_benchmark.json``, metric ``leaderboard``): one line per
+    learner, its exact ratio to the optimum on each suite (95% interval over seeds), then its
+    env steps and training wall time on each."""
+    path = check_results_dir(results_dir) / "08_benchmark.json"
+    if not path.exists():
+        return "Notebook 08 has not been run yet."
+    try:
+        rows = read_results_file(path)["metrics"]["leaderboard"]
+        suites = list(dict.fromkeys(r["suite"] for r in rows))
+        cells = {(r["learner"], r["suite"]): r for r in rows}
+        tasks = ", ".join(
+            f"{s} {next(r['n_tasks'] for r in rows if r['suite'] == s)}" for s in suites
         )
-    lines = [
-        "| file | learner | env steps | training wall time |",
-        "|---|---|---|---|",
-    ]
-    for family, members in runs.items():
-        members.sort(key=lambda m: -1 if m[0] is None else m[0])
-        seeds = [m[0] for m in members]
-        name = (
-            family
-            if seeds == [None]
-            else family.replace("*", "{" + ",".join(map(str, seeds)) + "}")
-        )
-        learners = ", ".join(dict.fromkeys(m[1] for m in members))
-        steps = ", ".join(dict.fromkeys("" if m[2] is None else f"{m[2]:,}" for m in members))
-        walls = [m[3].get("train_wall_s") for m in members]
-        wall = ", ".join(format_value(w) for w in walls if w is not None)
-        lines.append(
-            f"| `{models_dir.name}/{name}` | {learners} | {steps} | {wall + ' s' if wall else ''} |"
-        )
+        lines = [
+            f"Exact value / exact optimum on each suite (`{path.name}`, metric `leaderboard`; "
+            f"tasks: {tasks}), 95% interval over seeds; then env steps and training wall time "
+            "(s) on each suite (- : none).",
+            "",
+            "| learner | " + " | ".join(f"`{s}`" for s in suites) + " | env steps | train s |",
+            "|---|" + "---|" * (len(suites) + 2),
+        ]
+        for learner in dict.fromkeys(r["learner"] for r in rows):
+            here = [cells.get((learner, s)) for s in suites]
+            ratio = [
+                "-"
+                if r is None
+                else f"{r['ratio_to_optimum']:.3f}"
+                + (
+                    f" [{r['ratio_ci95'][0]:.3f}, {r['ratio_ci95'][1]:.3f}]"
+                    if r["seeds"] > 1
+                    else ""
+                )
+                for r in here
+            ]
+            steps = " / ".join("-" if r is None else _steps(r["env_steps"]) for r in here)
+            walls = " / ".join(
+                "-" if r is None or r["train_wall_s"] is None else f"{r['train_wall_s']:.0f}"
+                for r in here
+            )
+            lines.append(f"| {learner} | " + " | ".join(ratio) + f" | {steps} | {walls} |")
+    except CorruptFileError:
+        raise
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError, StopIteration) as error:
+        reason = f"its metrics are malformed ({type(error).__name__}: {error})"
+        raise CorruptFileError(path, "results file", reason, results_hint(path)) from error
     return "\n".join(lines)
 
 
-SEED_FILE = re.compile(r"(?P<run>.+)_seed(?P<seed>\d+)\.pt")
-"""A model file of one seed of a run: ``<run>_seed<k>.pt``."""
+README_HINT = "it was left as it is; restore it (e.g. from git) and run the report again"
 
 
 def _replace_between(text: str, start_marker: str, end_marker: str, body: str, where) -> str:
@@ -778,11 +789,9 @@ def update_readme(readme_path, results_dir, partial: bool = False, notebooks_dir
     if SCALING_START in text:
         body = render_scaling(results_dir)
         text = _replace_between(text, SCALING_START, SCALING_END, body, readme_path)
-    models_dir = results_dir.parent / "models"
-    if MODELS_START in text and models_dir.is_dir():
-        text = _replace_between(
-            text, MODELS_START, MODELS_END, render_models(models_dir), readme_path
-        )
+    if LEADERBOARD_START in text:
+        body = render_leaderboard(results_dir)
+        text = _replace_between(text, LEADERBOARD_START, LEADERBOARD_END, body, readme_path)
     if text != before:
         atomic_write(readme_path, lambda handle: handle.write(text))
     return missing

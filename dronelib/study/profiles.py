@@ -205,6 +205,22 @@ class ScalingSizes(Sizes):
     them when the map has no more (10x10: 8010)."""
 
 
+@dataclass(frozen=True)
+class BenchmarkSizes(Sizes):
+    """Notebook 08: the leaderboard on the published suites (``study.leaderboard``)."""
+
+    score_tasks: int
+    """Tasks of each suite scored: its first ``score_tasks`` (all 1000 in the full profile)."""
+    peer_steps_10x10: int
+    """Env steps each peer (SB3 DQN, MaskablePPO) trains on the 10x10 suite's map."""
+    peer_steps_5x5: int
+    """Env steps each peer trains on the 5x5 suite's map."""
+    bench_steps: int
+    """Gradient steps of the upper-bound bench's fit on each suite's map."""
+    bench_train_tasks: int
+    """Tasks whose exact optimal moves the bench fits."""
+
+
 PROFILES = {
     "01_mdp": {"full": MDPSizes(n_tasks=1000), "smoke": MDPSizes(n_tasks=100)},
     "02_dqn": {
@@ -361,6 +377,22 @@ PROFILES = {
             risk_tasks=128,
         ),
     },
+    "08_benchmark": {
+        "full": BenchmarkSizes(
+            score_tasks=1000,
+            peer_steps_10x10=200_000,
+            peer_steps_5x5=100_000,
+            bench_steps=5_000,
+            bench_train_tasks=2_000,
+        ),
+        "smoke": BenchmarkSizes(
+            score_tasks=40,
+            peer_steps_10x10=600,
+            peer_steps_5x5=600,
+            bench_steps=50,
+            bench_train_tasks=50,
+        ),
+    },
 }
 """Notebook (file stem) -> profile -> that notebook's sizes."""
 
@@ -454,3 +486,18 @@ def bench_configs(profile: str) -> list[BenchConfig]:
             **common,
         ),
     ]
+
+
+def leaderboard_bench(profile: str) -> BenchConfig:
+    """Notebook 08's upper-bound bench: notebook 05's long fit (classification onto the exact
+    optimal moves, uniform states, the study's network) at the ``profile``'s sizes, scored on
+    held-out tasks only at its end."""
+    size = sizes("08_benchmark", profile)
+    return BenchConfig(
+        loss="classification",
+        states="uniform",
+        train_tasks=size.bench_train_tasks,
+        eval_tasks=min(size.score_tasks, 100),
+        gradient_steps=size.bench_steps,
+        eval_every=size.bench_steps,
+    )

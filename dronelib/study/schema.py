@@ -156,6 +156,26 @@ class CorrectionSetting(TypedDict):
 # ------------------------------------------------------------------- one per notebook
 
 
+class LeaderboardRow(TypedDict):
+    """One learner on one suite, scored exactly (``study.leaderboard``)."""
+
+    suite: str
+    learner: str
+    kind: str
+    ratio_to_optimum: float
+    ratio_ci95: list[float]
+    regret_mean: float
+    regret_ci95: list[float]
+    normalized_score: float
+    success_rate: float | None
+    seeds: int
+    n_tasks: int
+    train_wall_s: float | None
+    env_steps: int | None
+    settings: str
+    score_s: float
+
+
 class MDPMetrics(TypedDict, total=False):
     aima_4x3_start_value: float
     optimal_10x10: Any
@@ -230,6 +250,12 @@ class ScalingMetrics(TypedDict, total=False):
     tuning: dict[str, TuningRecord]
 
 
+class BenchmarkMetrics(TypedDict, total=False):
+    leaderboard: list[LeaderboardRow]
+    notebook_wall_s: float
+    suites: Any
+
+
 NOTEBOOK_METRICS: dict[str, type] = {
     "01_mdp": MDPMetrics,
     "02_dqn": DQNMetrics,
@@ -238,6 +264,7 @@ NOTEBOOK_METRICS: dict[str, type] = {
     "05_curriculum": CurriculumMetrics,
     "06_ga": GAMetrics,
     "07_scaling": ScalingMetrics,
+    "08_benchmark": BenchmarkMetrics,
 }
 """Each notebook's metrics; a notebook not listed here (a user's own) records free-form ones."""
 
