@@ -155,8 +155,9 @@ def test_the_readme_table_has_one_line_per_learner(tmp_path):
     path = tmp_path / "08_benchmark.json"
     path.write_text(json.dumps(head | {"claims": {}, "metrics": {"leaderboard": rows}}))
     table = render_leaderboard(tmp_path).splitlines()
-    assert sum(line.startswith("| exact optimum | 1.000 | 1.000 |") for line in table) == 1
-    assert len([line for line in table if line.startswith("| ")]) == 3
+    assert sum(line.startswith("| uniformly random | ") for line in table) == 1
+    assert not any(line.startswith("| exact optimum") for line in table)
+    assert len([line for line in table if line.startswith("| ")]) == 2
     path.write_text(json.dumps(head | {"claims": {}, "metrics": {"leaderboard": [{"x": 1}]}}))
     with pytest.raises(CorruptFileError, match="08_benchmark.json"):
         render_leaderboard(tmp_path)

@@ -363,9 +363,7 @@ def test_render_policy_tables(tmp_path):
     results06 = results | {"notebook": "06_ga"}
     (tmp_path / "06_ga.json").write_text(json.dumps(results06 | {"metrics": {"assignment": table}}))
     text = render_policy(tmp_path)
-    cells = "| 0.1 (0.05 to 0.15) | 0.2 | 0.5 | 0.02 | 0.9 | 0.6 | 0.7 | 400 s | 4.8e+07 |"
-    assert f"| PPO (the drone policy) {cells}" in text
-    assert f"| DQN + curriculum (the paper's) {cells}" in text
+    assert "PPO (the drone policy)" not in text  # the leaderboard's
     assert "`classification` on `uniform` states, 60000 gradient steps" in text
     assert "| GA | 0.8 |" in text and "| as given |  |" in text
     assert "| exact optimum (return) | 1.25 |" in text

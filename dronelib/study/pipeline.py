@@ -481,51 +481,16 @@ def _metric(path: Path, name: str):
     return read_results_file(path)["metrics"].get(name) if path.exists() else None
 
 
-def _policy_row(name: str, policy: dict) -> str:
-    lo, hi = policy.get("return_ci95", [None, None])
-    cells = [
-        name,
-        f"{format_value(policy.get('return_mean'))} ({format_value(lo)} to {format_value(hi)})",
-        format_value(policy.get("optimum_mean")),
-        format_value(policy.get("ratio_to_optimum")),
-        format_value(policy.get("regret_mean")),
-        format_value(policy.get("normalized_score")),
-        format_value(policy.get("success_rate")),
-        format_value(policy.get("optimal_success_rate")),
-        f"{format_value(policy.get('train_wall_s'))} s",
-        f"{policy.get('env_steps', float('nan')):.3g}",
+def _bound_lines(bound: dict, results_dir: Path) -> list[str]:
+    """Notebook 05's upper-bound bench (metric ``upper_bound``); the drone policy's own figures
+    are the leaderboard's (``render_leaderboard``)."""
+    return [
+        f"Upper bound (`{results_dir.name}/05_curriculum.json`, metric `upper_bound`: the drone "
+        f"policy's network fitted onto the exact optimal moves, `{bound.get('loss')}` on "
+        f"`{bound.get('states')}` states, {bound.get('gradient_steps')} gradient steps): ratio "
+        f"{format_value(bound.get('ratio_to_optimum'))}, regret per task "
+        f"{format_value(bound.get('regret_mean'))}.",
     ]
-    return "| " + " | ".join(cells) + " |"
-
-
-def _policy_lines(metrics: dict, results_dir: Path) -> list[str]:
-    """The drone policy (metric ``policy``) and, when present, the DQN curriculum network
-    (``dqn_policy``) and the bench's upper bound (``upper_bound``)."""
-    policy = metrics["policy"]
-    learner = str(policy.get("learner", "dqn")).upper()
-    lines = [
-        f"Drone policy (`{results_dir.name}/05_curriculum.json`, metrics `policy` and "
-        f"`dqn_policy`), scored exactly over {policy.get('n_tasks')} fixed random 10x10 tasks:",
-        "",
-        "| learner | return (95% CI) | exact optimum | ratio to optimum | regret per task | "
-        "normalized score | success (exact) | optimal success | training wall time | "
-        "env steps |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-        _policy_row(f"{learner} (the drone policy)", policy),
-    ]
-    if metrics.get("dqn_policy"):
-        lines.append(_policy_row("DQN + curriculum (the paper's)", metrics["dqn_policy"]))
-    bound = metrics.get("upper_bound")
-    if bound:
-        lines += [
-            "",
-            f"Upper bound (the same network fitted onto the exact optimal moves, "
-            f"`{bound.get('loss')}` on `{bound.get('states')}` states, "
-            f"{bound.get('gradient_steps')} gradient steps): ratio "
-            f"{format_value(bound.get('ratio_to_optimum'))}, regret per task "
-            f"{format_value(bound.get('regret_mean'))}.",
-        ]
-    return lines
 
 
 def _assignment_lines(table: dict, results_dir: Path, labels: dict) -> list[str]:
@@ -558,8 +523,9 @@ def _critic_lines(critic: dict, results_dir: Path) -> list[str]:
 
 
 def render_policy(results_dir) -> str:
-    """The drone policy's quality (``05_curriculum.json``, metric ``policy``) and every
-    assignment method as a fraction of the exact optimum (``06_ga.json``, ``assignment``)."""
+    """Notebook 05's upper-bound bench (``05_curriculum.json``, metric ``upper_bound``), every
+    assignment method as a fraction of the exact optimum (``06_ga.json``, ``assignment``) and
+    the drone policy's critic (``critic``)."""
     from dronelib.study.assignment import (
         LABELS,  # imported here: the rest of the report needs no torch
     )
@@ -569,8 +535,8 @@ def render_policy(results_dir) -> str:
     path = results_dir / "05_curriculum.json"
     try:
         metrics = read_results_file(path)["metrics"] if path.exists() else {}
-        if metrics.get("policy"):
-            lines += _policy_lines(metrics, results_dir)
+        if metrics.get("upper_bound"):
+            lines += _bound_lines(metrics["upper_bound"], results_dir)
         path = results_dir / "06_ga.json"
         table = _metric(path, "assignment")
         if table:
@@ -680,6 +646,10 @@ def _steps(value) -> str:
     return f"{value / 1e6:.3g}M" if value >= 100_000 else f"{value:,}"
 
 
+OPTIMUM = "exact optimum"
+"""The leaderboard's reference row that the README table leaves out (its ratio is 1)."""
+
+
 def render_leaderboard(results_dir) -> str:
     """Notebook 08's leaderboard (``08_benchmark.json``, metric ``leaderboard``): one line per
     learner, its exact ratio to the optimum on each suite (95% interval over seeds), then its
@@ -697,12 +667,12 @@ def render_leaderboard(results_dir) -> str:
         lines = [
             f"Exact value / exact optimum on each suite (`{path.name}`, metric `leaderboard`; "
             f"tasks: {tasks}), 95% interval over seeds; then env steps and training wall time "
-            "(s) on each suite (- : none).",
+            "(s) on each suite (- : none). The optimum is 1 by definition.",
             "",
             "| learner | " + " | ".join(f"`{s}`" for s in suites) + " | env steps | train s |",
             "|---|" + "---|" * (len(suites) + 2),
         ]
-        for learner in dict.fromkeys(r["learner"] for r in rows):
+        for learner in dict.fromkeys(r["learner"] for r in rows if r["learner"] != OPTIMUM):
             here = [cells.get((learner, s)) for s in suites]
             ratio = [
                 "-"
