@@ -40,10 +40,16 @@ import numpy as np
 from dronelib.benchmark import score, suite
 from dronelib.benchmark.heuristics import HEURISTICS, shortest_path_policy
 from dronelib.common.checks import check_choice, check_int
-from dronelib.common.io import CorruptFileError, read_json, write_json_atomically
+from dronelib.common.io import CorruptFileError, load_torch, read_json, write_json_atomically
 from dronelib.common.stats import mean_ci95
 from dronelib.learn.bench import BenchConfig, fit_exact
-from dronelib.learn.policy import config_hash, learner_of, load_q_network, save_q_network
+from dronelib.learn.policy import (
+    check_learner,
+    config_hash,
+    load_q_network,
+    network_hash,
+    save_q_network,
+)
 from dronelib.study.curriculum import ARMS, run_name
 from dronelib.study.per import d10_config, model_name
 from dronelib.study.sb3_anchor import sb3_dqn_kwargs
@@ -51,8 +57,6 @@ from dronelib.study.tuning import check_record
 
 LOG = logging.getLogger(__name__)
 
-KINDS = ("reference", "heuristic", "study", "bench", "peer")
-"""What a row is (``LeaderboardRow.kind``)."""
 PEERS = ("sb3_dqn", "maskable_ppo")
 """The outside learners (``PeerConfig.algo``)."""
 
@@ -103,7 +107,7 @@ def study_networks(suite_name: str, models_dir, seeds=(0, 1, 2)) -> dict[str, di
 
 
 def _budget(path: Path) -> tuple[float | None, int | None]:
-    _, _, meta = load_q_network(path, "study network file")
+    meta = load_torch(path, "study network file", keys=("meta",))["meta"]
     log = meta.get("log") or []
     steps = log[-1].get("env_steps") if log else meta["dqn_config"].get("total_env_steps")
     wall = meta.get("train_wall_s")
@@ -224,14 +228,10 @@ def load_or_fit_bench(config: BenchConfig, suite_name: str, models_dir) -> dict:
     else fitted and saved there. A file of another learner stops the run, naming it."""
     delivery = suite(suite_name).config
     path = Path(models_dir) / f"08_bench_{suite_name}_seed{config.seed}.pt"
-    payload = {"bench": dataclasses.asdict(config), "suite": suite_name}
     if path.exists():
         network, _, meta = load_q_network(path, "bench network file")
-        if learner_of(meta) != "bench":
-            raise CorruptFileError(
-                path, "bench network file", f"it holds a {learner_of(meta)} network"
-            )
-        if meta.get("bench_hash") == config_hash(payload):
+        check_learner(path, meta, "bench", "bench network file")
+        if meta.get("config_hash") == network_hash(config, delivery):
             return {"network": network, "train_wall_s": meta["train_wall_s"], "loaded": True}
         LOG.warning("%s holds another bench fit: fitting again and replacing it", path)
     result = fit_exact(config, delivery)
@@ -242,7 +242,6 @@ def load_or_fit_bench(config: BenchConfig, suite_name: str, models_dir) -> dict:
         config,
         obs=config.obs,
         learner="bench",
-        bench_hash=config_hash(payload),
         train_wall_s=result.wall_s,
     )
     return {"network": result.network, "train_wall_s": result.wall_s, "loaded": False}
