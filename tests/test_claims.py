@@ -585,7 +585,7 @@ def test_c4_branches():
         updates={1: 2e6, 2: 1e6},
         kept=True,
     )
-    assert kept.note.startswith("kept network's (best on validation tasks) greedy return")
+    assert kept.note.startswith("kept network's (chosen on validation tasks) greedy return")
     assert "1 drone: 0.950 [0.920, 0.980] after 2e+06" in kept.note
     assert "in runs of 1e+06 Bellman updates" in kept.note
 
@@ -640,7 +640,7 @@ def test_c6_branches():
         n_seeds=3,
         kept=True,
     )
-    assert "kept network (best on validation tasks, runs of 3e+06 updates) 0.300" in kept.note
+    assert "kept network (chosen on validation tasks, runs of 3e+06 updates) 0.300" in kept.note
     with pytest.raises(ValueError, match="joint_final"):
         c6(good, good, (0.1, 0.2, 0.0))
 
@@ -673,7 +673,7 @@ def test_c7_branches():
         n_seeds=3,
         kept=True,
     )
-    assert kept.note.startswith("deep correction's kept network (best on validation tasks, runs")
+    assert kept.note.startswith("deep correction's kept network (chosen on validation tasks, runs")
 
 
 def test_every_rule_returns_a_known_verdict():

@@ -207,10 +207,11 @@ def test_trust_region_settings_are_checked_and_scored_on_the_kept_network():
     assert final[margin_key(1e6)] == out["log"][0]["ratio_to_optimum"]  # the decomposition
 
 
-def test_the_kept_network_is_the_first_best_row_on_the_validation_tasks():
-    """With validation tasks, every row scores them too; the run keeps the network of the first
-    best row. Its state_dict scores exactly that row's ratio on the evaluation tasks, and the
-    margins' ablation scores it, not the last network."""
+def test_the_kept_network_beats_row_0_on_the_validation_tasks_or_is_row_0():
+    """With validation tasks, every row scores them too, with the 95% interval of its paired
+    gain over row 0; the run keeps row 0 unless some row's interval lies above 0, and then the
+    first best such row. Its state_dict scores exactly that row's ratio on the evaluation tasks,
+    and the margins' ablation scores it, not the last network."""
     with pytest.raises(ValueError, match="validation_seed"):
         CorrectionConfig(
             "delivery_5x5", n_agents=2, validation_tasks=4, validation_seed=1, eval_seed=1
@@ -218,7 +219,12 @@ def test_the_kept_network_is_the_first_best_row_on_the_validation_tasks():
     with pytest.raises(ValueError, match="validation_tasks"):
         CorrectionConfig("delivery_5x5", n_agents=2, validation_tasks=-1)
     cfg = CorrectionConfig(
-        "delivery_5x5", n_agents=2, obs="onehot", eval_tasks=32, validation_tasks=32, margins=(1e6,)
+        "delivery_5x5",
+        n_agents=2,
+        obs="onehot",
+        eval_tasks=32,
+        validation_tasks=128,
+        margins=(1e6,),
     )
     cfg = cfg.with_(
         dqn=dict(
@@ -233,9 +239,16 @@ def test_the_kept_network_is_the_first_best_row_on_the_validation_tasks():
     single = single_network(cfg.delivery().with_(n_agents=1), "onehot")
     out = train_correction(cfg, single)
     log = out["log"]
-    validation = [row["validation_ratio_to_optimum"] for row in log]
-    assert out["kept_row"] == int(np.argmax(validation)) and out["kept"] is log[out["kept_row"]]
-    assert len(set(validation)) > 1  # the rows differ, so the choice means something
+    validation = np.array([row["validation_ratio_to_optimum"] for row in log])
+    lower = np.array([row["validation_gain_lo"] for row in log])
+    assert log[0]["validation_gain"] == log[0]["validation_gain_lo"] == 0.0
+    eligible = np.flatnonzero(lower > 0)
+    assert eligible.size  # an untrained base: training beats it, so the choice means something
+    assert out["kept_row"] == eligible[np.argmax(validation[eligible])]
+    assert out["kept"] is log[out["kept_row"]]
+    gains = np.array([row["validation_gain"] for row in log])
+    assert gains == pytest.approx(validation - validation[0], abs=1e-12)
+    assert np.all(lower <= gains)
     assert out["kept"][margin_key(1e6)] == log[0]["ratio_to_optimum"]  # the decomposition
     assert margin_key(1e6) not in log[-1] or out["kept_row"] == len(log) - 1
     net = network_factory(cfg, single)(2 * obs_size("onehot", 5, 5, 5), 25)

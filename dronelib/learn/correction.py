@@ -48,11 +48,13 @@ Choices, against Bouton et al. (AAMAS 2018) and their DeepCorrections.jl
       an ablation.
     - **The kept network is chosen on validation tasks** (``CorrectionConfig.validation_tasks``).
       DeepCorrections.jl keeps the best-evaluated network, scored on the tasks it reports.
-      Here every log row also scores fixed validation tasks of another seed. The run keeps the
-      network of the row that does best on them, and the first such row on a tie, so row 0
-      (``delta = 0``, the decomposition itself) is kept unless a later row beats it. The
-      evaluation tasks then score that network without having chosen it. The last network is
-      logged beside it, and with ``validation_tasks=0`` the last network is kept.
+      Here every log row also scores fixed validation tasks of another seed, with the same
+      draws at every row. Row 0 (``delta = 0``, the decomposition itself) is kept unless a later
+      row beats it there with a paired gain (the same tasks, row minus row 0) whose whole 95%
+      interval lies above 0; of such rows the best, and the first on a tie, is kept. A noisy
+      row cannot then replace a base it does not improve, which is what guards an exact base.
+      The evaluation tasks then score that network without having chosen it. The last network
+      is logged beside it, and with ``validation_tasks=0`` the last network is kept.
 
 Why it can only repair: the drones do not interact and rewards add up, so for fixed tasks the
 exact joint ``Q*`` is exactly ``sum_i Q_i*``; the sum fusion is exact when each ``Q_i`` is. What
@@ -79,6 +81,7 @@ from dronelib.common.checks import (
     check_type,
 )
 from dronelib.common.io import to_jsonable
+from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import check_obs, obs_size, onehot_sizes
 from dronelib.env.moves import N_ACTIONS
@@ -405,8 +408,10 @@ class CorrectionConfig:
     """Seed of those tasks."""
     validation_tasks: int = 0
     """Fixed joint tasks of seed ``validation_seed`` that every log row also scores
-    (``validation_ratio_to_optimum``); the run keeps the network of the row that scores best
-    on them, the earliest on a tie (module docstring). 0: the last network is kept."""
+    (``validation_ratio_to_optimum``, its paired gain over row 0 ``validation_gain`` and that
+    gain's 95% lower bound ``validation_gain_lo``); the run keeps row 0 unless a row's lower
+    bound is above 0, and then the best such row, the earliest on a tie (module docstring). 0:
+    the last network is kept."""
     validation_seed: int = VALIDATION_SEED
     """Seed of the validation tasks; it must differ from ``eval_seed``."""
 
@@ -526,9 +531,10 @@ def train_correction(
     the caller already has it (the runs on one base share it); computed here when None.
 
     Returns ``log``, ``wall_s`` (training seconds, evaluations excluded), ``final`` (the last
-    row), ``kept_row`` (the index of the kept network's row: the best on the validation tasks,
-    or the last without them), ``kept`` (that row), ``decomposition`` (None for the joint
-    baseline), ``bellman_updates`` (of the last row) and the kept network's ``state_dict``.
+    row), ``kept_row`` (the index of the kept network's row: row 0 or the best row whose paired
+    gain over it on the validation tasks is above 0 at 95%, or the last without them), ``kept``
+    (that row), ``decomposition`` (None for the joint baseline), ``bellman_updates`` (of the
+    last row) and the kept network's ``state_dict``.
     """
     check_type("config", config, CorrectionConfig)
     delivery = config.delivery()
@@ -565,7 +571,7 @@ def train_correction(
         policy = corrected_policy(q_network, delivery, config.obs, margin)
         return on.evaluate(policy, optimal=False)
 
-    kept = {"row": -1, "score": -math.inf, "state": None}
+    kept = {"row": -1, "score": -math.inf, "state": None, "first_returns": None}
     rows_scored = 0
 
     def eval_fn(q_network):
@@ -573,9 +579,17 @@ def train_correction(
         row = scores(q_network, config.margin)
         out = {k: row[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
         if validation is not None:
-            score = scores(q_network, config.margin, validation)["ratio_to_optimum"]
+            policy = corrected_policy(q_network, delivery, config.obs, config.margin)
+            returns = validation.rollout(policy).returns
+            score = float(returns.mean()) / float(validation.values.mean())
             out["validation_ratio_to_optimum"] = score
-            if score > kept["score"]:  # strictly: the earliest of equal rows is kept
+            if kept["first_returns"] is None:
+                kept["first_returns"] = returns
+            # The paired gain over row 0 on the same tasks and draws: a later row is kept only
+            # when its whole 95% interval lies above 0, so noise cannot replace the start.
+            gain, lo, _ = mean_ci95((returns - kept["first_returns"]) / validation.values.mean())
+            out["validation_gain"], out["validation_gain_lo"] = gain, lo
+            if rows_scored == 0 or (lo > 0 and score > kept["score"]):
                 state = {k: v.detach().clone() for k, v in q_network.state_dict().items()}
                 kept.update(row=rows_scored, score=score, state=state)
         rows_scored += 1

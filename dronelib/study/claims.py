@@ -516,7 +516,7 @@ def c4_verdict(
             text + f" {'in runs of' if kept and n in gains else 'after'} "
             f"{float(updates[n]):.3g} Bellman updates"
         )
-    which = "kept network's (best on validation tasks)" if kept else "final"
+    which = "kept network's (chosen on validation tasks)" if kept else "final"
     note = (
         f"{which} greedy return / exact joint optimum, {n_seeds} seeds; "
         + "; ".join(parts)
@@ -567,7 +567,7 @@ def c6_verdict(
     verdict = _by_rule(fails and converged, fails and beats)
     shown = at_paper if at_paper is not None else final
     end = (
-        f"kept network (best on validation tasks, runs of {budget:.3g} updates)"
+        f"kept network (chosen on validation tasks, runs of {budget:.3g} updates)"
         if kept
         else f"at the end ({budget:.3g} updates)"
     )
@@ -617,7 +617,7 @@ def c7_verdict(
     converged = shown[0] >= C5_RATIO
     verdict = _by_rule(converged, gain[1] > 0)
     which = (
-        f"'s kept network (best on validation tasks, runs of {budget:.3g} Bellman updates)"
+        f"'s kept network (chosen on validation tasks, runs of {budget:.3g} Bellman updates)"
         if kept
         else f" after {budget:.3g} Bellman updates"
     )

@@ -165,8 +165,8 @@ class CorrectionSizes(Sizes):
     large_eval_tasks: int
     """Fixed 10x10 joint tasks each log row scores the greedy joint policy on."""
     validation_tasks: int
-    """Fixed joint tasks of another seed each log row also scores, on either map: the kept
-    network is the row that does best on them (``CorrectionConfig.validation_tasks``)."""
+    """Fixed joint tasks of another seed each log row also scores, on either map: they choose
+    the kept network (``CorrectionConfig.validation_tasks``)."""
 
 
 @dataclass(frozen=True)
