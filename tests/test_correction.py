@@ -249,6 +249,12 @@ def test_the_kept_network_beats_row_0_on_the_validation_tasks_or_is_row_0():
     gains = np.array([row["validation_gain"] for row in log])
     assert gains == pytest.approx(validation - validation[0], abs=1e-12)
     assert np.all(lower <= gains)
+    # keep="best": the first best row, however small its lead (the same training, bit for bit).
+    best = train_correction(cfg.with_(keep="best"), single)
+    assert [r["validation_ratio_to_optimum"] for r in best["log"]] == list(validation)
+    assert best["kept_row"] == int(np.argmax(validation))
+    with pytest.raises(ValueError, match="keep"):
+        cfg.with_(keep="last")
     assert out["kept"][margin_key(1e6)] == log[0]["ratio_to_optimum"]  # the decomposition
     assert margin_key(1e6) not in log[-1] or out["kept_row"] == len(log) - 1
     net = network_factory(cfg, single)(2 * obs_size("onehot", 5, 5, 5), 25)

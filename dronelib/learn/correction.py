@@ -51,8 +51,9 @@ Choices, against Bouton et al. (AAMAS 2018) and their DeepCorrections.jl
       Here every log row also scores fixed validation tasks of another seed, with the same
       draws at every row. Row 0 (``delta = 0``, the decomposition itself) is kept unless a later
       row beats it there with a paired gain (the same tasks, row minus row 0) whose whole 95%
-      interval lies above 0; of such rows the best, and the first on a tie, is kept. A noisy
-      row cannot then replace a base it does not improve, which is what guards an exact base.
+      interval lies above 0; of such rows the best, and the first on a tie, is kept
+      (``keep="paired"``; ``"best"`` keeps the best row however small its lead). A noisy row
+      cannot then replace a base it does not improve, which is what guards an exact base.
       The evaluation tasks then score that network without having chosen it. The last network
       is logged beside it, and with ``validation_tasks=0`` the last network is kept.
 
@@ -96,6 +97,8 @@ FUSIONS = ("sum", "min")
 METHODS = ("correction", "joint")
 """``train_correction``'s methods: deep correction on a frozen decomposition, or joint DQN from
 scratch (the baseline)."""
+KEEP_RULES = ("paired", "best")
+"""How the validation tasks choose a run's kept network (``CorrectionConfig.keep``)."""
 EVAL_SEED = 20_241_104
 """Seed of the fixed joint evaluation tasks."""
 VALIDATION_SEED = 20_241_105
@@ -409,16 +412,20 @@ class CorrectionConfig:
     validation_tasks: int = 0
     """Fixed joint tasks of seed ``validation_seed`` that every log row also scores
     (``validation_ratio_to_optimum``, its paired gain over row 0 ``validation_gain`` and that
-    gain's 95% lower bound ``validation_gain_lo``); the run keeps row 0 unless a row's lower
-    bound is above 0, and then the best such row, the earliest on a tie (module docstring). 0:
-    the last network is kept."""
+    gain's 95% lower bound ``validation_gain_lo``), to choose the kept network by ``keep``
+    (module docstring). 0: the last network is kept."""
     validation_seed: int = VALIDATION_SEED
     """Seed of the validation tasks; it must differ from ``eval_seed``."""
+    keep: str = "paired"
+    """How the validation tasks choose the kept network: ``"paired"``, row 0 unless a row's
+    paired gain over it has a 95% lower bound above 0 (then the best such row); ``"best"``,
+    the best row (row 0 only when nothing beats it, by however little). The earliest on a tie."""
 
     def __post_init__(self):
         check_type("map", self.map, str)
         check_int("n_agents", self.n_agents, 1)
         check_choice("method", self.method, METHODS)
+        check_choice("keep", self.keep, KEEP_RULES)
         check_choice("fusion", self.fusion, FUSIONS)
         object.__setattr__(self, "weight", check_finite("weight", self.weight))
         bounded = check_float("delta_l2", self.delta_l2, 0, math.inf)
@@ -585,11 +592,13 @@ def train_correction(
             out["validation_ratio_to_optimum"] = score
             if kept["first_returns"] is None:
                 kept["first_returns"] = returns
-            # The paired gain over row 0 on the same tasks and draws: a later row is kept only
-            # when its whole 95% interval lies above 0, so noise cannot replace the start.
+            # The paired gain over row 0 on the same tasks and draws; under keep="paired" a
+            # later row is kept only when its whole 95% interval lies above 0, so noise cannot
+            # replace the start.
             gain, lo, _ = mean_ci95((returns - kept["first_returns"]) / validation.values.mean())
             out["validation_gain"], out["validation_gain_lo"] = gain, lo
-            if rows_scored == 0 or (lo > 0 and score > kept["score"]):
+            beats_start = lo > 0 if config.keep == "paired" else True
+            if rows_scored == 0 or (beats_start and score > kept["score"]):
                 state = {k: v.detach().clone() for k, v in q_network.state_dict().items()}
                 kept.update(row=rows_scored, score=score, state=state)
         rows_scored += 1
