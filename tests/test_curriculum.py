@@ -16,15 +16,14 @@ from dronelib.learn.curriculum import (
     CurriculumRunConfig,
     level_configs,
     level_dqn_configs,
-    load_or_train,
+    load_or_train_curriculum,
     promoted,
     read_policy,
     run_curriculum,
-    stored_hash,
     train_curriculum,
 )
 from dronelib.learn.dqn import DQNConfig, train
-from dronelib.learn.policy import load_q_network
+from dronelib.learn.policy import config_hash, load_q_network, stored_hash
 from dronelib.learn.tasks import DeliveryTask
 
 # Tiny runs on the 5x5 map: a few hundred env steps, a one-layer network, 4 eval tasks.
@@ -215,7 +214,7 @@ def test_train_starts_from_init_state_and_stops_when_asked():
 # -------------------------------------------------------------------------- saved policy
 def test_hash_is_stable_and_follows_the_config():
     assert TINY.hash() == dataclasses.replace(TINY).hash()
-    assert len(TINY.hash()) == 64
+    assert TINY.hash() == config_hash(TINY.to_dict())  # the one hash of every saved run
     assert TINY.hash() != TINY.with_(dqn={"lr": 5e-4}).hash()
     assert TINY.hash() != TINY.with_(thresholds=(0.9, 1.01)).hash()
 
@@ -224,7 +223,7 @@ def test_load_or_train_loads_on_a_matching_hash_and_retrains_otherwise(
     tmp_path, monkeypatch, caplog
 ):
     path = tmp_path / "models" / "drone_policy.pt"
-    trained = load_or_train(TINY, path)
+    trained = load_or_train_curriculum(TINY, path)
     assert not trained.loaded and path.is_file()
     assert stored_hash(path) == TINY.hash()
     assert path.stat().st_size < 200_000
@@ -237,20 +236,22 @@ def test_load_or_train_loads_on_a_matching_hash_and_retrains_otherwise(
         return real(config, **kw)
 
     monkeypatch.setattr(cur, "train_curriculum", counting)
-    again = load_or_train(TINY, path)  # same config: loaded, no training
+    again = load_or_train_curriculum(TINY, path)  # same config: loaded, no training
     assert again.loaded and calls == []
     assert same(weights(again.q_network), weights(trained.q_network))
     assert [row["env_steps"] for row in again.log] == [row["env_steps"] for row in trained.log]
     assert again.switches == trained.switches
     net, meta = read_policy(path)
-    assert meta["curriculum_hash"] == TINY.hash() and meta["bellman_updates"] > 0
+    assert meta["config_hash"] == TINY.hash() and meta["bellman_updates"] > 0
+    assert meta["learner"] == "curriculum DQN"
     # The file is also a plain ``save_q_network`` file: notebook 06 can load it either way.
     plain, delivery, _ = load_q_network(path)
     assert same(weights(plain), weights(net)) and delivery.fuel_limit
 
     changed = TINY.with_(dqn={"lr": 5e-4})
-    with caplog.at_level("WARNING", logger="dronelib.learn.curriculum"):
-        retrained = load_or_train(changed, path)  # a changed config: trained again, replaced
+    # A changed config: trained again, and the file replaced.
+    with caplog.at_level("WARNING", logger="dronelib.learn.policy"):
+        retrained = load_or_train_curriculum(changed, path)
     assert not retrained.loaded and calls == [changed]
     assert stored_hash(path) == changed.hash()
     # ... and not silently: the log names the file it replaces.

@@ -23,13 +23,12 @@ from dronelib.learn.curriculum import (
     CurriculumConfig,
     CurriculumResult,
     build_network,
-    load_or_train,
+    load_or_train_curriculum,
     read_policy,
     save_policy,
-    stored_hash,
 )
 from dronelib.learn.dqn import CHECKPOINT, DQNConfig, train
-from dronelib.learn.policy import load_q_network, save_q_network
+from dronelib.learn.policy import load_q_network, save_q_network, stored_hash
 from dronelib.learn.tasks import DeliveryTask, RendezvousTask
 from dronelib.study import pipeline
 from dronelib.study.pipeline import (
@@ -156,8 +155,8 @@ def test_corrupt_drone_policy_stops_the_run(copy, how, monkeypatch):
     kept = corrupt(path, how)
     monkeypatch.setattr(cur, "train_curriculum", no_training)
     for call in (
-        lambda: load_or_train(TINY, path),
-        lambda: stored_hash(path),
+        lambda: load_or_train_curriculum(TINY, path),
+        lambda: stored_hash(path, cur.POLICY_FILE, cur.POLICY_HINT),
         lambda: read_policy(path),
     ):
         with pytest.raises(CorruptFileError, match=names(path)) as info:
@@ -169,27 +168,34 @@ def test_corrupt_drone_policy_stops_the_run(copy, how, monkeypatch):
 
 def test_drone_policy_missing_trains_and_another_hash_retrains_loudly(copy, caplog):
     path = copy("policy")
-    assert load_or_train(TINY, path).loaded  # the hash matches: read, not trained
+    assert load_or_train_curriculum(TINY, path).loaded  # the hash matches: read, not trained
     other = TINY.with_(dqn={"lr": 5e-4})
-    with caplog.at_level("WARNING", logger="dronelib.learn.curriculum"):
-        assert not load_or_train(other, path).loaded
+    with caplog.at_level("WARNING", logger="dronelib.learn.policy"):
+        assert not load_or_train_curriculum(other, path).loaded
     assert str(path) in caplog.text and "replacing" in caplog.text
     assert stored_hash(path) == other.hash()
     path.unlink()
-    assert not load_or_train(TINY, path).loaded and stored_hash(path) == TINY.hash()
+    assert not load_or_train_curriculum(TINY, path).loaded and stored_hash(path) == TINY.hash()
 
 
 def test_drone_policy_without_its_metadata_is_not_taken_for_a_missing_one(copy, monkeypatch):
-    # A plain save_q_network file where the policy should be: readable, but no curriculum hash.
+    # A plain save_q_network file where the policy should be: readable, but another learner's.
     path = copy("policy")
     net = build_network(TINY)
     save_q_network(path, net, DeliveryConfig("delivery_5x5"), TINY_DQN, "onehot")
     kept = snapshot(path.parent)
     monkeypatch.setattr(cur, "train_curriculum", no_training)
-    with pytest.raises(CorruptFileError, match="curriculum_hash"):
-        load_or_train(TINY, path)
-    with pytest.raises(CorruptFileError, match=r"lacks \['curriculum_hash'"):
-        read_policy(path)
+    for call in (lambda: load_or_train_curriculum(TINY, path), lambda: read_policy(path)):
+        with pytest.raises(CorruptFileError, match="holds a DQN network, not a curriculum DQN"):
+            call()
+    # The curriculum's own file without its log: named, not retrained over.
+    save_q_network(
+        path, net, DeliveryConfig("delivery_5x5"), TINY_DQN, "onehot", learner="curriculum DQN"
+    )
+    kept = snapshot(path.parent)
+    for call in (lambda: load_or_train_curriculum(TINY, path), lambda: read_policy(path)):
+        with pytest.raises(CorruptFileError, match=r"lacks \['log'"):
+            call()
     assert snapshot(path.parent) == kept
 
 

@@ -27,21 +27,18 @@ of all levels form one table with a ``level`` column and counters (``env_steps``
 be marked on the learning curve.
 
 ``run_curriculum(config: CurriculumRunConfig, seed)`` is the top-level function that
-``dronelib.study.sweeps.run_sweep`` sends to worker processes; ``load_or_train(config, path)``
-keeps the trained drone policy in a small ``dronelib.learn.policy.save_q_network`` file
-(state_dict, the DQN and curriculum configs, the SHA-256 of the curriculum config's JSON, the
-log) and retrains only when the config changed. The study's own run, with each profile's sizes,
-is ``dronelib.study.profiles.study_config``.
+``dronelib.study.sweeps.run_sweep`` sends to worker processes; ``load_or_train_curriculum(config,
+path)`` keeps the trained drone policy in a small ``dronelib.learn.policy.save_q_network`` file
+(state_dict, the DQN and curriculum configs, the curriculum config's hash, the log) and
+retrains only when the config changed (``dronelib.learn.policy.load_or_train``). The study's
+own run, with each profile's sizes, is ``dronelib.study.profiles.study_config``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import itertools
-import json
-import logging
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -49,17 +46,23 @@ from pathlib import Path
 import torch
 
 from dronelib.common.checks import check_bool, check_float, check_int, check_tuple, check_type
-from dronelib.common.io import CorruptFileError, load_torch, to_jsonable
+from dronelib.common.io import CorruptFileError, to_jsonable
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import check_obs, obs_size
 from dronelib.env.moves import N_ACTIONS
 from dronelib.learn.diagnostics import QErrorProbe, exact_scorer
 from dronelib.learn.dqn import DQNConfig, QNetwork, train
-from dronelib.learn.policy import QPolicy, load_q_network, save_q_network
+from dronelib.learn.policy import (
+    QPolicy,
+    check_learner,
+    config_hash,
+    load_or_train,
+    load_q_network,
+    save_q_network,
+)
 from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
 
-LOG = logging.getLogger(__name__)
 LEVEL_NAMES = ("navigate", "deliver", "full")
 EVAL_SEED = 20_240_513
 """Seed of the fixed evaluation tasks (level 3; level i uses EVAL_SEED + i)."""
@@ -174,9 +177,8 @@ class CurriculumConfig:
         return to_jsonable(asdict(self))
 
     def hash(self) -> str:
-        """SHA-256 of the config as sorted, compact JSON."""
-        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()
+        """``learn.policy.config_hash`` of the whole config: the hash its saved policy keeps."""
+        return config_hash(self.to_dict())
 
 
 @dataclass
@@ -193,7 +195,8 @@ class CurriculumResult:
     level_results: list = field(default_factory=list, repr=False)
     """The ``TrainResult`` of each level (empty for a loaded result)."""
     loaded: bool = False
-    """True when ``load_or_train`` read the network from a file instead of training it."""
+    """True when ``load_or_train_curriculum`` read the network from a file instead of training
+    it."""
 
     @property
     def final(self) -> dict:
@@ -338,9 +341,9 @@ def build_network(config: CurriculumConfig) -> torch.nn.Module:
 
 
 def save_policy(path, result: CurriculumResult) -> dict:
-    """Write the final network with ``dronelib.policies.save_q_network`` (so that
-    ``load_q_network`` reads it too), adding the curriculum config, its SHA-256
-    (``curriculum_hash``), the training wall time, Bellman updates, switches and log."""
+    """Write the final network with ``dronelib.learn.policy.save_q_network`` (so that
+    ``load_q_network`` reads it too), adding the curriculum config, its hash as the file's
+    ``config_hash``, the training wall time, Bellman updates, switches and log."""
     config = result.config
     return save_q_network(
         path,
@@ -348,9 +351,10 @@ def save_policy(path, result: CurriculumResult) -> dict:
         config.levels()[-1],
         config.dqn,
         config.obs,
+        config_hash=config.hash(),
         format=FORMAT,
+        learner=LEARNER,
         curriculum=config.to_dict(),
-        curriculum_hash=config.hash(),
         train_wall_s=float(result.wall_s),
         bellman_updates=result.bellman_updates,
         switches=to_jsonable(result.switches),
@@ -363,52 +367,35 @@ POLICY_HINT = (
     "it was left as it is; to retrain the policy on purpose, delete the file or move it away "
     "and run again"
 )
-_POLICY_META = ("curriculum_hash", "log", "train_wall_s", "switches")
+LEARNER = "curriculum DQN"
+"""The ``learner`` a curriculum's policy file names (``learn.policy.check_learner``)."""
+_POLICY_META = ("log", "train_wall_s", "switches")
 
 
 def read_policy(path) -> tuple[torch.nn.Module, dict]:
     """The network saved by ``save_policy`` (eval mode) and its metadata.
 
-    A missing file raises FileNotFoundError; a truncated, empty or garbage file, or one
-    without the curriculum's metadata, raises ``CorruptFileError`` naming the path.
+    A missing file raises FileNotFoundError; a truncated, empty or garbage file, one of another
+    learner, or one without the curriculum's metadata, raises ``CorruptFileError`` naming the
+    path.
     """
     net, _, meta = load_q_network(path, POLICY_FILE, POLICY_HINT)
+    check_learner(path, meta, LEARNER, POLICY_FILE)
     missing = [key for key in _POLICY_META if key not in meta]
     if missing:
         raise CorruptFileError(path, POLICY_FILE, f"its metadata lacks {missing}", POLICY_HINT)
     return net, meta
 
 
-def stored_hash(path) -> str | None:
-    """The curriculum hash stored in ``path``; None when there is no file there.
-
-    A file that is there but unreadable raises ``CorruptFileError`` (it is never taken for a
-    missing one: that would retrain and overwrite it).
-    """
-    path = Path(path)
-    if not path.exists():
-        return None
-    saved = load_torch(path, POLICY_FILE, keys=("meta", "state_dict"), hint=POLICY_HINT)
-    meta = saved["meta"]
-    if not isinstance(meta, dict) or not isinstance(meta.get("curriculum_hash"), str):
-        reason = "its metadata has no curriculum_hash"
-        raise CorruptFileError(path, POLICY_FILE, reason, POLICY_HINT)
-    return meta["curriculum_hash"]
-
-
-def load_or_train(config: CurriculumConfig, path, progress: bool = False) -> CurriculumResult:
+def load_or_train_curriculum(
+    config: CurriculumConfig, path, progress: bool = False
+) -> CurriculumResult:
     """The policy saved in ``path`` when its stored hash is ``config.hash()``; otherwise train
-    it with ``train_curriculum`` and save it there.
+    it with ``train_curriculum`` and save it there (``learn.policy.load_or_train``: another
+    config's file is replaced with a warning; an unreadable file, or another learner's, stops
+    the run with ``CorruptFileError`` naming it and is left as it is)."""
 
-    No file: it trains. A readable file of another config (another hash) is retrained and
-    replaced, which is logged (a warning of ``dronelib.learn.curriculum``). A file that is
-    there but unreadable (truncated, empty, garbage) stops the run with ``CorruptFileError``
-    naming it, and is left as it is: delete it or move it away to retrain on purpose.
-    """
-    path = Path(path)
-    stored = stored_hash(path)
-    if stored == config.hash():
-        net, meta = read_policy(path)
+    def read(net, meta) -> CurriculumResult:
         return CurriculumResult(
             config=config,
             log=meta["log"],
@@ -417,16 +404,18 @@ def load_or_train(config: CurriculumConfig, path, progress: bool = False) -> Cur
             switches=meta["switches"],
             loaded=True,
         )
-    if stored is not None:
-        LOG.warning(
-            "%s holds the policy of another curriculum config (hash %s..., this run's is "
-            "%s...): training it again and replacing the file",
-            path,
-            stored[:12],
-            config.hash()[:12],
-        )
-    result = train_curriculum(config, progress=progress)
-    save_policy(path, result)
+
+    result, _ = load_or_train(
+        path,
+        config.hash(),
+        LEARNER,
+        POLICY_FILE,
+        train=lambda: train_curriculum(config, progress=progress),
+        save=save_policy,
+        read=read,
+        keys=_POLICY_META,
+        hint=POLICY_HINT,
+    )
     return result
 
 
@@ -438,7 +427,7 @@ class CurriculumRunConfig:
     curriculum: CurriculumConfig
     """The run (or the baseline); its ``dqn.seed`` is replaced by the sweep's seed."""
     out_dir: str | None = None
-    """Where ``models/`` is: every seed's run goes through ``load_or_train`` into
+    """Where ``models/`` is: every seed's run goes through ``load_or_train_curriculum`` into
     ``policy_path(out_dir, name, seed)``, so it is read from there when the file holds this very
     config (None: every run trains and nothing is saved)."""
     name: str = "curriculum"
@@ -461,7 +450,7 @@ def run_curriculum(config: CurriculumRunConfig, seed: int) -> dict:
     """
     cfg = config.curriculum.with_(dqn={"seed": int(seed)})
     if config.out_dir is not None:
-        result = load_or_train(cfg, policy_path(config.out_dir, config.name, seed))
+        result = load_or_train_curriculum(cfg, policy_path(config.out_dir, config.name, seed))
     else:
         result = train_curriculum(cfg)
     return {

@@ -16,7 +16,8 @@ removes the rollouts' sampling noise from a ratio to the optimum.
 joint state and ``rendezvous_greedy_values`` gives that policy's exact values on the joint table
 (``dronelib.solve.value_iteration.evaluate_policy``).
 
-``save_q_network`` / ``load_q_network``: a network with what rebuilds it.
+``save_q_network`` / ``load_q_network``: a network with what rebuilds it; ``load_or_train``
+reuses a saved run when its file holds the run's config hash.
 """
 
 from __future__ import annotations
@@ -24,8 +25,10 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+from collections.abc import Callable
 from dataclasses import asdict, fields
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -43,6 +46,7 @@ from dronelib.solve.table_policy import TablePolicy, distinct_tasks, task_keys
 from dronelib.solve.value_iteration import evaluate_policy
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 def _device(module: nn.Module) -> torch.device:
@@ -290,11 +294,14 @@ def _delivery_fields(config: DeliveryConfig) -> dict:
     return {**out, "map": config.grid.text()}
 
 
-def network_hash(learner_config, delivery: DeliveryConfig) -> str:
-    """The ``config_hash`` ``save_q_network`` stores: of the learner's config (a dataclass or
-    its dict) and the problem, so a saved network can be matched to the run that made it."""
+def network_hash(learner_config, delivery: DeliveryConfig, **context) -> str:
+    """The ``config_hash`` ``save_q_network`` stores by default: of the learner's config (a
+    dataclass or its dict) and the problem, so a saved network can be matched to the run that
+    made it. ``context``: more of what the run depends on (its observation kind, the tasks its
+    log scores), hashed with them."""
     learner = asdict(learner_config) if not isinstance(learner_config, dict) else learner_config
-    return config_hash({"dqn_config": dict(learner), "delivery": _delivery_fields(delivery)})
+    payload = {"dqn_config": dict(learner), "delivery": _delivery_fields(delivery)}
+    return config_hash({**payload, **context})
 
 
 def config_hash(payload: dict) -> str:
@@ -310,17 +317,19 @@ def save_q_network(
     dqn_config,
     obs="onehot",
     critic: nn.Module | None = None,
+    config_hash: str | None = None,
     **extra,
 ):
     """Save a single-drone network with what rebuilds it: its DQNConfig (as a dict), the
     delivery problem it was trained on, the observation kind, ``extra`` (JSON-able notes) and
-    ``config_hash`` of the two configs. ``critic``: a value network kept beside it (a PPO
-    run's, read back by ``load_critic``). Returns the metadata written."""
+    ``config_hash``, the hash ``load_or_train`` matches (``network_hash`` of the two configs
+    unless the caller gives the hash of its whole run). ``critic``: a value network kept beside
+    it (a PPO run's, read back by ``load_critic``). Returns the metadata written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     dqn = asdict(dqn_config) if not isinstance(dqn_config, dict) else dict(dqn_config)
     meta = {"dqn_config": dqn, "delivery": _delivery_fields(delivery), "obs": obs, **extra}
-    meta["config_hash"] = network_hash(dqn, delivery)
+    meta["config_hash"] = network_hash(dqn, delivery) if config_hash is None else config_hash
     saved = {"meta": meta, "state_dict": _cpu_state(q_network)}
     if critic is not None:
         saved["critic_state_dict"] = _cpu_state(critic)
@@ -334,11 +343,9 @@ def _cpu_state(module: nn.Module) -> dict:
 
 
 def learner_of(meta: dict) -> str:
-    """The learner a ``save_q_network`` file says made it: its ``learner`` field ("ppo"), a
-    curriculum DQN (``curriculum_hash``), or a plain DQN."""
-    if "learner" in meta:
-        return str(meta["learner"])
-    return "curriculum DQN" if "curriculum_hash" in meta else "DQN"
+    """The learner a ``save_q_network`` file says made it: its ``learner`` field ("ppo",
+    "curriculum DQN", ...), or a plain DQN."""
+    return str(meta.get("learner", "DQN"))
 
 
 def check_learner(path, meta: dict, wanted: str, what: str) -> None:
@@ -352,6 +359,66 @@ def check_learner(path, meta: dict, wanted: str, what: str) -> None:
             f"it holds a {found} network, not a {wanted} one",
             "it was left as it is; move it away, or point the run at the right file",
         )
+
+
+def stored_hash(
+    path, what: str = "saved Q-network (save_q_network file)", hint: str | None = None
+) -> str | None:
+    """The ``config_hash`` stored in ``path``; None when there is no file there. A file that is
+    there but unreadable, or without a hash, raises ``CorruptFileError`` (it is never taken for
+    a missing one: that would retrain and overwrite it); ``what`` and ``hint`` word it."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    kw = {} if hint is None else {"hint": hint}
+    meta = load_torch(path, what, keys=("meta", "state_dict"), **kw)["meta"]
+    if not isinstance(meta, dict) or not isinstance(meta.get("config_hash"), str):
+        raise CorruptFileError(path, what, "its metadata has no config_hash", **kw)
+    return meta["config_hash"]
+
+
+def load_or_train(
+    path,
+    wanted: str,
+    learner: str,
+    what: str,
+    train: Callable[[], T],
+    save: Callable[[Path, T], object],
+    read: Callable[[nn.Module, dict], T],
+    keys: tuple[str, ...] = (),
+    hint: str | None = None,
+) -> tuple[T, bool]:
+    """``(run, loaded)``: ``read(network, meta)`` of the network saved in ``path`` when the file
+    holds ``learner``'s network of config hash ``wanted``; else ``run = train()``, saved with
+    ``save(path, run)``. The one rule by which every saved run of the study is reused.
+
+    No file: it trains. A file of ``learner`` with another hash is trained again and replaced,
+    with a warning that names it. A file that is there but unreadable, lacks the metadata
+    ``keys`` the read needs, or holds another learner's network (``what`` names the file's kind
+    in the message) stops the run with ``CorruptFileError`` and is left as it is: a retrain
+    would overwrite the user's file. ``hint``: what the message tells a person to do.
+    """
+    path = Path(path)
+    if path.exists():
+        network, _, meta = load_q_network(path, what, hint)
+        check_learner(path, meta, learner, what)
+        missing = [key for key in keys if key not in meta]
+        if missing:
+            kw = {} if hint is None else {"hint": hint}
+            raise CorruptFileError(path, what, f"its metadata lacks {missing}", **kw)
+        if meta.get("config_hash") == wanted:
+            return read(network, meta), True
+        log.warning(
+            "%s holds another run's %s network (config hash %s, this run's %s): training it "
+            "again and replacing the file",
+            path,
+            learner,
+            meta.get("config_hash"),
+            wanted,
+        )
+    run = train()
+    save(path, run)
+    return run, False
 
 
 def load_q_network(

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -37,10 +36,9 @@ from dronelib.learn.critic import (
 from dronelib.learn.curriculum import EVAL_SEED
 from dronelib.learn.diagnostics import exact_scorer
 from dronelib.learn.policy import (
-    check_learner,
     greedy_table,
     load_critic,
-    load_q_network,
+    load_or_train,
     network_hash,
     save_q_network,
 )
@@ -51,7 +49,6 @@ from dronelib.study.profiles import critic_config, ppo_config, sizes
 
 FORMAT = "dronelib.ppo/1"
 CRITIC_FORMAT = "dronelib.critic/1"
-log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -70,32 +67,37 @@ class PPORun:
 def load_or_train_ppo(
     config: PPOConfig, path, delivery: DeliveryConfig | None = None, scorer=None, progress=False
 ) -> PPORun:
-    """The actor saved in ``path`` when its stored hash is this run's; else train and save.
-    A file of another learner (a DQN's) stops with ``CorruptFileError`` and is left as it is."""
+    """The actor (and critic) saved in ``path`` when its stored hash is this run's; else train
+    and save (``learn.policy.load_or_train``). A file of another learner (a DQN's) stops with
+    ``CorruptFileError`` and is left as it is."""
     delivery = DeliveryConfig() if delivery is None else delivery.with_(n_agents=1)
-    path = Path(path)
+
+    def train():
+        result = train_ppo(config, delivery, eval_fn=scorer, progress=progress)
+        return PPORun(config, result.actor, result.log, result.wall_s, False, result.critic)
+
+    def save(path, run: PPORun):
+        save_q_network(
+            path,
+            run.actor,
+            delivery,
+            asdict(config),
+            config.obs,
+            critic=run.critic,
+            format=FORMAT,
+            learner="ppo",
+            train_wall_s=run.wall_s,
+            log=run.log,
+        )
+
+    def read(actor, meta) -> PPORun:
+        wall_s = float(meta["train_wall_s"])
+        return PPORun(config, actor, meta["log"], wall_s, True, load_critic(path))
+
     wanted = network_hash(config, delivery)
-    if path.exists():
-        actor, _, meta = load_q_network(path)
-        check_learner(path, meta, "ppo", "PPO actor file")
-        if meta["config_hash"] == wanted:
-            critic = load_critic(path)
-            return PPORun(config, actor, meta["log"], float(meta["train_wall_s"]), True, critic)
-        log.warning("%s holds another run's network: training it again and replacing it", path)
-    result = train_ppo(config, delivery, eval_fn=scorer, progress=progress)
-    save_q_network(
-        path,
-        result.actor,
-        delivery,
-        asdict(config),
-        config.obs,
-        critic=result.critic,
-        format=FORMAT,
-        learner="ppo",
-        train_wall_s=result.wall_s,
-        log=result.log,
-    )
-    return PPORun(config, result.actor, result.log, result.wall_s, False, result.critic)
+    what = "PPO actor file"
+    keys = ("log", "train_wall_s")
+    return load_or_train(path, wanted, "ppo", what, train, save, read, keys)[0]
 
 
 @dataclass
@@ -115,31 +117,34 @@ def load_or_fit_critic(
     run: PPORun, config: CriticConfig, path, delivery: DeliveryConfig | None = None, progress=False
 ) -> CriticRun:
     """The critic of ``run``'s greedy actor saved in ``path`` when its hash is this fit's (of
-    ``config`` and the actor's run); else fitted and saved there. A file of another kind stops
-    with ``CorruptFileError`` and is left as it is."""
+    ``config`` and the actor's run); else fitted and saved there (``learn.policy.load_or_train``).
+    A file of another kind stops with ``CorruptFileError`` and is left as it is."""
     delivery = DeliveryConfig() if delivery is None else delivery.with_(n_agents=1)
-    path = Path(path)
     fit = {**asdict(config), "actor_hash": network_hash(run.config, delivery)}
-    if path.exists():
-        critic, _, meta = load_q_network(path, "critic file")
-        check_learner(path, meta, "critic", "critic file")
-        if meta["config_hash"] == network_hash(fit, delivery):
-            return CriticRun(config, critic, meta["log"], float(meta["fit_wall_s"]), True)
-        log.warning("%s holds another fit's critic: fitting it again and replacing it", path)
-    result = fit_critic(run.actor, delivery, run.config.obs, config, progress=progress)
-    save_q_network(
-        path,
-        result.critic,
-        delivery,
-        fit,
-        run.config.obs,
-        format=CRITIC_FORMAT,
-        learner="critic",
-        outputs=1,
-        fit_wall_s=result.wall_s,
-        log=result.log,
-    )
-    return CriticRun(config, result.critic, result.log, result.wall_s, False)
+
+    def train() -> CriticRun:
+        result = fit_critic(run.actor, delivery, run.config.obs, config, progress=progress)
+        return CriticRun(config, result.critic, result.log, result.wall_s, False)
+
+    def save(path, fitted: CriticRun):
+        save_q_network(
+            path,
+            fitted.critic,
+            delivery,
+            fit,
+            run.config.obs,
+            format=CRITIC_FORMAT,
+            learner="critic",
+            outputs=1,
+            fit_wall_s=fitted.wall_s,
+            log=fitted.log,
+        )
+
+    def read(critic, meta) -> CriticRun:
+        return CriticRun(config, critic, meta["log"], float(meta["fit_wall_s"]), True)
+
+    wanted, keys = network_hash(fit, delivery), ("log", "fit_wall_s")
+    return load_or_train(path, wanted, "critic", "critic file", train, save, read, keys)[0]
 
 
 def critic_model_path(out_dir, seed: int) -> Path:

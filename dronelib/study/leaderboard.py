@@ -44,9 +44,8 @@ from dronelib.common.io import CorruptFileError, load_torch, read_json, write_js
 from dronelib.common.stats import mean_ci95
 from dronelib.learn.bench import BenchConfig, fit_exact
 from dronelib.learn.policy import (
-    check_learner,
     config_hash,
-    load_q_network,
+    load_or_train,
     network_hash,
     save_q_network,
 )
@@ -225,26 +224,26 @@ def load_or_train_peer(config: PeerConfig, models_dir) -> dict:
 def load_or_fit_bench(config: BenchConfig, suite_name: str, models_dir) -> dict:
     """``{"network", "train_wall_s", "loaded"}``: the upper-bound bench of ``config`` on the
     suite's map, read from ``models_dir/08_bench_<suite>_seed<s>.pt`` when its hash matches,
-    else fitted and saved there. A file of another learner stops the run, naming it."""
+    else fitted and saved there (``learn.policy.load_or_train``). A file of another learner
+    stops the run, naming it."""
     delivery = suite(suite_name).config
     path = Path(models_dir) / f"08_bench_{suite_name}_seed{config.seed}.pt"
-    if path.exists():
-        network, _, meta = load_q_network(path, "bench network file")
-        check_learner(path, meta, "bench", "bench network file")
-        if meta.get("config_hash") == network_hash(config, delivery):
-            return {"network": network, "train_wall_s": meta["train_wall_s"], "loaded": True}
-        LOG.warning("%s holds another bench fit: fitting again and replacing it", path)
-    result = fit_exact(config, delivery)
-    save_q_network(
-        path,
-        result.network,
-        delivery,
-        config,
-        obs=config.obs,
-        learner="bench",
-        train_wall_s=result.wall_s,
-    )
-    return {"network": result.network, "train_wall_s": result.wall_s, "loaded": False}
+
+    def fit():
+        result = fit_exact(config, delivery)
+        return {"network": result.network, "train_wall_s": result.wall_s, "loaded": False}
+
+    def save(path, fitted):
+        network, wall_s = fitted["network"], fitted["train_wall_s"]
+        save_q_network(
+            path, network, delivery, config, obs=config.obs, learner="bench", train_wall_s=wall_s
+        )
+
+    def read(network, meta):
+        return {"network": network, "train_wall_s": meta["train_wall_s"], "loaded": True}
+
+    wanted, what = network_hash(config, delivery), "bench network file"
+    return load_or_train(path, wanted, "bench", what, fit, save, read, ("train_wall_s",))[0]
 
 
 # -------------------------------------------------------------------------------- rows

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,9 +36,8 @@ from dronelib.learn.curriculum import STUDY_DQN
 from dronelib.learn.dqn import DQNConfig, TrainResult, train
 from dronelib.learn.policy import (
     QPolicy,
-    check_learner,
     greedy_policy_values,
-    load_q_network,
+    load_or_train,
     network_hash,
     save_q_network,
 )
@@ -49,9 +47,6 @@ from dronelib.study.claims import trend_verdict
 from dronelib.study.curves import summarize_steps
 from dronelib.study.rendezvous import RendezvousConfig, dqn_changes
 from dronelib.study.tuning import TuningProtocol, check_knobs, load_or_tune, trial_scores
-
-LOG = logging.getLogger(__name__)
-
 
 # ------------------------------------------------------------------------------ rendezvous
 ALPHAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
@@ -135,35 +130,34 @@ def load_or_train_single_agent(
     progress: bool = False,
 ) -> tuple[TrainResult, bool]:
     """``(train_single_agent(...), False)``, saved to ``path`` with its log and training time;
-    or ``(the saved run, True)`` when ``path`` holds a run of this very config, problem and
-    evaluation tasks. A readable file of another run of this learner is retrained and replaced
-    (logged); a corrupt one, or one of another learner (PPO's), stops with ``CorruptFileError``
-    naming it and is left as it is."""
-    path = Path(path)
+    or ``(the saved run, True)`` when ``path`` holds a run of this very config, problem,
+    observation and evaluation tasks (``learn.policy.load_or_train``: a readable file of another
+    run of this learner is retrained and replaced, logged; a corrupt one, or one of another
+    learner, PPO's, stops with ``CorruptFileError`` naming it and is left as it is)."""
     tasks = [eval_tasks.n_tasks, eval_tasks.seed]
-    if path.exists():
-        net, _, meta = load_q_network(path)
-        check_learner(path, meta, "DQN", "single-agent DQN file")
-        if (
-            meta["config_hash"] == network_hash(config, delivery)
-            and meta.get("eval_tasks") == tasks
-            and meta.get("obs") == obs
-            and "log" in meta
-        ):
-            return TrainResult(config, meta["log"], net, float(meta["train_wall_s"])), True
-        LOG.warning("%s holds another run: training it again and replacing the file", path)
-    result = train_single_agent(config, delivery, eval_tasks, obs=obs, progress=progress)
-    save_q_network(
-        path,
-        result.q_network,
-        delivery,
-        config,
-        obs,
-        eval_tasks=tasks,
-        log=result.log,
-        train_wall_s=result.wall_s,
-    )
-    return result, False
+
+    def train():
+        return train_single_agent(config, delivery, eval_tasks, obs=obs, progress=progress)
+
+    def save(path, result: TrainResult):
+        save_q_network(
+            path,
+            result.q_network,
+            delivery,
+            config,
+            obs,
+            config_hash=wanted,
+            eval_tasks=tasks,
+            log=result.log,
+            train_wall_s=result.wall_s,
+        )
+
+    def read(net, meta) -> TrainResult:
+        return TrainResult(config, meta["log"], net, float(meta["train_wall_s"]))
+
+    wanted = network_hash(config, delivery, obs=obs, eval_tasks=tasks)
+    what, keys = "single-agent DQN file", ("log", "train_wall_s")
+    return load_or_train(path, wanted, "DQN", what, train, save, read, keys)
 
 
 def ratio_ci95(values, optimum, n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:

@@ -412,8 +412,9 @@ def study_config(profile: str, seed: int = 0) -> CurriculumConfig:
     ``profile``'s sizes of notebook 05, the relative observation, promotion at 90% success,
     seed ``seed``.
 
-    Notebook 05 trains it and saves it; notebook 06 loads it through ``load_or_train``, which
-    retrains when the saved file's hash is not this config's.
+    Notebook 05 trains it and saves it; notebook 06 loads it through
+    ``learn.curriculum.load_or_train_curriculum``, which retrains when the saved file's hash is
+    not this config's.
     """
     size = sizes("05_curriculum", profile)
     dqn = dataclasses.replace(
