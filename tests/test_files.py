@@ -471,3 +471,29 @@ def test_training_costs_refuse_another_notebooks_results(tmp_path):
     assert "05_curriculum.json" in str(error.value)
     rows = training_costs(results)  # the committed files are each their own notebook's
     assert all(r["status"] in ("ok", "not run yet") for r in rows)
+
+
+def test_the_committed_runs_are_read_back_by_the_full_profile_not_retrained(monkeypatch):
+    """``make all`` reuses the committed networks: the full profile's configs match the hashes
+    their files keep (the drone policy's PPO seeds and critic, notebook 04's 5x5 bases), so
+    nothing is trained again and no committed file is replaced."""
+    from dronelib.study import drone_policy
+    from dronelib.study.correction import base_config
+    from dronelib.study.profiles import critic_config, ppo_config, sizes
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.setattr(drone_policy, "train_ppo", no_training)
+    monkeypatch.setattr(drone_policy, "fit_critic", no_training)
+    monkeypatch.setattr(cur, "train_curriculum", no_training)
+    for seed in range(3):
+        run = drone_policy.load_or_train_ppo(
+            ppo_config("full", seed), drone_policy.ppo_model_path(root, seed)
+        )
+        assert run.loaded
+        if seed == 0:
+            path = drone_policy.critic_model_path(root, 0)
+            assert drone_policy.load_or_fit_critic(run, critic_config("full"), path).loaded
+    base = base_config(sizes("04_correction", "full"), str(root))
+    for seed in range(3):
+        config = base.curriculum.with_(dqn={"seed": seed})
+        assert load_or_train_curriculum(config, cur.policy_path(root, base.name, seed)).loaded

@@ -299,7 +299,12 @@ def network_hash(learner_config, delivery: DeliveryConfig, **context) -> str:
     dataclass or its dict) and the problem, so a saved network can be matched to the run that
     made it. ``context``: more of what the run depends on (its observation kind, the tasks its
     log scores), hashed with them."""
-    learner = asdict(learner_config) if not isinstance(learner_config, dict) else learner_config
+    if isinstance(learner_config, dict):
+        learner = learner_config
+    elif hasattr(learner_config, "saved_fields"):  # a config that keeps old runs' hashes
+        learner = learner_config.saved_fields()
+    else:
+        learner = asdict(learner_config)
     payload = {"dqn_config": dict(learner), "delivery": _delivery_fields(delivery)}
     return config_hash({**payload, **context})
 

@@ -24,7 +24,7 @@ against the optimum there).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -91,6 +91,15 @@ class PPOConfig:
     columns instead of a dense product with a mostly-zero code. The same function up to float
     rounding, so a run differs from the dense one in its last bits and then its samples; only
     for ``obs`` in ``encoders.SPARSE_KINDS``."""
+
+    def saved_fields(self) -> dict:
+        """The fields a saved run records, and its hash covers (``learn.policy.network_hash``):
+        every field, but ``sparse_input`` only when on. It came after the committed runs, which
+        are dense, so at its default it leaves their hash as it was."""
+        fields = asdict(self)
+        if not self.sparse_input:
+            del fields["sparse_input"]
+        return fields
 
     def __post_init__(self):
         for name in "total_env_steps num_envs num_steps epochs eval_every".split():

@@ -81,7 +81,7 @@ def load_or_train_ppo(
             path,
             run.actor,
             delivery,
-            asdict(config),
+            config.saved_fields(),
             config.obs,
             critic=run.critic,
             format=FORMAT,
