@@ -590,7 +590,7 @@ def train_correction(
             returns = validation.rollout(policy).returns
             score = float(returns.mean()) / float(validation.values.mean())
             out["validation_ratio_to_optimum"] = score
-            if kept["first_returns"] is None:
+            if rows_scored == 0:
                 kept["first_returns"] = returns
             # The paired gain over row 0 on the same tasks and draws; under keep="paired" a
             # later row is kept only when its whole 95% interval lies above 0, so noise cannot

@@ -34,7 +34,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from dronelib.common.io import CorruptFileError, atomic_write, load_torch, to_jsonable
+from dronelib.common.io import (
+    DEFAULT_HINT,
+    CorruptFileError,
+    atomic_write,
+    load_torch,
+    to_jsonable,
+)
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import SPARSE_KINDS, check_obs, drone_states, encode, hot_slots, obs_size
 from dronelib.env.moves import N_ACTIONS, NOOP
@@ -294,18 +300,26 @@ def _delivery_fields(config: DeliveryConfig) -> dict:
     return {**out, "map": config.grid.text()}
 
 
+def _learner_fields(learner_config) -> dict:
+    """A learner's config as the dict a saved file records and its hash covers: a dict as it
+    is, a config with ``saved_fields()`` (one that keeps its old runs' hashes) by it, any other
+    dataclass by ``asdict``."""
+    if isinstance(learner_config, dict):
+        return dict(learner_config)
+    if hasattr(learner_config, "saved_fields"):
+        return learner_config.saved_fields()
+    return asdict(learner_config)
+
+
 def network_hash(learner_config, delivery: DeliveryConfig, **context) -> str:
     """The ``config_hash`` ``save_q_network`` stores by default: of the learner's config (a
     dataclass or its dict) and the problem, so a saved network can be matched to the run that
     made it. ``context``: more of what the run depends on (its observation kind, the tasks its
     log scores), hashed with them."""
-    if isinstance(learner_config, dict):
-        learner = learner_config
-    elif hasattr(learner_config, "saved_fields"):  # a config that keeps old runs' hashes
-        learner = learner_config.saved_fields()
-    else:
-        learner = asdict(learner_config)
-    payload = {"dqn_config": dict(learner), "delivery": _delivery_fields(delivery)}
+    payload = {
+        "dqn_config": _learner_fields(learner_config),
+        "delivery": _delivery_fields(delivery),
+    }
     return config_hash({**payload, **context})
 
 
@@ -332,7 +346,7 @@ def save_q_network(
     it (a PPO run's, read back by ``load_critic``). Returns the metadata written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    dqn = asdict(dqn_config) if not isinstance(dqn_config, dict) else dict(dqn_config)
+    dqn = _learner_fields(dqn_config)
     meta = {"dqn_config": dqn, "delivery": _delivery_fields(delivery), "obs": obs, **extra}
     meta["config_hash"] = network_hash(dqn, delivery) if config_hash is None else config_hash
     saved = {"meta": meta, "state_dict": _cpu_state(q_network)}
@@ -367,7 +381,7 @@ def check_learner(path, meta: dict, wanted: str, what: str) -> None:
 
 
 def stored_hash(
-    path, what: str = "saved Q-network (save_q_network file)", hint: str | None = None
+    path, what: str = "saved Q-network (save_q_network file)", hint: str = DEFAULT_HINT
 ) -> str | None:
     """The ``config_hash`` stored in ``path``; None when there is no file there. A file that is
     there but unreadable, or without a hash, raises ``CorruptFileError`` (it is never taken for
@@ -375,10 +389,9 @@ def stored_hash(
     path = Path(path)
     if not path.exists():
         return None
-    kw = {} if hint is None else {"hint": hint}
-    meta = load_torch(path, what, keys=("meta", "state_dict"), **kw)["meta"]
+    meta = load_torch(path, what, keys=("meta", "state_dict"), hint=hint)["meta"]
     if not isinstance(meta, dict) or not isinstance(meta.get("config_hash"), str):
-        raise CorruptFileError(path, what, "its metadata has no config_hash", **kw)
+        raise CorruptFileError(path, what, "its metadata has no config_hash", hint)
     return meta["config_hash"]
 
 
@@ -391,7 +404,7 @@ def load_or_train(
     save: Callable[[Path, T], object],
     read: Callable[[nn.Module, dict], T],
     keys: tuple[str, ...] = (),
-    hint: str | None = None,
+    hint: str = DEFAULT_HINT,
 ) -> tuple[T, bool]:
     """``(run, loaded)``: ``read(network, meta)`` of the network saved in ``path`` when the file
     holds ``learner``'s network of config hash ``wanted``; else ``run = train()``, saved with
@@ -409,8 +422,7 @@ def load_or_train(
         check_learner(path, meta, learner, what)
         missing = [key for key in keys if key not in meta]
         if missing:
-            kw = {} if hint is None else {"hint": hint}
-            raise CorruptFileError(path, what, f"its metadata lacks {missing}", **kw)
+            raise CorruptFileError(path, what, f"its metadata lacks {missing}", hint)
         if meta.get("config_hash") == wanted:
             return read(network, meta), True
         log.warning(
@@ -427,7 +439,7 @@ def load_or_train(
 
 
 def load_q_network(
-    path, what: str = "saved Q-network (save_q_network file)", hint: str | None = None
+    path, what: str = "saved Q-network (save_q_network file)", hint: str = DEFAULT_HINT
 ) -> tuple[nn.Module, DeliveryConfig, dict]:
     """The network saved by ``save_q_network`` (eval mode), its DeliveryConfig and metadata.
 
@@ -436,8 +448,7 @@ def load_q_network(
     and ``hint`` word its message) and leaves the file as it is.
     """
     path = Path(path)
-    kw = {} if hint is None else {"hint": hint}
-    saved = load_torch(path, what, keys=("meta", "state_dict"), **kw)
+    saved = load_torch(path, what, keys=("meta", "state_dict"), hint=hint)
     try:
         meta = saved["meta"]
         delivery = DeliveryConfig(**meta["delivery"])
@@ -448,7 +459,7 @@ def load_q_network(
         net.load_state_dict(saved["state_dict"])
     except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as error:
         reason = f"its contents do not rebuild the network ({type(error).__name__}: {error})"
-        raise CorruptFileError(path, what, reason, **kw) from error
+        raise CorruptFileError(path, what, reason, hint) from error
     return net.eval(), delivery, meta
 
 

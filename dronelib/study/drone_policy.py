@@ -81,7 +81,7 @@ def load_or_train_ppo(
             path,
             run.actor,
             delivery,
-            config.saved_fields(),
+            config,
             config.obs,
             critic=run.critic,
             format=FORMAT,

@@ -231,7 +231,7 @@ def load_or_fit_bench(config: BenchConfig, suite_name: str, models_dir) -> dict:
 
     def fit():
         result = fit_exact(config, delivery)
-        return {"network": result.network, "train_wall_s": result.wall_s, "loaded": False}
+        return {"network": result.network, "train_wall_s": result.wall_s}
 
     def save(path, fitted):
         network, wall_s = fitted["network"], fitted["train_wall_s"]
@@ -240,10 +240,11 @@ def load_or_fit_bench(config: BenchConfig, suite_name: str, models_dir) -> dict:
         )
 
     def read(network, meta):
-        return {"network": network, "train_wall_s": meta["train_wall_s"], "loaded": True}
+        return {"network": network, "train_wall_s": meta["train_wall_s"]}
 
     wanted, what = network_hash(config, delivery), "bench network file"
-    return load_or_train(path, wanted, "bench", what, fit, save, read, ("train_wall_s",))[0]
+    bench, loaded = load_or_train(path, wanted, "bench", what, fit, save, read, ("train_wall_s",))
+    return {**bench, "loaded": loaded}
 
 
 # -------------------------------------------------------------------------------- rows
