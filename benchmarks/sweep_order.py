@@ -15,10 +15,8 @@ Bench: the five fits of ``profiles.bench_configs("full")`` (four of 10,000 gradi
 of 40,000) with their gradient steps and log intervals times ``--scale``, one seed.
 
 Run: ``python benchmarks/sweep_order.py [--sweep grid|bench] [--steps N] [--seeds N]
-[--scale X]``. The grid's defaults took 9.9 minutes for both orders on 2026-12-18, a day this
-2-core machine ran about 4x slower than on 2026-12-16 (334 s in input order, 253 s costliest
-first); the bench's, 10.9 minutes (346 s and 304 s: at this scale each fit's setup, the exact
-targets of its tasks, outweighs the fitting).
+[--scale X]`` (the grid's defaults take about 10 minutes for both orders on this 2-core
+machine, the bench's about 11; measured figures: ``docs/performance.md``).
 """
 
 from __future__ import annotations
