@@ -475,7 +475,8 @@ def test_training_costs_refuse_another_notebooks_results(tmp_path):
 
 def test_the_committed_runs_are_read_back_by_the_full_profile_not_retrained(monkeypatch):
     """``make all`` reuses the committed networks: the full profile's configs match the hashes
-    their files keep (the drone policy's PPO seeds and critic, notebook 04's 5x5 bases), so
+    their files keep (the drone policy's PPO seeds and critic, notebook 04's 5x5 bases,
+    notebook 08's SB3 peers), so
     nothing is trained again and no committed file is replaced."""
     from dronelib.study import drone_policy
     from dronelib.study.correction import base_config
@@ -497,3 +498,17 @@ def test_the_committed_runs_are_read_back_by_the_full_profile_not_retrained(monk
     for seed in range(3):
         config = base.curriculum.with_(dqn={"seed": seed})
         assert load_or_train_curriculum(config, cur.policy_path(root, base.name, seed)).loaded
+    # Notebook 08's SB3 peers, each suite's full-profile budget, DQN on 03's C5 settings.
+    from dronelib.study import leaderboard
+
+    monkeypatch.setattr(leaderboard, "_train_peer", no_training)
+    bench = sizes("08_benchmark", "full")
+    c5 = json.loads((root / "models" / "03_per_c5_tuning.json").read_text())["record"]["chosen"]
+    for name, steps in (
+        ("delivery-10x10-v1", bench.peer_steps_10x10),
+        ("delivery-5x5-v1", bench.peer_steps_5x5),
+    ):
+        for algo in leaderboard.PEERS:
+            dqn = tuple(c5.items()) if algo == "sb3_dqn" else ()
+            peer = leaderboard.PeerConfig(algo, name, steps, dqn)
+            assert leaderboard.load_or_train_peer(peer, root / "models")["loaded"]

@@ -126,6 +126,17 @@ def test_a_peer_is_read_back_on_its_hash_and_a_broken_record_stops_the_run(tmp_p
     other = lb.PeerConfig("sb3_dqn", SMALL, 512, peer.dqn_settings)
     assert other.hash() != peer.hash()
     side = tmp_path / f"{peer.name()}.json"
+    record = side.read_text()
+    assert json.loads(record)["learner"] == "sb3_dqn"
+    # The one rule of learn.policy.load_or_train: a record of another learner, a record
+    # whose model is gone, or one that is not JSON stops the run and is left as it is.
+    side.write_text(json.dumps({**json.loads(record), "learner": "maskable_ppo"}))
+    with pytest.raises(CorruptFileError, match="maskable_ppo"):
+        lb.load_or_train_peer(peer, tmp_path)
+    side.write_text(record)
+    first["model"].rename(tmp_path / "elsewhere.zip")
+    with pytest.raises(CorruptFileError, match="missing"):
+        lb.load_or_train_peer(peer, tmp_path)
     side.write_text("{not json")
     with pytest.raises(CorruptFileError, match=str(side)):
         lb.load_or_train_peer(peer, tmp_path)

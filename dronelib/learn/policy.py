@@ -405,10 +405,15 @@ def load_or_train(
     read: Callable[[nn.Module, dict], T],
     keys: tuple[str, ...] = (),
     hint: str = DEFAULT_HINT,
+    load: Callable[[Path, str, str], tuple[object, dict]] | None = None,
 ) -> tuple[T, bool]:
-    """``(run, loaded)``: ``read(network, meta)`` of the network saved in ``path`` when the file
-    holds ``learner``'s network of config hash ``wanted``; else ``run = train()``, saved with
+    """``(run, loaded)``: ``read(saved, meta)`` of the run saved in ``path`` when the file
+    holds ``learner``'s run of config hash ``wanted``; else ``run = train()``, saved with
     ``save(path, run)``. The one rule by which every saved run of the study is reused.
+
+    ``load(path, what, hint) -> (saved, meta)`` reads the file: by default a ``save_q_network``
+    file, its network and metadata; a run kept in another format passes its own (notebook
+    08's SB3 peers: a JSON record beside the model's ``.zip``).
 
     No file: it trains. A file of ``learner`` with another hash is trained again and replaced,
     with a warning that names it. A file that is there but unreadable, lacks the metadata
@@ -418,13 +423,13 @@ def load_or_train(
     """
     path = Path(path)
     if path.exists():
-        network, _, meta = load_q_network(path, what, hint)
+        saved, meta = (load or _network_and_meta)(path, what, hint)
         check_learner(path, meta, learner, what)
         missing = [key for key in keys if key not in meta]
         if missing:
             raise CorruptFileError(path, what, f"its metadata lacks {missing}", hint)
         if meta.get("config_hash") == wanted:
-            return read(network, meta), True
+            return read(saved, meta), True
         log.warning(
             "%s holds another run's %s network (config hash %s, this run's %s): training it "
             "again and replacing the file",
@@ -436,6 +441,11 @@ def load_or_train(
     run = train()
     save(path, run)
     return run, False
+
+
+def _network_and_meta(path, what: str, hint: str) -> tuple[nn.Module, dict]:
+    network, _, meta = load_q_network(path, what, hint)
+    return network, meta
 
 
 def load_q_network(

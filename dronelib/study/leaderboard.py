@@ -30,7 +30,6 @@ of them twice.
 from __future__ import annotations
 
 import dataclasses
-import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,8 +52,6 @@ from dronelib.study.curriculum import ARMS, run_name
 from dronelib.study.per import d10_config, model_name
 from dronelib.study.sb3_anchor import sb3_dqn_kwargs
 from dronelib.study.tuning import check_record
-
-LOG = logging.getLogger(__name__)
 
 PEERS = ("sb3_dqn", "maskable_ppo")
 """The outside learners (``PeerConfig.algo``)."""
@@ -196,28 +193,45 @@ def _train_peer(config: PeerConfig, path: Path) -> float:
 
 def load_or_train_peer(config: PeerConfig, models_dir) -> dict:
     """``{"model", "train_wall_s", "loaded"}``: ``config``'s model (``<name>.zip``), read back
-    when its sidecar ``<name>.json`` holds this config's hash, else trained and saved (logged
-    when it replaces another config's files; a broken sidecar stops the run, naming it)."""
+    when its record ``<name>.json`` holds this config's hash, else trained and saved
+    (``learn.policy.load_or_train``: a record of another config is replaced with a warning; a
+    broken one, one of another learner, or one whose model is missing stops the run, naming
+    it)."""
     models = Path(models_dir)
     models.mkdir(parents=True, exist_ok=True)
     model, side = models / f"{config.name()}.zip", models / f"{config.name()}.json"
-    if side.exists():
-        meta = read_json(side, "peer model record")
-        wall_s = meta.get("train_wall_s")
+    what = "peer model record"
+
+    def load(path, what, hint):
+        return model, read_json(path, what, hint=hint)
+
+    def read(model, meta):
+        wall_s = meta["train_wall_s"]
         if not isinstance(wall_s, int | float) or isinstance(wall_s, bool):
-            raise CorruptFileError(side, "peer model record", "it holds no train_wall_s")
-        if meta.get("config_hash") == config.hash() and model.is_file():
-            return {"model": model, "train_wall_s": float(wall_s), "loaded": True}
-        LOG.warning("%s holds another config's model: training again and replacing it", side)
-    wall_s = _train_peer(config, model)
-    record = {
-        "config_hash": config.hash(),
-        "config": dataclasses.asdict(config),
-        "kwargs": config.kwargs(),
-        "train_wall_s": wall_s,
-    }
-    write_json_atomically(side, record)
-    return {"model": model, "train_wall_s": wall_s, "loaded": False}
+            raise CorruptFileError(side, what, "its train_wall_s is not a number")
+        if not model.is_file():
+            hint = "move the record away to train the peer again"
+            raise CorruptFileError(side, what, f"the model it records, {model}, is missing", hint)
+        return {"model": model, "train_wall_s": float(wall_s)}
+
+    def train():
+        return {"model": model, "train_wall_s": _train_peer(config, model)}
+
+    def save(path, run):
+        record = {
+            "learner": config.algo,
+            "config_hash": config.hash(),
+            "config": dataclasses.asdict(config),
+            "kwargs": config.kwargs(),
+            "train_wall_s": run["train_wall_s"],
+        }
+        write_json_atomically(path, record)
+
+    keys = ("train_wall_s",)
+    peer, loaded = load_or_train(
+        side, config.hash(), config.algo, what, train, save, read, keys, load=load
+    )
+    return {**peer, "loaded": loaded}
 
 
 # ------------------------------------------------------------------------------ bench
