@@ -8,14 +8,16 @@ best (batch 32, buffer 128, epochs 16); R = 12 the 12 configs; R = 36 the 12 con
 
 Rate: run-gradient-steps per second, the gradient steps of all R runs over the wall time, of
 ``train_stacked`` (one stack per hidden size) and of ``dqn.train`` on each run in turn, in the
-same process and thread count. Each stacked run is also checked against its single run (same
-final weights bit for bit). Updates ``stacked_dqn_runs_per_s`` ({R: {"h<h>": {"stacked",
+same process and thread count. Each stacked run is also compared with its single run: the
+share of runs whose final weights are within float rounding of it (``tests/test_stacked.py``'s
+``ROUNDING``; PER-free runs of this grid part only where rounding flips a greedy action or an
+argmax). Updates ``stacked_dqn_runs_per_s`` ({R: {"h<h>": {"stacked",
 "one_at_a_time"}}}), ``stacked_dqn_speedup`` ({"h<h>": stacked / one at a time at R = 36})
 and ``stacked_dqn_setup`` in ``results/benchmarks.json`` (or ``--out``), keeping its other keys.
 
 Run: ``python benchmarks/stacked_dqn.py [--steps N] [--hidden 16 32 64] [--runs 1 12 36]
-[--threads N] [--out FILE]`` (the defaults take about 10 minutes on one busy core, most of it
-the runs one at a time; 27-36 minutes on 2026-12-18, a day this machine ran 3-4x slower).
+[--threads N] [--out FILE]`` (the defaults take 10-30 minutes on one core, most of it the
+runs one at a time).
 """
 
 from __future__ import annotations
@@ -79,16 +81,18 @@ def measure(runs: int, hidden: int, steps: int) -> dict:
     singles = [dqn.train(c, MAKE_TASK, progress=False) for c in cfgs]
     single_s = time.perf_counter() - start
     grad_steps = sum(r.log[-1]["gradient_steps"] for r in singles)
-    same = all(
-        torch.equal(a, b)
+    close = [
+        all(
+            torch.allclose(a, b, rtol=1e-4, atol=1e-6)
+            for a, b in zip(s.q_network.parameters(), t.q_network.parameters(), strict=True)
+        )
         for s, t in zip(stacked, singles, strict=True)
-        for a, b in zip(s.q_network.parameters(), t.q_network.parameters(), strict=True)
-    )
+    ]
     return {
         "stacked": round(grad_steps / stacked_s, 1),
         "one_at_a_time": round(grad_steps / single_s, 1),
         "gradient_steps": grad_steps,
-        "bit_identical": same,
+        "close": sum(close),
     }
 
 
@@ -107,11 +111,12 @@ def main() -> None:
     train_stacked(warm, MAKE_TASK, progress=False)
     dqn.train(warm[0], MAKE_TASK, progress=False)
     rates: dict[str, dict] = {}
-    identical = True
+    close, total = 0, 0
     for runs in args.runs:
         for hidden in args.hidden:
             m = measure(runs, hidden, args.steps)
-            identical &= m.pop("bit_identical")
+            close += m.pop("close")
+            total += runs
             steps = m.pop("gradient_steps")
             rates.setdefault(str(runs), {})[f"h{hidden}"] = m
             print(
@@ -119,7 +124,7 @@ def main() -> None:
                 f"{m['one_at_a_time']:9,.0f} one at a time run-gradient-steps/s "
                 f"(x{m['stacked'] / m['one_at_a_time']:.2f}; {steps:,} gradient steps)"
             )
-    print(f"stacked runs bit-identical to the single runs: {identical}")
+    print(f"stacked runs within rounding of their single runs: {close}/{total}")
     values = {
         "stacked_dqn_runs_per_s": rates,
         "stacked_dqn_setup": {
@@ -127,7 +132,7 @@ def main() -> None:
             "threads": args.threads,
             "nproc": os.cpu_count(),
             "torch": torch.__version__,
-            "bit_identical": identical,
+            "runs_within_rounding": f"{close}/{total}",
             "date": datetime.date.today().isoformat(),
         },
     }

@@ -8,7 +8,7 @@ from concurrent.futures import Future
 import numpy as np
 import pytest
 import torch
-from test_stacked import ROUNDING, bits_or_rounding, without_wall
+from test_stacked import ROUNDING, without_wall
 
 from dronelib.env.tabular import Rendezvous
 from dronelib.learn.dqn import QNetwork
@@ -111,19 +111,9 @@ def test_config_defaults_and_checks():
         RendezvousConfig(dqn={"lr": 0.1})
 
 
-def _same_rows(a: dict, b: dict) -> None:
-    """Rows equal in every column (NaN-aware) but the wall times."""
-    assert a.keys() == b.keys()
-    for key in a:
-        if key == "log":
-            for ra, rb in zip(a["log"], b["log"], strict=True):
-                np.testing.assert_equal({**ra, "wall_s": 0}, {**rb, "wall_s": 0})
-        elif key != "wall_s":
-            np.testing.assert_equal(a[key], b[key])
-
-
 def _close_rows(a: dict, b: dict) -> None:
-    """``_same_rows`` within ``test_stacked.ROUNDING``: every count equal, every float close."""
+    """Rows equal in every count, every float within ``test_stacked.ROUNDING``, but the wall
+    times (``learn.stacked``'s contract over a short run)."""
     assert a.keys() == b.keys()
     for key in a.keys() - {"wall_s"}:
         if key == "log":
@@ -137,7 +127,7 @@ def _close_rows(a: dict, b: dict) -> None:
 
 
 def test_the_stacked_sweep_gives_the_rows_of_the_one_at_a_time_sweep():
-    """Bit for bit but the wall times, in the same order, for configs that stack together
+    """The same rows to float rounding, in the same order, for configs that stack together
     (two learning rates and two batch sizes) and one that needs a stack of its own (another
     hidden size), with stacks smaller than the runs that could share one."""
     configs = [
@@ -152,12 +142,8 @@ def test_the_stacked_sweep_gives_the_rows_of_the_one_at_a_time_sweep():
     stacks, pairs = rendezvous_stacks(configs, seeds, max_stack=3)
     assert [len(p) for p in pairs] == [2, 2, 2]  # 4 runs split evenly, and the other hidden size
     assert sorted(p for chunk in pairs for p in chunk) == [(i, s) for i in range(3) for s in seeds]
-
-    def label(row):
-        return f"config {row['config_index']}: "
-
-    # Last: it may end in an xfail.
-    bits_or_rounding(zip(one, stacked, strict=True), _same_rows, _close_rows, label)
+    for a, b in zip(one, stacked, strict=True):
+        _close_rows(a, b)
 
 
 def test_the_grid_search_configs_are_table_2_s_36_cells():

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from dronelib.learn.replay import LockstepIntegers, PrioritizedReplayBuffer, ReplayBuffer
+from dronelib.learn.replay import PrioritizedReplayBuffer, ReplayBuffer
 
 OBS_SHAPE = (3,)
 
@@ -410,47 +410,16 @@ def test_bad_sample_and_update(make):
         buf.update_priorities([0], [np.inf])
 
 
-# ------------------------------------------------------------------ many buffers' draws at once
-@pytest.mark.parametrize("chunk", [LockstepIntegers.CHUNK, 8])  # 8: refills within a batch
-def test_lockstep_integers_are_each_generators_own_draws(monkeypatch, chunk):
-    monkeypatch.setattr(LockstepIntegers, "CHUNK", chunk)
-    own = [np.random.default_rng(s) for s in range(6)]
-    lockstep = [np.random.default_rng(s) for s in range(6)]
-    for g in (own[2], lockstep[2]):
-        g.integers(0, 10, 3)  # PCG64 keeps half an output pending
-    draws = LockstepIntegers(lockstep)
-    pick = np.random.default_rng(99)
-    # 1 reads no word; 3 * 2**30 skips a word in 4 (the word-by-word path); 2**32 - 1 the top.
-    bounds = [1, 2, 3, 7, 128, 4096, 2**31 + 1, 3 * 2**30, 2**32 - 1]
-    for _ in range(400):
-        rows = np.sort(pick.choice(6, pick.integers(1, 7), replace=False))
-        sizes, n = pick.integers(1, 40, len(rows)), pick.choice(bounds, len(rows))
-        out = draws.draw(rows, sizes, n)
-        assert out.shape == (len(rows), sizes.max()) and out.dtype == np.int64
-        for g, r in enumerate(rows):
-            expected = own[r].integers(0, int(n[g]), int(sizes[g]), dtype=np.int64)
-            np.testing.assert_array_equal(out[g, : sizes[g]], expected)
-            assert not out[g, sizes[g] :].any()
-
-
-def test_lockstep_integers_are_what_uniform_buffers_draw():
-    buffers = [uniform(capacity=50, seed=s) for s in range(3)]
-    twins = [uniform(capacity=50, seed=s) for s in range(3)]
-    draws = LockstepIntegers([b.generator for b in buffers])
-    for step in range(30):
-        for b in (*buffers, *twins):
-            b.add_batch(**transitions(step, 2))
-        sizes = [16, 32, 8]
-        out = draws.draw([0, 1, 2], sizes, [len(b) for b in buffers])
-        for g, (twin, size) in enumerate(zip(twins, sizes, strict=True)):
-            np.testing.assert_array_equal(out[g, :size], twin.draw(size)["indices"])
-
-
-def test_lockstep_integers_bad_input():
-    with pytest.raises(ValueError, match="PCG64"):
-        LockstepIntegers([np.random.Generator(np.random.MT19937(0))])
-    draws = LockstepIntegers([np.random.default_rng(0)])
-    with pytest.raises(ValueError, match="bounds"):
-        draws.draw([0], [4], [0])
-    with pytest.raises(ValueError, match="sizes"):
-        draws.draw([0], [0], [5])
+# ------------------------------------------------------------------ one env step's draws at once
+@pytest.mark.parametrize("batch_size", [16, 7])
+def test_an_env_steps_batches_drawn_at_once_are_the_draws_one_at_a_time(batch_size):
+    # learn.stacked draws a uniform run's batches of one env step in one integers call: the
+    # same indices as draw() once per gradient step (PCG64 keeps a pending half-word across
+    # calls, so an odd batch size does not shift the stream either).
+    at_once, one_by_one = uniform(capacity=4096, seed=3), uniform(capacity=4096, seed=3)
+    for step in range(40):
+        for b in (at_once, one_by_one):
+            b.add_batch(**transitions(step, 5))
+        drawn = at_once.generator.integers(0, len(at_once), (3, batch_size))
+        for k in range(3):
+            np.testing.assert_array_equal(drawn[k], one_by_one.draw(batch_size)["indices"])

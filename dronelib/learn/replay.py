@@ -236,7 +236,8 @@ class ReplayBuffer:
 
     @property
     def generator(self) -> np.random.Generator:
-        """The generator ``draw`` and ``sample`` draw from (``LockstepIntegers`` reads it)."""
+        """The generator ``draw`` and ``sample`` draw from (``learn.stacked`` draws a run's
+        uniform batches of one env step from it at once)."""
         return self._rng
 
     @property
@@ -501,116 +502,3 @@ class PrioritizedReplayBuffer(ReplayBuffer):
             {"capacity": self._capacity, "priorities": checked["priorities"]}
         )
         self._n_samples = checked["n_samples"]
-
-
-class LockstepIntegers:
-    """``generators[i].integers(0, n, size, dtype=np.int64)`` for many PCG64 generators at
-    once, in a few array operations: what ``ReplayBuffer.draw`` of many uniform buffers needs
-    (``dronelib.learn.stacked``, whose runs each draw from their own buffer every gradient
-    step, each draw a ~17 us numpy call).
-
-    For 1 < n < 2**32 numpy's ``integers`` is Lemire's method on the generator's stream of
-    32-bit words: word w gives ``(w * n) >> 32``, unless ``(w * n) mod 2**32 < (2**32 - n) mod
-    n``, when it is skipped; n = 1 gives zeros and reads no word. PCG64 cuts each 64-bit output
-    into its low and then its high half and keeps a pending half for the next call, so the
-    words run on across calls and the draws are a function of that stream alone. This class
-    reads each generator's words ahead in chunks (``random_raw``, a pending half first) and
-    applies the method to every generator's next words at once; a batch with a skipped word
-    (a chance of about n / 2**32 per word) is redone word by word.
-
-    The draws equal the generators' own bit for bit as long as nothing else draws from them
-    meanwhile; the generators end ahead of where ``integers`` would leave them (read ahead).
-    ``tests/test_replay.py`` checks the draws against numpy's.
-    """
-
-    CHUNK = 1024  # 64-bit outputs read per refill of a generator's words
-
-    def __init__(self, generators, kernel=None):
-        """``kernel``: None, or a function that does ``draw``'s common case instead of numpy
-        (``fused_round.fused_lemire_draw``): ``kernel(words, start, end, rows, sizes,
-        bounds)`` on this object's ``words`` (uint64), ``start`` and ``end``, returns None,
-        changing nothing, if a row has fewer words ahead than the widest draw; else the draws
-        (len(rows), max(sizes)) int64, zero past each row's size, and which rows met a skipped
-        word, having advanced ``start`` past the words the other rows read. It raises
-        ValueError for bounds outside [1, 2**32) or sizes below 1."""
-        self.kernel = kernel
-        if not np.little_endian:  # pragma: no cover
-            raise RuntimeError("LockstepIntegers reads PCG64's halves on little-endian CPUs only")
-        self.generators = [g.bit_generator for g in generators]
-        for i, bits in enumerate(self.generators):
-            if not isinstance(bits, np.random.PCG64):
-                raise ValueError(f"generators[{i}] must draw from PCG64, got {bits!r}")
-        # Generator i's words ahead: words[i, start[i]:end[i]], as uint64 for the products.
-        self.words = np.zeros((len(self.generators), 2 * self.CHUNK), np.uint64)
-        self.start = np.zeros(len(self.generators), np.int64)
-        self.end = np.zeros(len(self.generators), np.int64)
-        for i, bits in enumerate(self.generators):
-            state = bits.state
-            if state["has_uint32"]:  # the pending half comes first
-                self.words[i, 0] = state["uinteger"]
-                self.end[i] = 1
-                bits.state = state | {"has_uint32": 0, "uinteger": 0}
-
-    def _refill(self, i: int, need: int = 1) -> None:
-        """Generator i's unread words moved to the front, then new ones: a chunk, or more to
-        have ``need``."""
-        left = self.words[i, self.start[i] : self.end[i]].copy()
-        outputs = max(self.CHUNK, -(-(need - len(left)) // 2))
-        new = self.generators[i].random_raw(outputs).view(np.uint32)  # low, high, low, ...
-        end = len(left) + len(new)
-        if end > self.words.shape[1]:  # batches wider than the last refill's remainder
-            grown = np.zeros((len(self.words), end), np.uint64)
-            grown[:, : self.words.shape[1]] = self.words
-            self.words = grown
-        self.words[i, : len(left)] = left
-        self.words[i, len(left) : end] = new
-        self.start[i], self.end[i] = 0, end
-
-    def draw(self, rows, sizes, bounds) -> np.ndarray:
-        """(len(rows), max(sizes)) int64: row g's first ``sizes[g]`` entries are
-        ``generators[rows[g]].integers(0, bounds[g], sizes[g])``, the rest 0."""
-        if self.kernel is not None:
-            drawn = self.kernel(self.words, self.start, self.end, rows, sizes, bounds)
-            if drawn is not None:
-                out, skipped = drawn
-                for g in np.flatnonzero(skipped):  # start[rows[g]] is where it was
-                    i, n = int(rows[g]), int(bounds[g])
-                    out[g], read = self._word_by_word(i, int(sizes[g]), n, out.shape[1])
-                    self.start[i] += read
-                return out
-        rows = np.asarray(rows, np.int64)
-        sizes = np.asarray(sizes, np.int64)
-        n = np.asarray(bounds, np.uint64)
-        if not ((n >= 1) & (n < 2**32)).all() or not (sizes >= 1).all():
-            raise ValueError(f"bounds must be in [1, 2**32) and sizes >= 1, got {n}, {sizes}")
-        width = int(sizes.max())
-        for i in rows[self.start[rows] + width > self.end[rows]]:
-            self._refill(int(i), width)
-        used = np.arange(width) < sizes[:, None]
-        m = self.words[rows[:, None], self.start[rows, None] + np.arange(width)] * n[:, None]
-        # n = 1: every word gives 0 and none is skipped (the threshold is 0); it reads none.
-        skipped = (((m & 0xFFFFFFFF) < ((2**32 - n) % n)[:, None]) & used).any(axis=1)
-        out = np.where(used, m >> 32, 0).astype(np.int64)
-        read = np.where(n > 1, sizes, 0)
-        for g in np.flatnonzero(skipped):
-            out[g], read[g] = self._word_by_word(int(rows[g]), int(sizes[g]), int(n[g]), width)
-        self.start[rows] += read
-        return out
-
-    def _word_by_word(self, i: int, size: int, n: int, width: int) -> tuple[np.ndarray, int]:
-        """Generator i's next ``size`` draws from [0, n), a word at a time, and the words
-        read (counted from ``start[i]`` as it is on return)."""
-        out = np.zeros(width, np.int64)
-        threshold = (2**32 - n) % n
-        got = read = 0
-        while got < size:
-            if self.start[i] + read == self.end[i]:
-                self.start[i] += read  # the words read so far are spent
-                self._refill(i)
-                self.start[i] -= read  # draw() adds them back
-            m = int(self.words[i, self.start[i] + read]) * n
-            read += 1
-            if m & 0xFFFFFFFF >= threshold:
-                out[got] = m >> 32
-                got += 1
-        return out, read

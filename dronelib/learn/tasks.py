@@ -119,8 +119,8 @@ class RendezvousTask(_EnvTask):
 
     def observation_table(self) -> np.ndarray:
         """(C^n, obs_dim) float32: every observation there is, row s that of joint state s
-        (terminal ones too). With ``observation_index``, what lets ``learn.stacked`` keep a
-        target network's Q-values as a table."""
+        (terminal ones too). With ``observation_index``, what lets ``learn.stacked`` keep its
+        target networks' Q-values as a table."""
         return self.encode_cells(self.problem.decode(np.arange(self.problem.n_states)))
 
     def observation_index(self, obs: np.ndarray) -> np.ndarray:

@@ -19,9 +19,10 @@ cluster. Every log row of a run holds, next to the DQN's own columns:
 ``tune_rendezvous`` runs a ``study.tuning`` protocol over them (C1 in notebook 02, C3 in 03).
 
 ``sweep_rendezvous(configs, seeds)`` trains the same runs as
-``run_sweep(configs, seeds, run_rendezvous_dqn)``, with the same rows (bit for bit on CPU but
-``wall_s``), as stacks of many small DQNs in lockstep (``dronelib.learn.stacked``): runs that
-share ``stacked.SHARED`` go into one stack of at most ``max_stack`` runs, and the stacks run in
+``run_sweep(configs, seeds, run_rendezvous_dqn)``, within ``learn.stacked``'s contract (the same
+rows to float rounding over a short run, statistically the same runs over a long one), as
+stacks of many small DQNs in lockstep (``dronelib.learn.stacked``): runs that share
+``stacked.SHARED`` go into one stack of at most ``max_stack`` runs, and the stacks run in
 worker processes.
 """
 
