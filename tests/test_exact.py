@@ -23,7 +23,7 @@ from dronelib.env.spaces import (
 )
 from dronelib.env.tabular import GridWorld, Rendezvous, RendezvousEnv
 from dronelib.solve.exact import exact_value_matrix, joint_optimum, optimal_assignment, task_values
-from dronelib.solve.single_drone import solve_single_agent
+from dronelib.solve.single_drone import SingleDroneModel, solve_single_agent
 from dronelib.solve.table_policy import exact_policy
 from dronelib.solve.value_iteration import value_iteration
 
@@ -524,3 +524,20 @@ def test_curriculum_levels_exact_policy_matches_its_value(switches):
         assert (env.fuel == config.f_max).all()
     if config.start_carrying:
         assert result.picked.all()
+
+
+@pytest.mark.parametrize("map_name", ["delivery_5x5", "delivery_10x10"])
+def test_the_sparse_backup_is_the_three_outcome_sum_bit_for_bit(map_name):
+    """``SingleDroneModel.backup`` sums each move's three outcomes in order, also where two of
+    them land on the same state (a drift into a wall): the gathers it replaces, exactly."""
+    config = DeliveryConfig(map=map_name).with_(n_agents=1)
+    model = SingleDroneModel.of(config)
+    states = (config.f_max + 1) * config.grid.n_cells
+    arrive = np.random.default_rng(0).normal(size=(states, 7))
+    gathered = model.probs[0] * arrive[model.next_state[0]]
+    for k in (1, 2):
+        gathered += model.probs[k] * arrive[model.next_state[k]]
+    gathered = gathered + model.expected_base[..., None]
+    ns = model.next_state
+    assert ((ns[0] == ns[1]) | (ns[1] == ns[2])).any()  # duplicates are covered
+    np.testing.assert_array_equal(model.backup(arrive), gathered)

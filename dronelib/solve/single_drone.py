@@ -31,9 +31,11 @@ Values
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import sparse
 
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.maps import GridMap
@@ -121,14 +123,31 @@ class SingleDroneModel:
             probs=probs,
         )
 
+    @functools.cached_property
+    def _transition(self) -> tuple[sparse.csr_matrix, np.ndarray]:
+        """``next_state`` and ``probs`` as one sparse (4 F C, (F+1) C) matrix, rows in move-major
+        order (a, f, c), each row's three outcomes kept apart and in order (duplicates are not
+        summed), with ``expected_base`` in the same order: ``backup``'s operands."""
+        f_max, n_cells = self.next_state.shape[1:3]
+        rows = 4 * f_max * n_cells
+        columns = self.next_state.transpose(3, 1, 2, 0).reshape(-1)  # (a, f, c, outcome)
+        matrix = sparse.csr_matrix(
+            (np.tile(self.probs, rows), columns, np.arange(0, 3 * rows + 1, 3)),
+            shape=(rows, (f_max + 1) * n_cells),
+        )
+        return matrix, self.expected_base.transpose(2, 0, 1).reshape(-1, 1)
+
     def backup(self, arrive: np.ndarray) -> np.ndarray:
         """(F, C, 4, K) expected value of each move, given arrival values ``arrive``
-        (((F+1) C, K): what landing on each flat (fuel, cell) is worth). Tasks are the last
-        axis so that each gather copies contiguous rows."""
-        out = self.probs[0] * arrive[self.next_state[0]]
-        for k in (1, 2):
-            out += self.probs[k] * arrive[self.next_state[k]]
-        return out + self.expected_base[..., None]
+        (((F+1) C, K): what landing on each flat (fuel, cell) is worth): ``probs[0] *
+        arrive[next_state[0]] + probs[1] * ... + probs[2] * ... + expected_base``, summed in
+        that order by one sparse product. The result is a view of a (4, F, C, K) array, so
+        that the max over the moves reduces over its outer axis."""
+        matrix, base = self._transition
+        f_max, n_cells = self.next_state.shape[1:3]
+        out = matrix @ arrive
+        out += base  # in place: a second (4 F C, K) array would cost more than the sum
+        return out.reshape(4, f_max, n_cells, arrive.shape[1]).transpose(1, 2, 0, 3)
 
     def _induction(self, packets, dests, carry_dests, carry_of_task, choose):
         """Backward induction; ``choose(t, q0, q1)`` turns the (F, C, 4, .) move values of
