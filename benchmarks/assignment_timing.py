@@ -45,10 +45,10 @@ from dronelib.assign.scenario import exact_policy_for, flat_cells, random_scenar
 from dronelib.assign.values import critic_value_matrix, policy_value_matrix
 from dronelib.common.io import update_json
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.learn.policy import greedy_table_policy, load_q_network
+from dronelib.learn.policy import greedy_table_policy
 from dronelib.solve.exact import assignment_value, optimal_assignment
 from dronelib.study.assignment import decision_latency_ms
-from dronelib.study.drone_policy import critic_model_path, ppo_model_path
+from dronelib.study.drone_policy import critic_model_path, ppo_model_path, read_drone_policy
 
 N_AGENTS = 10
 MAP = "delivery_10x10"
@@ -210,13 +210,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "benchmarks.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    if not args.model.is_file():
-        raise SystemExit(f"--model: no drone policy at {args.model} (run notebook 05 first)")
-    if not args.critic.is_file():
-        raise SystemExit(f"--critic: no critic at {args.critic} (run notebook 06 first)")
-    q_network, _, meta = load_q_network(args.model)
+    try:
+        q_network, meta, critic = read_drone_policy(args.model, args.critic)
+    except FileNotFoundError as error:
+        parser.error(f"--model/--critic: {error}")
     obs = meta["obs"]
-    critic = load_q_network(args.critic, "critic file")[0]
 
     exact = measure_exact_policy(args.scenarios, args.seed, verbose=True)
     learned = measure_learned(q_network, critic, obs, args.scenarios, args.seed)

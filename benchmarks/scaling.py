@@ -44,10 +44,9 @@ from env_throughput import REPEATS, bench_core
 from dronelib.assign.values import critic_value_matrix
 from dronelib.common.io import update_json
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.learn.policy import load_q_network
 from dronelib.solve.exact import optimal_assignment
 from dronelib.study.assignment import decision_latency_ms
-from dronelib.study.drone_policy import critic_model_path, ppo_model_path
+from dronelib.study.drone_policy import critic_model_path, ppo_model_path, read_drone_policy
 from dronelib.study.scaling import draw_fleet
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -107,13 +106,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    if not args.model.is_file():
-        raise SystemExit(f"--model: no drone policy at {args.model} (run notebook 05 first)")
-    if not args.critic.is_file():
-        raise SystemExit(f"--critic: no critic at {args.critic} (run notebook 06 first)")
-    q_network, _, meta = load_q_network(args.model)
+    try:
+        q_network, meta, critic = read_drone_policy(args.model, args.critic)
+    except FileNotFoundError as error:
+        parser.error(f"--model/--critic: {error}")
     obs = meta["obs"]
-    critic = load_q_network(args.critic, "critic file")[0]
 
     cfg = DeliveryConfig(MAP, n_agents=INFERENCE_AGENTS, shared_cells=True)
     # A decision for a whole fleet may use every core of the machine; the one-thread figure is

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,10 +22,12 @@ from dronelib.solve.single_drone import SingleDroneModel
 from dronelib.study.drone_policy import (
     bench_cost,
     bench_table,
+    critic_model_path,
     final_scores,
     load_or_train_ppo,
     policy_report,
     ppo_model_path,
+    read_drone_policy,
     run_bench,
     seed_summary,
     study_policy,
@@ -128,3 +131,17 @@ def test_the_study_policy_is_trained_once_then_read_from_its_file(tmp_path):
     again = study_policy("smoke", tmp_path, 0)
     assert again.loaded
     np.testing.assert_equal(again.log, first.log)
+
+
+def test_the_committed_drone_policy_and_critic_are_read_and_a_missing_file_is_named(tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    actor, meta, critic = read_drone_policy(ppo_model_path(root, 0), critic_model_path(root, 0))
+    assert meta["obs"] == "relative"
+    obs = torch.zeros(1, actor.net[0].in_features)
+    assert actor(obs).shape == (1, 5) and critic(obs).shape == (1, 1)
+    for model, critic_file, named in (
+        (tmp_path / "none.pt", critic_model_path(root, 0), "none.pt"),
+        (ppo_model_path(root, 0), tmp_path / "no_critic.pt", "no_critic.pt"),
+    ):
+        with pytest.raises(FileNotFoundError, match=named):
+            read_drone_policy(model, critic_file)

@@ -39,6 +39,7 @@ from dronelib.learn.policy import (
     greedy_table,
     load_critic,
     load_or_train,
+    load_q_network,
     network_hash,
     save_q_network,
 )
@@ -170,6 +171,21 @@ def study_critic(profile: str, out_dir, run: PPORun, seed: int = 0, progress=Fal
 def ppo_model_path(out_dir, seed: int) -> Path:
     """Where notebook 05 keeps PPO seed ``seed``: ``<out_dir>/models/ppo_seed<seed>.pt``."""
     return Path(out_dir).resolve() / "models" / f"ppo_seed{int(seed)}.pt"
+
+
+def read_drone_policy(model, critic) -> tuple[torch.nn.Module, dict, torch.nn.Module]:
+    """The drone policy's actor, its file's metadata (``"obs"``: the observation kind) and its
+    critic, read from the files
+    ``model`` (``ppo_model_path``) and ``critic`` (``critic_model_path``), for the benchmarks'
+    command lines. A missing file is a FileNotFoundError that names it and the notebook that
+    writes it."""
+    model, critic = Path(model), Path(critic)
+    if not model.is_file():
+        raise FileNotFoundError(f"no drone policy at {model} (run notebook 05 first)")
+    if not critic.is_file():
+        raise FileNotFoundError(f"no critic at {critic} (run notebook 06 first)")
+    actor, _, meta = load_q_network(model)
+    return actor, meta, load_q_network(critic, "critic file")[0]
 
 
 def final_scores(run: PPORun) -> dict:
