@@ -48,7 +48,6 @@ def _config(cell):
 
 def single(cell, seed: int) -> float:
     torch.set_num_threads(1)
-    dqn.F = F
     return run_rendezvous_dqn(_config(cell), seed)["final_mse"]
 
 
@@ -65,7 +64,7 @@ class _ScaledHuber:
 
 def perturbed(cell, seed: int) -> float:
     torch.set_num_threads(1)
-    dqn.F = _ScaledHuber()  # this worker's own module; ``single`` puts it back
+    dqn.F = _ScaledHuber()  # this worker process's own module, put back below
     try:
         return run_rendezvous_dqn(_config(cell), seed)["final_mse"]
     finally:

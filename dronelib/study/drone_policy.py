@@ -175,10 +175,9 @@ def ppo_model_path(out_dir, seed: int) -> Path:
 
 def read_drone_policy(model, critic) -> tuple[torch.nn.Module, dict, torch.nn.Module]:
     """The drone policy's actor, its file's metadata (``"obs"``: the observation kind) and its
-    critic, read from the files
-    ``model`` (``ppo_model_path``) and ``critic`` (``critic_model_path``), for the benchmarks'
-    command lines. A missing file is a FileNotFoundError that names it and the notebook that
-    writes it."""
+    fitted critic, read from ``model`` (``ppo_model_path``) and ``critic``
+    (``critic_model_path``), for the benchmarks' command lines. A missing file is a
+    FileNotFoundError that names it and the notebook that writes it."""
     model, critic = Path(model), Path(critic)
     if not model.is_file():
         raise FileNotFoundError(f"no drone policy at {model} (run notebook 05 first)")
