@@ -441,7 +441,10 @@ def study_config(profile: str, seed: int = 0) -> CurriculumConfig:
 def ppo_config(profile: str, seed: int = 0) -> PPOConfig:
     """The PPO run of notebook 05 (``learn.ppo``'s defaults, the study's drone learner) at the
     ``profile``'s sizes, seed ``seed``. A 20M-step run of these settings reached 0.82 of the
-    exact optimum, a 48M-step one 0.87 (one seed each, on 1000 held-out tasks)."""
+    exact optimum, a 48M-step one 0.87 (one seed each, on 1000 held-out tasks).
+
+    The smoke profile computes in float32: a CPU without bf16 units (CI's, this study's)
+    emulates bfloat16 products about 10x slower, and smoke numbers mean nothing."""
     size = sizes("05_curriculum", profile)
     return PPOConfig(
         seed=int(seed),
@@ -451,6 +454,7 @@ def ppo_config(profile: str, seed: int = 0) -> PPOConfig:
         num_steps=size.ppo_num_steps,
         minibatch_size=size.ppo_minibatch,
         threads=2 if profile == "full" else 1,
+        bf16=profile == "full",
     )
 
 
