@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
-import pytest
-import torch
+import os
+
+# Before torch loads, here and in every process the tests start (xdist's workers, the notebooks'
+# kernels and their pools): pytest runs 2 workers on the study's 2 cores, and a second thread
+# per process only spins against the other worker. A module-scoped fixture runs before the
+# function-scoped one below, so this default is what it gets.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import obs_size

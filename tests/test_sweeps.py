@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from concurrent.futures import Future
 
 import pytest
@@ -11,7 +12,7 @@ import pytest
 from dronelib.env.tabular import Rendezvous
 from dronelib.learn.dqn import DQNConfig, train
 from dronelib.learn.tasks import RendezvousTask
-from dronelib.study.sweeps import config_fields, run_sweep
+from dronelib.study.sweeps import config_fields, local_pool, run_sweep
 
 
 def power_or_crash(config: dict, seed: int) -> dict:
@@ -31,6 +32,13 @@ class Power:
 
 def power_of(config: Power, seed: int) -> dict:
     return {"value": seed**config.p, "hidden": config.dqn.hidden}
+
+
+def pid_or_die(config: dict, seed: int) -> dict:
+    """The worker's pid; ``die`` ends the worker process itself (a crash no traceback reports)."""
+    if config.get("die"):
+        os._exit(3)
+    return {"pid": os.getpid()}
 
 
 def tiny_dqn(config: DQNConfig, seed: int) -> dict:
@@ -59,6 +67,21 @@ def test_local_process_pool_reports_the_crash_and_finishes_the_rest():
     # A run the executor itself cannot ship (a lambda does not pickle) is reported too.
     (row,) = run_sweep([{"p": 1}], [0], lambda config, seed: {}, progress=False)
     assert row["status"] == "error" and "pickle" in row["error"]
+
+
+def test_the_local_pool_is_kept_between_sweeps_and_replaced_when_a_worker_dies():
+    first = run_sweep([{}], [0, 1, 2, 3], pid_or_die, progress=False)
+    pool = local_pool()
+    again = run_sweep([{}], [0, 1, 2, 3], pid_or_die, progress=False)
+    pids = {r["pid"] for r in first}
+    assert os.getpid() not in pids  # worker processes
+    assert {r["pid"] for r in again} <= pids and local_pool() is pool  # the same workers
+    # A dead worker breaks the pool: its run is reported, and the next sweep gets a fresh pool.
+    (dead,) = run_sweep([{"die": True}], [0], pid_or_die, progress=False)
+    assert dead["status"] == "error" and "BrokenProcessPool" in dead["error"]
+    after = run_sweep([{}], [0, 1], pid_or_die, progress=False)
+    assert all(r["status"] == "ok" for r in after) and not {r["pid"] for r in after} & pids
+    assert local_pool() is not pool
 
 
 def test_dataclass_configs_go_to_worker_processes_and_flatten_into_columns():

@@ -1,6 +1,8 @@
 """Run every (config, seed) pair of a sweep on any ``concurrent.futures.Executor``.
 
-Locally a process pool does it; on a cluster, pass ``distributed.Client(...).get_executor()``.
+Locally a process pool does it (``local_pool``: started once per process and kept, since a
+spawned worker spends seconds importing torch and a notebook runs several sweeps); on a
+cluster, pass ``distributed.Client(...).get_executor()``.
 Every pair gives one row of the result table, failures included: a run that raises is
 reported with status ``"error"`` and its traceback, and the others still finish.
 """
@@ -14,6 +16,7 @@ import sys
 import traceback
 from collections.abc import Callable, Mapping
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 
 from tqdm.auto import tqdm
 
@@ -22,6 +25,32 @@ def _limit_threads() -> None:
     # Runs before the worker imports torch, which reads it then: one thread per run, so
     # cpu_count runs in parallel do not oversubscribe the cores.
     os.environ["OMP_NUM_THREADS"] = "1"
+
+
+_local_pool: ProcessPoolExecutor | None = None
+
+
+def local_pool() -> ProcessPoolExecutor:
+    """This process's pool of ``os.cpu_count()`` spawned workers, each torch run on one thread:
+    made on first use, then kept for every later sweep (each worker imports torch and the study
+    once), and replaced when a dead worker has broken it. Python shuts it down at exit."""
+    global _local_pool
+    if _local_pool is None:
+        # spawn, not fork: a forked child of a process that already ran torch's OpenMP pool
+        # hangs in its first multi-threaded op (seen with torch 2.13 here).
+        _local_pool = ProcessPoolExecutor(
+            max_workers=os.cpu_count(),
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_limit_threads,
+        )
+    return _local_pool
+
+
+def _drop_local_pool() -> None:
+    global _local_pool
+    if _local_pool is not None:
+        _local_pool.shutdown(wait=False, cancel_futures=True)
+        _local_pool = None
 
 
 def _run_one(run_fn, config, seed, caller_pid: int) -> dict:
@@ -74,8 +103,9 @@ def run_sweep(
     (e.g. ``RendezvousConfig``); mappings work too. A row holds ``config_index``, the config's
     columns (``config_fields``), ``seed`` (the sweep's, over a config column of that name), the
     result's fields, ``status`` ("ok" / "error") and ``error`` (the traceback text, or None).
-    Without ``executor``, a process pool of ``os.cpu_count()`` spawned workers runs the sweep,
-    each torch run on one thread.
+    Without ``executor``, ``local_pool()`` runs the sweep: ``os.cpu_count()`` spawned workers,
+    each torch run on one thread. A run sees nothing of the runs a worker ran before it: each
+    run function seeds everything it draws from.
 
     ``cost`` (optional) estimates a config's run time, in any unit: the pairs are then submitted
     costliest first (ties in input order), so that no worker starts a long run while the others
@@ -87,20 +117,17 @@ def run_sweep(
         costs = [float(cost(c)) for c in configs]
         order.sort(key=lambda k: -costs[pairs[k][0]])  # sort is stable: ties keep input order
     own = executor is None
-    if own:
-        # spawn, not fork: a forked child of a process that already ran torch's OpenMP pool
-        # hangs in its first multi-threaded op (seen with torch 2.13 here).
-        executor = ProcessPoolExecutor(
-            max_workers=os.cpu_count(),
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_limit_threads,
-        )
+    pool = local_pool() if own else executor
+    try:
+        futures = {pool.submit(_run_one, run_fn, *pairs[k][1:], os.getpid()): k for k in order}
+    except BrokenProcessPool:  # a worker died in an earlier sweep: start a fresh pool once
+        if not own:
+            raise
+        _drop_local_pool()
+        pool = local_pool()
+        futures = {pool.submit(_run_one, run_fn, *pairs[k][1:], os.getpid()): k for k in order}
     outcomes: dict[int, dict] = {}
     try:
-        futures = {
-            executor.submit(_run_one, run_fn, pairs[k][1], pairs[k][2], os.getpid()): k
-            for k in order
-        }
         for future in tqdm(
             as_completed(futures), total=len(futures), disable=not progress, desc="sweep"
         ):
@@ -111,9 +138,15 @@ def run_sweep(
             else:  # the executor itself failed this run (pickling, a dead worker, ...)
                 text = "".join(traceback.format_exception(error))
                 outcomes[k] = {"status": "error", "error": text}
-    finally:
+                if own and isinstance(error, BrokenProcessPool):
+                    _drop_local_pool()
+    except BaseException:
+        # Interrupted (a notebook's stop button): the next sweep must not queue behind this one.
+        for future in futures:
+            future.cancel()
         if own:
-            executor.shutdown(wait=True, cancel_futures=True)
+            _drop_local_pool()
+        raise
     rows = []
     for k, (i, config, seed) in enumerate(pairs):
         rows.append({"config_index": i, **config_fields(config), "seed": seed, **outcomes[k]})
