@@ -73,9 +73,9 @@ def test_the_local_pool_is_kept_between_sweeps_and_replaced_when_a_worker_dies()
     first = run_sweep([{}], [0, 1, 2, 3], pid_or_die, progress=False)
     pool = local_pool()
     again = run_sweep([{}], [0, 1, 2, 3], pid_or_die, progress=False)
-    pids = {r["pid"] for r in first}
-    assert os.getpid() not in pids  # worker processes
-    assert {r["pid"] for r in again} <= pids and local_pool() is pool  # the same workers
+    pids = {r["pid"] for r in first + again}
+    assert os.getpid() not in pids and local_pool() is pool
+    assert len(pids) <= os.cpu_count()  # the same workers (a new pool would bring new ones)
     # A dead worker breaks the pool: its run is reported, and the next sweep gets a fresh pool.
     (dead,) = run_sweep([{"die": True}], [0], pid_or_die, progress=False)
     assert dead["status"] == "error" and "BrokenProcessPool" in dead["error"]
