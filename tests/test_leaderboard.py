@@ -121,6 +121,11 @@ def test_a_peer_is_read_back_on_its_hash_and_a_broken_record_stops_the_run(tmp_p
     assert not first["loaded"] and first["model"].is_file()
     again = lb.load_or_train_peer(peer, tmp_path)
     assert again["loaded"] and again["train_wall_s"] == first["train_wall_s"]
+    # SB3 trains whole rounds of its vector envs: the steps reported are the ones it took.
+    from stable_baselines3 import DQN
+
+    taken = DQN.load(first["model"]).num_timesteps
+    assert first["env_steps"] == again["env_steps"] == taken >= 300
     report = score(again["model"], SMALL, "relative", "dqn", first=10)
     assert 0 < report["n_tasks"] == 10
     other = lb.PeerConfig("sb3_dqn", SMALL, 512, peer.dqn_settings)
@@ -134,6 +139,11 @@ def test_a_peer_is_read_back_on_its_hash_and_a_broken_record_stops_the_run(tmp_p
     with pytest.raises(CorruptFileError, match="maskable_ppo"):
         lb.load_or_train_peer(peer, tmp_path)
     side.write_text(record)
+    saved = first["model"].read_bytes()
+    first["model"].write_bytes(b"not a zip")
+    with pytest.raises(CorruptFileError, match=f"{first['model']}.*num_timesteps"):
+        lb.load_or_train_peer(peer, tmp_path)
+    first["model"].write_bytes(saved)
     first["model"].rename(tmp_path / "elsewhere.zip")
     with pytest.raises(CorruptFileError, match="missing"):
         lb.load_or_train_peer(peer, tmp_path)

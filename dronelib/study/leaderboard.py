@@ -30,7 +30,9 @@ of them twice.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,7 +122,8 @@ class PeerConfig:
     suite: str
     """The suite whose map and constants it trains on (``benchmark.SUITES``)."""
     env_steps: int
-    """Training budget in env steps (the ``total_timesteps`` SB3 is given)."""
+    """Training budget in env steps (the ``total_timesteps`` SB3 is given). SB3 trains whole
+    rollouts, so a run may take more: ``load_or_train_peer`` reports the count it took."""
     dqn_settings: tuple = ()
     """For ``sb3_dqn``: C5's chosen settings as ``(name, value)`` pairs (``per.C5_SPACE``),
     applied to the study's 10x10 DQN (``per.d10_config``) and mapped onto SB3's arguments."""
@@ -191,8 +194,24 @@ def _train_peer(config: PeerConfig, path: Path) -> float:
     return wall_s
 
 
+def trained_env_steps(model: Path) -> int:
+    """The env steps an SB3 model saved at ``model`` trained on: its ``num_timesteps``, kept in
+    the archive's ``data`` member (SB3's save format), so no model is rebuilt to read it."""
+    try:
+        with zipfile.ZipFile(model) as archive:
+            steps = json.loads(archive.read("data"))["num_timesteps"]
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
+        what = f"its num_timesteps is unreadable ({error})"
+        raise CorruptFileError(model, "SB3 model", what) from error
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+        raise CorruptFileError(model, "SB3 model", f"its num_timesteps is {steps!r}")
+    return steps
+
+
 def load_or_train_peer(config: PeerConfig, models_dir) -> dict:
-    """``{"model", "train_wall_s", "loaded"}``: ``config``'s model (``<name>.zip``), read back
+    """``{"model", "train_wall_s", "env_steps", "loaded"}``: ``config``'s model (``<name>.zip``)
+    and the env steps it trained on (``trained_env_steps``: whole rollouts, so at least
+    ``config.env_steps``), read back
     when its record ``<name>.json`` holds this config's hash, else trained and saved
     (``learn.policy.load_or_train``: a record of another config is replaced with a warning; a
     broken one, one of another learner, or one whose model is missing stops the run, naming
@@ -212,10 +231,15 @@ def load_or_train_peer(config: PeerConfig, models_dir) -> dict:
         if not model.is_file():
             hint = "move the record away to train the peer again"
             raise CorruptFileError(side, what, f"the model it records, {model}, is missing", hint)
-        return {"model": model, "train_wall_s": float(wall_s)}
+        return {
+            "model": model,
+            "train_wall_s": float(wall_s),
+            "env_steps": trained_env_steps(model),
+        }
 
     def train():
-        return {"model": model, "train_wall_s": _train_peer(config, model)}
+        wall_s = _train_peer(config, model)
+        return {"model": model, "train_wall_s": wall_s, "env_steps": trained_env_steps(model)}
 
     def save(path, run):
         record = {
@@ -334,10 +358,12 @@ def leaderboard(
     first: int | None = None,
     seeds=(0, 1, 2),
     progress=None,
+    peer_envs: int = PeerConfig.n_envs,
 ) -> list[dict]:
     """Every row of one suite (module docstring), best first. ``study_models_dir`` holds the
     study's committed networks and tuning records; ``models_dir`` is where the bench and the
-    peers are kept; ``first`` scores only the suite's first tasks (the smoke profile);
+    peers are kept; ``peer_envs``: MaskablePPO's ``PeerConfig.n_envs``; ``first`` scores only
+    the suite's first tasks (the smoke profile);
     ``progress`` wraps the loop over learners (e.g. ``tqdm``)."""
     config = suite(suite_name).config
     c5 = _chosen(Path(study_models_dir) / "03_per_c5_tuning.json", "C5 tuning record")
@@ -351,9 +377,9 @@ def leaderboard(
         (
             "peer",
             algo,
-            PeerConfig(
-                algo, suite_name, peer_steps, tuple(c5.items()) if algo == "sb3_dqn" else ()
-            ),
+            PeerConfig(algo, suite_name, peer_steps, tuple(c5.items()))
+            if algo == "sb3_dqn"
+            else PeerConfig(algo, suite_name, peer_steps, n_envs=peer_envs),
         )
         for algo in PEERS
     ]
@@ -380,7 +406,7 @@ def leaderboard(
             trained = load_or_train_peer(what, models_dir)
             algo = "dqn" if what.algo == "sb3_dqn" else "maskable_ppo"
             report = _timed_score(trained["model"], suite_name, what.obs, algo, first=first)
-            wall, steps = trained["train_wall_s"], what.env_steps
+            wall, steps = trained["train_wall_s"], trained["env_steps"]
             rows.append(
                 _row(suite_name, what.label(), kind, [report], what.settings(), wall, steps)
             )

@@ -215,6 +215,9 @@ class BenchmarkSizes(Sizes):
     """Env steps each peer (SB3 DQN, MaskablePPO) trains on the 10x10 suite's map."""
     peer_steps_5x5: int
     """Env steps each peer trains on the 5x5 suite's map."""
+    peer_envs: int
+    """Envs MaskablePPO steps together (``leaderboard.PeerConfig.n_envs``); each rollout holds
+    sb3-contrib's 2048 steps of every env, however few env steps the run is given."""
     bench_steps: int
     """Gradient steps of the upper-bound bench's fit on each suite's map."""
     bench_train_tasks: int
@@ -382,6 +385,7 @@ PROFILES = {
             score_tasks=1000,
             peer_steps_10x10=200_000,
             peer_steps_5x5=100_000,
+            peer_envs=8,
             bench_steps=5_000,
             bench_train_tasks=2_000,
         ),
@@ -389,6 +393,7 @@ PROFILES = {
             score_tasks=40,
             peer_steps_10x10=600,
             peer_steps_5x5=600,
+            peer_envs=1,
             bench_steps=50,
             bench_train_tasks=50,
         ),
