@@ -117,15 +117,17 @@ def run_sweep(
         costs = [float(cost(c)) for c in configs]
         order.sort(key=lambda k: -costs[pairs[k][0]])  # sort is stable: ties keep input order
     own = executor is None
-    pool = local_pool() if own else executor
+
+    def submit_all(pool: Executor) -> dict:
+        return {pool.submit(_run_one, run_fn, *pairs[k][1:], os.getpid()): k for k in order}
+
     try:
-        futures = {pool.submit(_run_one, run_fn, *pairs[k][1:], os.getpid()): k for k in order}
+        futures = submit_all(local_pool() if own else executor)
     except BrokenProcessPool:  # a worker died in an earlier sweep: start a fresh pool once
         if not own:
             raise
         _drop_local_pool()
-        pool = local_pool()
-        futures = {pool.submit(_run_one, run_fn, *pairs[k][1:], os.getpid()): k for k in order}
+        futures = submit_all(local_pool())
     outcomes: dict[int, dict] = {}
     try:
         for future in tqdm(
