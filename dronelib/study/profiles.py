@@ -449,7 +449,8 @@ def ppo_config(profile: str, seed: int = 0) -> PPOConfig:
     exact optimum, a 48M-step one 0.87 (one seed each, on 1000 held-out tasks).
 
     The smoke profile computes in float32: a CPU without bf16 units (CI's, this study's)
-    emulates bfloat16 products about 10x slower, and smoke numbers mean nothing."""
+    emulates bfloat16 products many times slower (docs/performance.md), and smoke numbers
+    mean nothing."""
     size = sizes("05_curriculum", profile)
     return PPOConfig(
         seed=int(seed),
