@@ -5,7 +5,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import signal
+import subprocess
+import sys
+import time
 from concurrent.futures import Future
+from pathlib import Path
 
 import pytest
 
@@ -39,6 +44,51 @@ def pid_or_die(config: dict, seed: int) -> dict:
     if config.get("die"):
         os._exit(3)
     return {"pid": os.getpid()}
+
+
+def sleep_for(config: dict, seed: int) -> dict:
+    time.sleep(config["s"])
+    return {}
+
+
+# A sweep in its own process group, then what Jupyter does: SIGINT to the whole group, once
+# while the pool is idle (a kernel shut down) and once while a run is going (an interrupt).
+_SIGNALLED_SWEEP = """
+import signal, sys, time
+from dronelib.study.sweeps import run_sweep
+from tests.test_sweeps import sleep_for
+run_sweep([{"s": 0}], [0, 1], sleep_for, progress=False)
+print("idle", flush=True)
+signal.signal(signal.SIGINT, lambda *_: print("parent interrupted", flush=True))
+time.sleep(3)
+signal.signal(signal.SIGINT, signal.default_int_handler)
+print("running", flush=True)
+try:
+    run_sweep([{"s": 60}], [0, 1], sleep_for, progress=False)
+except KeyboardInterrupt:
+    print("sweep interrupted", flush=True)
+"""
+
+
+def test_idle_workers_ignore_a_group_sigint_and_a_running_sweep_stops_on_one():
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SIGNALLED_SWEEP],
+        cwd=Path(__file__).parent.parent,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    assert proc.stdout.readline().strip() == "idle"
+    os.killpg(proc.pid, signal.SIGINT)
+    assert proc.stdout.readline().strip() == "parent interrupted"
+    assert proc.stdout.readline().strip() == "running"
+    time.sleep(2)  # both runs have started
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert "sweep interrupted" in out
+    # The idle workers said nothing; the running ones were stopped (their tracebacks name it).
+    assert err.count("Traceback") <= 2 and "call_queue.get" not in err
 
 
 def tiny_dqn(config: DQNConfig, seed: int) -> dict:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import os
+import signal
 import sys
 import traceback
 from collections.abc import Callable, Mapping
@@ -21,10 +22,14 @@ from concurrent.futures.process import BrokenProcessPool
 from tqdm.auto import tqdm
 
 
-def _limit_threads() -> None:
+def _start_worker() -> None:
     # Runs before the worker imports torch, which reads it then: one thread per run, so
     # cpu_count runs in parallel do not oversubscribe the cores.
     os.environ["OMP_NUM_THREADS"] = "1"
+    # A kept pool outlives its sweeps: when Jupyter shuts a kernel down, it sends SIGINT to the
+    # kernel's process group, idle workers included, and each would print a KeyboardInterrupt
+    # traceback. Idle, a worker ignores it; during a run (``_run_one``) it stops the run.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 _local_pool: ProcessPoolExecutor | None = None
@@ -41,7 +46,7 @@ def local_pool() -> ProcessPoolExecutor:
         _local_pool = ProcessPoolExecutor(
             max_workers=os.cpu_count(),
             mp_context=multiprocessing.get_context("spawn"),
-            initializer=_limit_threads,
+            initializer=_start_worker,
         )
     return _local_pool
 
@@ -56,13 +61,19 @@ def _drop_local_pool() -> None:
 def _run_one(run_fn, config, seed, caller_pid: int) -> dict:
     """Worker side: run one pair; exceptions come back as a traceback, never as a raise."""
     torch = sys.modules.get("torch")
-    if torch is not None and os.getpid() != caller_pid:
+    in_worker = os.getpid() != caller_pid
+    if torch is not None and in_worker:
         # In the caller's own process (thread-based executors) the thread count is its call.
         torch.set_num_threads(1)
+    if in_worker:  # an interrupt stops the run (the pool breaks; the next sweep makes another)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         result = run_fn(config, seed)
     except Exception:
         return {"status": "error", "error": traceback.format_exc()}
+    finally:
+        if in_worker:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
     if result is None:
         result = {}
     elif not isinstance(result, Mapping):
