@@ -26,7 +26,7 @@ import dataclasses
 import os
 import time
 
-from dronelib.study.drone_policy import bench_cost, run_bench
+from dronelib.study.drone_policy import BenchRun, bench_cost, run_bench
 from dronelib.study.profiles import bench_configs
 from dronelib.study.rendezvous import (
     grid_search_configs,
@@ -80,14 +80,17 @@ def main() -> None:
         )
     else:
         configs = [
-            dataclasses.replace(
-                c,
-                gradient_steps=max(1, round(c.gradient_steps * args.scale)),
-                eval_every=max(1, round(c.eval_every * args.scale)),
+            BenchRun(  # no models folder: every fit runs
+                dataclasses.replace(
+                    c,
+                    gradient_steps=max(1, round(c.gradient_steps * args.scale)),
+                    eval_every=max(1, round(c.eval_every * args.scale)),
+                )
             )
             for c in bench_configs("full")
         ]
-        names = [f"{c.loss}, {c.states}, {c.gradient_steps} steps" for c in configs]
+        benches = [r.bench for r in configs]
+        names = [f"{b.loss}, {b.states}, {b.gradient_steps} steps" for b in benches]
         compare(
             configs,
             run_bench,

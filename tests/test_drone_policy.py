@@ -20,7 +20,10 @@ from dronelib.learn.dqn import QNetwork
 from dronelib.solve.exact import task_values
 from dronelib.solve.single_drone import SingleDroneModel
 from dronelib.study.drone_policy import (
+    BenchRun,
     bench_cost,
+    bench_path,
+    bench_runs,
     bench_table,
     critic_model_path,
     final_scores,
@@ -103,24 +106,38 @@ def test_policy_report_agrees_with_the_exact_scorer_and_its_own_definitions():
     assert report["diagnostics"]["regret_mean"] == pytest.approx(report["regret_mean"])
 
 
-def test_seed_summary_and_the_bench_table():
+def test_seed_summary_and_the_bench_table(tmp_path):
     assert seed_summary([1.0, 1.0])["ci95"] == [1.0, 1.0]
     config = BenchConfig(train_tasks=5, eval_tasks=5, gradient_steps=4, batch_size=8, eval_every=2)
-    rows = run_sweep([config], [0, 1], run_bench, progress=False)
+    sweep = [BenchRun(config, str(tmp_path))]
+    rows = run_sweep(sweep, [0, 1], run_bench, progress=False)
     assert all(r["status"] == "ok" for r in rows), rows[0]["error"]
     (line,) = bench_table(rows)
-    assert line["gradient_steps"] == 4 and line["seeds"] == [0, 1]
+    assert line["gradient_steps"] == 4 and line["seeds"] == [0, 1] and not line["loaded"]
     finals = [r["final"]["ratio_to_optimum"] for r in rows]
     assert line["ratio_to_optimum"]["mean"] == pytest.approx(np.mean(finals))
+    # Each fit is kept with its log, and read back as it was.
+    for seed in (0, 1):
+        assert bench_path(tmp_path, dataclasses.replace(config, seed=seed)).exists()
+    again = run_sweep(sweep, [0, 1], run_bench, progress=False)
+    assert all(r["loaded"] for r in again)
+    assert [r["log"] for r in again] == [r["log"] for r in rows]
+    assert bench_table(again)[0]["loaded"]
+    # Without a folder nothing is kept: the same fit again.
+    (fresh,) = run_sweep([BenchRun(config)], [0], run_bench, progress=False)
+    ratios = lambda log: [row["ratio_to_optimum"] for row in log]  # noqa: E731 (wall_s differs)
+    assert not fresh["loaded"] and ratios(fresh["log"]) == ratios(rows[0]["log"])
 
 
 def test_bench_configs_of_each_profile_include_the_long_classification_fit():
     for profile in ("smoke", "full"):
-        configs = bench_configs(profile)
-        longest = max(configs, key=lambda c: c.gradient_steps)
-        assert longest.loss == "classification"
+        runs = bench_runs(profile, "out")
+        configs = [r.bench for r in runs]
+        assert configs == bench_configs(profile)
+        longest = max(runs, key=lambda r: r.bench.gradient_steps)
+        assert longest.bench.loss == "classification"
         # The sweep starts it first (run_sweep's cost), so it runs beside the short fits.
-        assert max(configs, key=bench_cost) is longest
+        assert max(runs, key=bench_cost) is longest
         assert {c.loss for c in configs} == {"regression", "advantage", "classification"}
 
 

@@ -12,6 +12,9 @@ Every PPO log row carries the exact scores of ``dronelib.learn.diagnostics.exact
 fixed random tasks: its ratio to the optimum, mean per-task regret, normalized score against the
 uniformly random policy, exact success probability, and the regret diagnostics of
 ``dronelib.solve.analysis.regret_report`` (by phase, task kind and failure mode).
+
+``run_bench`` fits one upper-bound bench config (``learn.bench``) in a sweep; ``bench_runs``
+keeps notebook 05's fits, with their logs, under ``models/`` by the same rule as the networks.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ from dronelib.learn.policy import (
 from dronelib.learn.ppo import PPOConfig, train_ppo
 from dronelib.solve.analysis import regret_report, score_summary
 from dronelib.solve.single_drone import SingleDroneModel
-from dronelib.study.profiles import critic_config, ppo_config, sizes
+from dronelib.study.profiles import bench_configs, critic_config, ppo_config, sizes
 
 FORMAT = "dronelib.ppo/1"
 CRITIC_FORMAT = "dronelib.critic/1"
@@ -244,41 +247,113 @@ def _bench_targets(train_tasks: int, eval_tasks: int, seed: int) -> BenchTargets
     return exact_targets(BenchConfig(train_tasks=train_tasks, eval_tasks=eval_tasks, seed=seed))
 
 
-def run_bench(config: BenchConfig, seed: int) -> dict:
-    """One upper-bound bench fit for ``dronelib.study.sweeps.run_sweep``: ``config`` with seed
-    ``seed``. Returns its ``log`` (exact scores along the fit) and ``wall_s`` (fitting only).
-    A process solves the exact targets of one (train_tasks, eval_tasks, seed) once."""
-    config = dataclasses.replace(config, seed=int(seed))
-    targets = _bench_targets(config.train_tasks, config.eval_tasks, config.seed)
-    result = fit_exact(config, targets=targets)
-    return {"log": result.log, "wall_s": result.wall_s, "final": result.log[-1]}
+def load_or_fit_bench(
+    config: BenchConfig,
+    path,
+    delivery: DeliveryConfig | None = None,
+    targets=None,
+    keys: tuple[str, ...] = ("train_wall_s",),
+) -> dict:
+    """``{"network", "log", "train_wall_s", "loaded"}``: the upper-bound bench fit of ``config``
+    on ``delivery`` (the study's map by default), read from ``path`` when the file holds that
+    very fit (``network_hash`` of the two), else fitted and saved there with its log
+    (``learn.policy.load_or_train``). ``targets``: a callable giving the fit's
+    ``exact_targets``, called only when it fits. ``keys``: the metadata a reader needs (``log``
+    where the fit's curve is drawn). A file of another learner stops the run, naming it."""
+    given, delivery = delivery, DeliveryConfig() if delivery is None else delivery
+
+    def fit():
+        result = fit_exact(config, given, targets=None if targets is None else targets())
+        return {"network": result.network, "log": result.log, "train_wall_s": result.wall_s}
+
+    def save(path, fitted):
+        save_q_network(
+            path,
+            fitted["network"],
+            delivery,
+            config,
+            obs=config.obs,
+            learner="bench",
+            train_wall_s=fitted["train_wall_s"],
+            log=fitted["log"],
+        )
+
+    def read(network, meta):
+        return {"network": network, "log": meta.get("log"), "train_wall_s": meta["train_wall_s"]}
+
+    wanted, what = network_hash(config, delivery), "bench network file"
+    fitted, loaded = load_or_train(path, wanted, "bench", what, fit, save, read, keys)
+    return {**fitted, "loaded": loaded}
 
 
-def bench_cost(config: BenchConfig) -> float:
-    """Estimated fitting time of ``config`` (arbitrary units: gradient steps x batch size), for
+@dataclass(frozen=True)
+class BenchRun:
+    """One upper-bound bench fit of a sweep (``run_bench``): its config, and the folder that
+    keeps its network and log (``bench_path``), or None to fit it every time."""
+
+    bench: BenchConfig
+    models_dir: str | None = None
+
+
+def bench_path(models_dir, config: BenchConfig) -> Path:
+    """Where notebook 05 keeps the bench fit ``config``:
+    ``<models_dir>/05_bench_<loss>_<states>_<gradient steps>_seed<seed>.pt``."""
+    name = f"05_bench_{config.loss}_{config.states}_{config.gradient_steps}_seed{config.seed}.pt"
+    return Path(models_dir) / name
+
+
+def bench_runs(profile: str, out_dir) -> list[BenchRun]:
+    """Notebook 05's bench sweep (``profiles.bench_configs``), kept under ``out_dir/models``."""
+    models_dir = str(Path(out_dir).resolve() / "models")
+    return [BenchRun(config, models_dir) for config in bench_configs(profile)]
+
+
+def run_bench(run: BenchRun, seed: int) -> dict:
+    """One upper-bound bench fit for ``dronelib.study.sweeps.run_sweep``: ``run.bench`` with
+    seed ``seed``, read back from ``run.models_dir`` when it holds that fit. Returns its ``log``
+    (exact scores along the fit), ``wall_s`` (fitting only, of the run that made it) and
+    ``loaded``. A process solves the exact targets of one (train_tasks, eval_tasks, seed) once."""
+    config = dataclasses.replace(run.bench, seed=int(seed))
+
+    def targets():
+        return _bench_targets(config.train_tasks, config.eval_tasks, config.seed)
+
+    if run.models_dir is None:
+        result = fit_exact(config, targets=targets())
+        log, wall_s, loaded = result.log, result.wall_s, False
+    else:
+        path = bench_path(run.models_dir, config)
+        fitted = load_or_fit_bench(config, path, targets=targets, keys=("train_wall_s", "log"))
+        log, wall_s, loaded = fitted["log"], fitted["train_wall_s"], fitted["loaded"]
+    return {"log": log, "wall_s": wall_s, "final": log[-1], "loaded": loaded}
+
+
+def bench_cost(run: BenchRun) -> float:
+    """Estimated fitting time of ``run`` (arbitrary units: gradient steps x batch size), for
     ``run_sweep(..., cost=bench_cost)``: the bench's long fit then starts first and runs beside
     the short ones instead of alone after them."""
-    return float(config.gradient_steps * config.batch_size)
+    return float(run.bench.gradient_steps * run.bench.batch_size)
 
 
 def bench_table(rows: list[dict]) -> list[dict]:
     """One line per bench config of ``run_sweep(configs, seeds, run_bench)`` rows: the loss,
     the states, gradient steps, and over seeds the final exact ratio and regret (mean and 95%
-    interval) and the mean fitting wall time."""
+    interval), the mean fitting wall time, and whether every fit was read back from its file."""
     table = []
     for index in sorted({r["config_index"] for r in rows}):
         group = [r for r in rows if r["config_index"] == index]
         first = group[0]
         table.append(
             {
-                "loss": first["loss"],
-                "states": first["states"],
-                "hidden": list(first["hidden"]),
+                "loss": first["bench.loss"],
+                "states": first["bench.states"],
+                "hidden": list(first["bench.hidden"]),
                 "gradient_steps": int(first["final"]["gradient_steps"]),
                 "ratio_to_optimum": seed_summary([r["final"]["ratio_to_optimum"] for r in group]),
                 "regret_mean": seed_summary([r["final"]["regret_mean"] for r in group]),
                 "wall_s": float(np.mean([r["wall_s"] for r in group])),
                 "seeds": [int(r["seed"]) for r in group],
+                "loaded": all(bool(r.get("loaded")) for r in group),
             }
         )
     return table

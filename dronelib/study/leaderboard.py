@@ -43,14 +43,10 @@ from dronelib.benchmark.heuristics import HEURISTICS, shortest_path_policy
 from dronelib.common.checks import check_choice, check_int
 from dronelib.common.io import CorruptFileError, load_torch, read_json, write_json_atomically
 from dronelib.common.stats import mean_ci95
-from dronelib.learn.bench import BenchConfig, fit_exact
-from dronelib.learn.policy import (
-    config_hash,
-    load_or_train,
-    network_hash,
-    save_q_network,
-)
+from dronelib.learn.bench import BenchConfig
+from dronelib.learn.policy import config_hash, load_or_train
 from dronelib.study.curriculum import ARMS, run_name
+from dronelib.study.drone_policy import load_or_fit_bench as fit_bench
 from dronelib.study.per import d10_config, model_name
 from dronelib.study.sb3_anchor import sb3_dqn_kwargs
 from dronelib.study.tuning import check_record
@@ -260,29 +256,11 @@ def load_or_train_peer(config: PeerConfig, models_dir) -> dict:
 
 # ------------------------------------------------------------------------------ bench
 def load_or_fit_bench(config: BenchConfig, suite_name: str, models_dir) -> dict:
-    """``{"network", "train_wall_s", "loaded"}``: the upper-bound bench of ``config`` on the
-    suite's map, read from ``models_dir/08_bench_<suite>_seed<s>.pt`` when its hash matches,
-    else fitted and saved there (``learn.policy.load_or_train``). A file of another learner
-    stops the run, naming it."""
-    delivery = suite(suite_name).config
+    """``{"network", "train_wall_s", "loaded", ...}``: the upper-bound bench of ``config`` on
+    the suite's map, kept in ``models_dir/08_bench_<suite>_seed<s>.pt``
+    (``drone_policy.load_or_fit_bench``). A file of another learner stops the run, naming it."""
     path = Path(models_dir) / f"08_bench_{suite_name}_seed{config.seed}.pt"
-
-    def fit():
-        result = fit_exact(config, delivery)
-        return {"network": result.network, "train_wall_s": result.wall_s}
-
-    def save(path, fitted):
-        network, wall_s = fitted["network"], fitted["train_wall_s"]
-        save_q_network(
-            path, network, delivery, config, obs=config.obs, learner="bench", train_wall_s=wall_s
-        )
-
-    def read(network, meta):
-        return {"network": network, "train_wall_s": meta["train_wall_s"]}
-
-    wanted, what = network_hash(config, delivery), "bench network file"
-    bench, loaded = load_or_train(path, wanted, "bench", what, fit, save, read, ("train_wall_s",))
-    return {**bench, "loaded": loaded}
+    return fit_bench(config, path, suite(suite_name).config)
 
 
 # -------------------------------------------------------------------------------- rows
