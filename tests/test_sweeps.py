@@ -47,6 +47,8 @@ def pid_or_die(config: dict, seed: int) -> dict:
 
 
 def sleep_for(config: dict, seed: int) -> dict:
+    if config["s"]:
+        print("started", flush=True)  # a worker shares its parent's stdout
     time.sleep(config["s"])
     return {}
 
@@ -58,9 +60,13 @@ import signal, sys, time
 from dronelib.study.sweeps import run_sweep
 from tests.test_sweeps import sleep_for
 run_sweep([{"s": 0}], [0, 1], sleep_for, progress=False)
+interrupted = []
+signal.signal(signal.SIGINT, lambda *_: interrupted.append(print("parent interrupted", flush=True)))
 print("idle", flush=True)
-signal.signal(signal.SIGINT, lambda *_: print("parent interrupted", flush=True))
-time.sleep(3)
+for _ in range(300):
+    if interrupted:
+        break
+    time.sleep(0.1)
 signal.signal(signal.SIGINT, signal.default_int_handler)
 print("running", flush=True)
 try:
@@ -83,7 +89,7 @@ def test_idle_workers_ignore_a_group_sigint_and_a_running_sweep_stops_on_one():
     os.killpg(proc.pid, signal.SIGINT)
     assert proc.stdout.readline().strip() == "parent interrupted"
     assert proc.stdout.readline().strip() == "running"
-    time.sleep(2)  # both runs have started
+    assert [proc.stdout.readline().strip() for _ in range(2)] == ["started"] * 2
     os.killpg(proc.pid, signal.SIGINT)
     out, err = proc.communicate(timeout=30)
     assert "sweep interrupted" in out
