@@ -117,5 +117,9 @@ def test_the_committed_docs_index_every_page_and_stay_small():
     assert {Path(p).stem for p in pages} <= stems
     assert sum(p.stat().st_size for p in docs.rglob("*") if p.is_file()) < 20e6
     readme = (REPO_ROOT / "README.md").read_text(encoding="utf-8")
-    for target in re.findall(r"\]\((docs/[^)]+)\)", readme):
+    targets = re.findall(r"\]\((docs/[^)]+)\)", readme)
+    for target in targets:
         assert (REPO_ROOT / target).is_file(), f"README links {target}, which is missing"
+    # Once every notebook has its page, the README links each one.
+    if {Path(p).stem for p in pages} == stems:
+        assert {f"docs/{stem}.html" for stem in stems} <= set(targets)
