@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from dronelib.learn.replay import PrioritizedReplayBuffer, ReplayBuffer
+from dronelib.learn.replay import PrioritizedReplayBuffer, PrioritizedStack, ReplayBuffer
 
 OBS_SHAPE = (3,)
 
@@ -423,3 +423,37 @@ def test_an_env_steps_batches_drawn_at_once_are_the_draws_one_at_a_time(batch_si
         drawn = at_once.generator.integers(0, len(at_once), (3, batch_size))
         for k in range(3):
             np.testing.assert_array_equal(drawn[k], one_by_one.draw(batch_size)["indices"])
+
+
+def test_a_prioritized_stack_draws_and_updates_as_each_buffer_on_its_own():
+    kinds = [
+        dict(alpha=a, beta0=b, seed=s) for a, b, s in ((0.0, 0.4, 1), (0.6, 0.4, 2), (1.0, 0.5, 3))
+    ]
+    alone = [per(64, beta_steps=7, **k) for k in kinds]
+    together = [per(64, beta_steps=7, **k) for k in kinds]
+    for a, t in zip(alone, together, strict=True):
+        a.add_batch(**transitions(0, 40))
+        t.add_batch(**transitions(0, 40))
+    stack = PrioritizedStack(together)
+    rng = np.random.default_rng(0)
+    for _ in range(12):  # past beta_steps: the schedule reaches 1 (a power numpy special-cases)
+        drawn = stack.draw(16)
+        want = [b.draw(16) for b in alone]
+        np.testing.assert_array_equal(drawn["indices"], np.stack([w["indices"] for w in want]))
+        np.testing.assert_array_equal(drawn["weights"], np.stack([w["weights"] for w in want]))
+        assert drawn["weights"].dtype == np.float32
+        td = rng.normal(size=(3, 16)).astype(np.float32)
+        stack.update_priorities(drawn["indices"], td)
+        for b, i, e in zip(alone, drawn["indices"], td, strict=True):
+            b.update_priorities(i, e)
+        for a, t in zip(alone, together, strict=True):
+            np.testing.assert_array_equal(a.tree.get(np.arange(64)), t.tree.get(np.arange(64)))
+            assert a.beta == t.beta
+    # Each buffer still works on its own, on the stack's trees.
+    np.testing.assert_array_equal(together[1].draw(5)["indices"], alone[1].draw(5)["indices"])
+    with pytest.raises(ValueError, match="td_errors"):
+        stack.update_priorities(drawn["indices"], np.full((3, 16), np.inf))
+    with pytest.raises(ValueError, match="written slots"):
+        stack.update_priorities(np.full((3, 1), 50), np.ones((3, 1)))
+    with pytest.raises(ValueError, match="buffers"):
+        PrioritizedStack([uniform(64)])

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from dronelib.learn.sumtree import SumTree
+from dronelib.learn.sumtree import SumTree, SumTreeStack
 
 
 def reference_find(leaves: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -271,3 +271,59 @@ def test_bad_inputs_name_the_field():
         tree.stratified_sample(0, np.random.default_rng(0))
     # A rejected call changes nothing.
     assert tree.total == 1.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 300), st.integers(1, 5), st.integers(1, 40), st.integers(0, 2**32 - 1))
+def test_a_stack_of_trees_is_each_tree_on_its_own_bit_for_bit(capacity, n_trees, batch, seed):
+    rng = np.random.default_rng(seed)
+    alone = [SumTree(capacity) for _ in range(n_trees)]
+    stacked = [SumTree(capacity) for _ in range(n_trees)]
+    for a, s in zip(alone, stacked, strict=True):
+        first = rng.integers(0, capacity, size=capacity)
+        values = rng.random(capacity) * 3 + 0.01
+        a.set(first, values)
+        s.set(first, values)
+    stack = SumTreeStack(stacked)  # the trees' priorities carry over
+    seeds = rng.integers(0, 2**32, size=n_trees)
+    rngs_alone = [np.random.default_rng(s) for s in seeds]
+    rngs_stack = [np.random.default_rng(s) for s in seeds]
+    for _ in range(4):
+        drawn = stack.stratified_sample(batch, rngs_stack)
+        want = np.stack(
+            [t.stratified_sample(batch, r) for t, r in zip(alone, rngs_alone, strict=True)]
+        )
+        np.testing.assert_array_equal(drawn, want)
+        np.testing.assert_array_equal(
+            stack.get(drawn), np.stack([t.get(d) for t, d in zip(alone, want, strict=True)])
+        )
+        # Repeats within a row (the last write wins), and writes of zero.
+        idx = rng.integers(0, capacity, size=(n_trees, batch))
+        new = rng.random((n_trees, batch)) * rng.choice([0.0, 1e-6, 5.0], size=(n_trees, batch))
+        stack.set(idx, new)
+        for t, i, p in zip(alone, idx, new, strict=True):
+            t.set(i, p)
+        for t, s in zip(alone, stacked, strict=True):  # the heaps, sums and maxima alike
+            np.testing.assert_array_equal(s.get(np.arange(capacity)), t.get(np.arange(capacity)))
+            assert (s.total, s.max_priority) == (t.total, t.max_priority)
+        np.testing.assert_array_equal(stack.totals, [t.total for t in alone])
+        if min(t.total for t in alone) == 0:
+            break
+
+
+def test_a_stack_of_trees_refuses_bad_input_by_name():
+    with pytest.raises(ValueError, match="capacity"):
+        SumTreeStack([SumTree(4), SumTree(5)])
+    with pytest.raises(ValueError, match="trees"):
+        SumTreeStack([])
+    stack = SumTreeStack([SumTree(4), SumTree(4)])
+    with pytest.raises(ValueError, match="indices"):
+        stack.set(np.zeros((3, 2), np.int64), np.ones((3, 2)))
+    with pytest.raises(ValueError, match="indices"):
+        stack.get(np.full((2, 1), 4))
+    with pytest.raises(ValueError, match="priorities"):
+        stack.set(np.zeros((2, 1), np.int64), np.full((2, 1), np.nan))
+    with pytest.raises(ValueError, match="total"):
+        stack.stratified_sample(3, [np.random.default_rng(0)] * 2)
+    with pytest.raises(ValueError, match="rngs"):
+        stack.stratified_sample(3, [np.random.default_rng(0)])

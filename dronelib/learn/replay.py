@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from dronelib.common.checks import check_indices, check_int
-from dronelib.learn.sumtree import SumTree
+from dronelib.learn.sumtree import SumTree, SumTreeStack
 
 _FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "next_mask")
 
@@ -502,3 +502,60 @@ class PrioritizedReplayBuffer(ReplayBuffer):
             {"capacity": self._capacity, "priorities": checked["priorities"]}
         )
         self._n_samples = checked["n_samples"]
+
+
+class PrioritizedStack:
+    """Prioritized buffers of one capacity that draw and update together (``learn.stacked``'s
+    lockstep runs): their sum trees become one ``SumTreeStack``, so a round's draws and
+    priority updates for all of them are one numpy expression per tree level.
+
+    Each buffer draws from its own generator and advances its own beta schedule, so row g of
+    ``draw`` and ``update_priorities`` is exactly ``buffers[g].draw`` and
+    ``buffers[g].update_priorities``; each buffer still works on its own too.
+    """
+
+    def __init__(self, buffers: list[PrioritizedReplayBuffer]):
+        buffers = list(buffers)
+        if not buffers or not all(isinstance(b, PrioritizedReplayBuffer) for b in buffers):
+            raise ValueError("buffers must be a non-empty list of PrioritizedReplayBuffer")
+        self._buffers = buffers
+        self._trees = SumTreeStack([b.tree for b in buffers])
+        self._alpha = np.array([b.alpha for b in buffers])
+        self._eps = np.array([b._eps for b in buffers])[:, None]
+
+    def draw(self, batch_size: int) -> dict:
+        """(G, batch_size) ``indices`` and float32 ``weights``: row g is what
+        ``buffers[g].draw(batch_size)`` returns."""
+        for b in self._buffers:
+            b._check_sample(batch_size)
+        betas = np.array([b.beta for b in self._buffers])
+        indices = self._trees.stratified_sample(batch_size, [b._rng for b in self._buffers])
+        p = self._trees.get(indices)
+        weights = _power_by_row(p / p.min(axis=1, keepdims=True), -betas)
+        for b in self._buffers:
+            b._n_samples += 1
+        return {"indices": indices, "weights": weights.astype(np.float32)}
+
+    def update_priorities(self, indices, td_errors) -> None:
+        """Row g: ``buffers[g].update_priorities(indices[g], td_errors[g])``."""
+        idx = self._trees._check_indices(indices)
+        sizes = np.array([len(b) for b in self._buffers])
+        if idx.size and np.any(idx.max(axis=1) >= sizes):
+            raise ValueError("indices must be written slots of each buffer")
+        td = np.asarray(td_errors, dtype=np.float64)
+        if td.shape != idx.shape:
+            raise ValueError(f"td_errors must have shape {idx.shape}, got {td.shape}")
+        if not np.all(np.isfinite(td)):
+            raise ValueError("td_errors must be finite")
+        self._trees.set(idx, _power_by_row(np.abs(td) + self._eps, self._alpha))
+
+
+def _power_by_row(base: np.ndarray, exponents: np.ndarray) -> np.ndarray:
+    """``base[g] ** exponents[g]`` with each distinct exponent applied as a scalar, as a single
+    buffer applies its own (numpy computes some scalar powers, such as ``** -1``, by other
+    means than an array of exponents)."""
+    out = np.empty_like(base)
+    for e in np.unique(exponents):
+        rows = exponents == e
+        out[rows] = base[rows] ** float(e)
+    return out

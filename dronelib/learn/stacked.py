@@ -57,6 +57,7 @@ from tqdm.auto import tqdm
 
 from dronelib.common.checks import check_type
 from dronelib.learn.dqn import DQNConfig, QNetwork, RunData, TrainResult, deterministic, td_target
+from dronelib.learn.replay import PrioritizedStack
 
 SHARED = ("hidden", "num_envs", "total_env_steps", "device")
 """The ``DQNConfig`` fields every run of a stack must share (the module docstring says why)."""
@@ -155,6 +156,7 @@ class _Group:
         # buffer in its own slice: a round gathers every run's batch with one take per field.
         # Runs that relabel sampled batches (a task of their own per batch) sample one by one.
         self.flat = None
+        self.per_groups: list = []
         if not any(m.relabels for m in members):
             buffers = [m.replay for m in members]
             depth = max(b.capacity for b in buffers)
@@ -166,6 +168,15 @@ class _Group:
                 buffer.adopt_storage({f: a[g, : buffer.capacity] for f, a in store.items()})
             self.flat = {f: a.reshape(-1, *a.shape[2:]) for f, a in store.items()}
             self.first_slot = np.arange(len(buffers))[:, None] * depth
+            # Prioritized runs of one capacity and batch size draw and update their priorities
+            # together: one sum-tree expression per level for all of them, not one per run.
+            groups: dict[tuple[int, int], list[int]] = {}
+            for g in self.prioritized_rows:
+                groups.setdefault((buffers[g].capacity, self.sizes[g]), []).append(g)
+            self.per_groups = [
+                (np.array(rows), size, PrioritizedStack([buffers[g] for g in rows]))
+                for (_, size), rows in groups.items()
+            ]
         # Where the task lists its observations (the rendezvous's 625), the targets' Q-values
         # of all of them, refreshed at each target update, stand in for the target forward.
         self.table = None
@@ -206,16 +217,15 @@ class _Group:
         """Every run's training batch of round ``k``, padded to ``width``, as (G, width, ...)
         tensors, and the prioritized runs' draws (their indices, for the priorities)."""
         width = self.width
-        draws = [None] * len(self.members)
         if self.flat is not None:
             indices = self.drawn[k]
-            weights = self.ones
-            for g in self.prioritized_rows:
-                draws[g] = d = self.members[g].replay.draw(self.sizes[g])
-                if weights is self.ones:
-                    weights = self.ones.copy()
-                indices[g, : self.sizes[g]] = d["indices"]
-                weights[g, : self.sizes[g]] = d["weights"]
+            weights = self.ones.copy() if self.per_groups else self.ones
+            draws = []  # per group of prioritized runs: its drawn (rows, batch) indices
+            for rows, size, stack in self.per_groups:
+                d = stack.draw(size)
+                indices[rows, :size] = d["indices"]
+                weights[rows, :size] = d["weights"]
+                draws.append(d["indices"])
             arrays = {k: self.flat[k].take(indices + self.first_slot, axis=0) for k in _BATCH_KEYS}
         else:
             draws = [m.sample() for m in self.members]
@@ -279,12 +289,18 @@ class _Group:
             for g in grads:
                 g.mul_(coef.view(-1, *[1] * (g.dim() - 1)))
         self.optimizer.step()
-        td = (y - q).detach().abs().cpu().numpy() if self.prioritized else None
+        if self.prioritized:
+            td = (y - q).detach().abs().cpu().numpy()
+            if self.flat is not None:
+                for (rows, size, stack), drawn in zip(self.per_groups, draws, strict=True):
+                    stack.update_priorities(drawn, td[rows, :size])
+            else:
+                for g in self.prioritized_rows:
+                    replay = self.members[g].replay
+                    replay.update_priorities(draws[g]["indices"], td[g, : self.sizes[g]])
         updated = []  # the runs whose target changed
         for g, (m, value) in enumerate(zip(self.members, values, strict=True)):
             cfg, c = m.config, m.counters
-            if cfg.prioritized:
-                m.replay.update_priorities(draws[g]["indices"], td[g, : cfg.batch_size])
             c["gradient_steps"] += 1
             c["loss_sum"] += value
             c["loss_count"] += 1

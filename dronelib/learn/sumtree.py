@@ -150,3 +150,117 @@ class SumTree:
             self._max[lo:hi] = np.maximum(
                 self._max[2 * lo : 2 * hi : 2], self._max[2 * lo + 1 : 2 * hi : 2]
             )
+
+
+class SumTreeStack:
+    """Sum trees of one capacity kept as the rows of one pair of ``(G, 2P)`` heaps, so that
+    every tree's batch of draws, reads or writes is one numpy expression per tree level.
+
+    Why: a lockstep stack of prioritized runs (``dronelib.learn.stacked``) queries and updates
+    G trees at every gradient round; one tree at a time costs a few dozen small numpy calls
+    each. Each tree keeps working on its own (its heaps become views of its row), and each
+    stacked operation is its single-tree counterpart row by row, with the same arithmetic, so
+    the results are the same bit for bit.
+    """
+
+    def __init__(self, trees: list[SumTree]):
+        trees = list(trees)
+        if not trees or not all(isinstance(t, SumTree) for t in trees):
+            raise ValueError("trees must be a non-empty list of SumTree")
+        capacities = sorted({t.capacity for t in trees})
+        if len(capacities) != 1:
+            raise ValueError(f"trees must share one capacity, got {capacities}")
+        first = trees[0]
+        self._capacity, self._depth, self._n_leaves = first._capacity, first._depth, first._n_leaves
+        self._width = 2 * self._n_leaves  # a power of two: a flat node id is row * width + node
+        self._sum = np.stack([t._sum for t in trees])
+        self._max = np.stack([t._max for t in trees])
+        for g, tree in enumerate(trees):
+            tree._sum, tree._max = self._sum[g], self._max[g]
+        self._row = np.arange(len(trees), dtype=np.int64)[:, None] * self._width
+
+    def __len__(self) -> int:
+        return len(self._sum)
+
+    @property
+    def totals(self) -> np.ndarray:
+        """(G,) each tree's sum of priorities."""
+        return self._sum[:, 1].copy()
+
+    def get(self, indices) -> np.ndarray:
+        """(G, B) float64 priorities of each tree's leaves ``indices[g]``."""
+        idx = self._check_indices(indices)
+        return self._sum.ravel()[idx + self._n_leaves + self._row]
+
+    def set(self, indices, priorities) -> None:
+        """Set each tree's leaves ``indices[g]`` to ``priorities[g]`` (both (G, B)); within a
+        row the last write wins, as ``SumTree.set`` does."""
+        idx = self._check_indices(indices)
+        pri = np.asarray(priorities, dtype=np.float64)
+        if pri.shape != idx.shape:
+            raise ValueError(f"priorities must have shape {idx.shape}, got {pri.shape}")
+        if not np.all(np.isfinite(pri)) or np.any(pri < 0):
+            raise ValueError("priorities must be finite and >= 0")
+        if idx.size == 0:
+            return
+        flat_sum, flat_max = self._sum.ravel(), self._max.ravel()
+        keys = (idx + self._n_leaves + self._row).ravel()  # rows never collide
+        rev_unique, rev_pos = np.unique(keys[::-1], return_index=True)
+        flat_sum[rev_unique] = pri.ravel()[::-1][rev_pos]
+        flat_max[rev_unique] = flat_sum[rev_unique]
+        nodes, mask = rev_unique, self._width - 1
+        for _ in range(self._depth):
+            local = nodes & mask
+            nodes = nodes - local + (local >> 1)  # the parent, in the same row
+            # Sorted keys map to sorted parents, so neighbours suffice to drop duplicates.
+            keep = np.empty(nodes.size, dtype=bool)
+            keep[0] = True
+            np.not_equal(nodes[1:], nodes[:-1], out=keep[1:])
+            nodes = nodes[keep]
+            local = nodes & mask
+            left = nodes + local  # row * width + 2 * local
+            flat_sum[nodes] = flat_sum[left] + flat_sum[left + 1]
+            flat_max[nodes] = np.maximum(flat_max[left], flat_max[left + 1])
+
+    def find_prefix_sum(self, values) -> np.ndarray:
+        """(G, B) leaves: row g is ``trees[g].find_prefix_sum(values[g])``."""
+        vals = np.array(values, dtype=np.float64)  # a copy: the descent edits it in place
+        if vals.ndim != 2 or len(vals) != len(self):
+            raise ValueError(f"values must have shape ({len(self)}, B), got {vals.shape}")
+        if vals.size and (not np.all(np.isfinite(vals)) or vals.min() < 0):
+            raise ValueError("values must be finite and >= 0")
+        if not np.all(self._sum[:, 1] > 0):
+            raise ValueError("cannot search a sum tree whose total priority is 0")
+        flat_sum = self._sum.ravel()
+        nodes = np.ones(vals.shape, dtype=np.int64)
+        for _ in range(self._depth):
+            left = 2 * nodes
+            left_sum = flat_sum[left + self._row]
+            right = (vals >= left_sum) & (flat_sum[left + 1 + self._row] > 0)
+            vals -= np.where(right, left_sum, 0.0)
+            nodes = left + right
+        return nodes - self._n_leaves
+
+    def stratified_sample(self, batch_size: int, rngs) -> np.ndarray:
+        """(G, batch_size) leaves: row g is ``trees[g].stratified_sample(batch_size, rngs[g])``
+        (each tree's uniforms from its own generator)."""
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer):
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if len(rngs) != len(self):
+            raise ValueError(f"rngs must hold one generator per tree ({len(self)})")
+        totals = self._sum[:, 1]
+        # np.linspace(0, total, batch_size + 1) per row: k * (total / batch_size), then the
+        # end point set to the total.
+        bounds = np.arange(batch_size + 1, dtype=np.float64) * (totals / batch_size)[:, None]
+        bounds[:, -1] = totals
+        draws = np.stack([rng.random(batch_size) for rng in rngs])
+        vals = bounds[:, :-1] + draws * (bounds[:, 1:] - bounds[:, :-1])
+        return self.find_prefix_sum(vals)
+
+    def _check_indices(self, indices) -> np.ndarray:
+        idx = np.asarray(indices)
+        if idx.ndim != 2 or len(idx) != len(self):
+            raise ValueError(f"indices must have shape ({len(self)}, B), got {idx.shape}")
+        return check_indices(idx, self._capacity).reshape(idx.shape)
