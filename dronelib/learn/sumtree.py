@@ -74,22 +74,7 @@ class SumTree:
             return
         if not np.all(np.isfinite(pri)) or np.any(pri < 0):
             raise ValueError("priorities must be finite and >= 0")
-        # np.unique keeps the first occurrence; on the reversed array that is the last write.
-        # Numpy's fancy assignment with repeats gives no documented order, hence this step.
-        rev_unique, rev_pos = np.unique(idx[::-1], return_index=True)
-        nodes = rev_unique + self._n_leaves
-        self._sum[nodes] = pri[::-1][rev_pos]
-        self._max[nodes] = self._sum[nodes]
-        for _ in range(self._depth):
-            nodes = nodes >> 1
-            # nodes stays sorted, so neighbours suffice to drop duplicate parents.
-            keep = np.empty(nodes.size, dtype=bool)
-            keep[0] = True
-            np.not_equal(nodes[1:], nodes[:-1], out=keep[1:])
-            nodes = nodes[keep]
-            left, right = 2 * nodes, 2 * nodes + 1
-            self._sum[nodes] = self._sum[left] + self._sum[right]
-            self._max[nodes] = np.maximum(self._max[left], self._max[right])
+        _write(self._sum, self._max, idx + self._n_leaves, pri, self._depth, None)
 
     def find_prefix_sum(self, values) -> np.ndarray:
         """Leaf indices whose cumulative priority range ``[c_{i-1}, c_i)`` holds each value.
@@ -105,16 +90,7 @@ class SumTree:
             raise ValueError("values must be finite and >= 0")
         if not self._sum[1] > 0:
             raise ValueError("cannot search a sum tree whose total priority is 0")
-        nodes = np.ones(vals.size, dtype=np.int64)
-        for _ in range(self._depth):
-            left = 2 * nodes
-            left_sum = self._sum[left]
-            # Go right only into a nonzero subtree: since a parent > 0 has a child > 0, every
-            # node visited stays nonzero, which keeps overshooting values on a real leaf.
-            right = (vals >= left_sum) & (self._sum[left + 1] > 0)
-            vals -= np.where(right, left_sum, 0.0)
-            nodes = left + right
-        return (nodes - self._n_leaves).reshape(shape)
+        return (_descend(self._sum, vals, self._depth) - self._n_leaves).reshape(shape)
 
     def stratified_sample(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         """``batch_size`` leaves: ``[0, total)`` cut into equal segments, one uniform draw each."""
@@ -122,8 +98,7 @@ class SumTree:
             raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        bounds = np.linspace(0.0, self.total, batch_size + 1)
-        vals = bounds[:-1] + rng.random(batch_size) * (bounds[1:] - bounds[:-1])
+        vals = _stratified(self._sum[1:2], batch_size, rng.random(batch_size)[None])[0]
         return self.find_prefix_sum(vals)
 
     def state_dict(self) -> dict:
@@ -203,24 +178,8 @@ class SumTreeStack:
             raise ValueError("priorities must be finite and >= 0")
         if idx.size == 0:
             return
-        flat_sum, flat_max = self._sum.ravel(), self._max.ravel()
         keys = (idx + self._n_leaves + self._row).ravel()  # rows never collide
-        rev_unique, rev_pos = np.unique(keys[::-1], return_index=True)
-        flat_sum[rev_unique] = pri.ravel()[::-1][rev_pos]
-        flat_max[rev_unique] = flat_sum[rev_unique]
-        nodes, mask = rev_unique, self._width - 1
-        for _ in range(self._depth):
-            local = nodes & mask
-            nodes = nodes - local + (local >> 1)  # the parent, in the same row
-            # Sorted keys map to sorted parents, so neighbours suffice to drop duplicates.
-            keep = np.empty(nodes.size, dtype=bool)
-            keep[0] = True
-            np.not_equal(nodes[1:], nodes[:-1], out=keep[1:])
-            nodes = nodes[keep]
-            local = nodes & mask
-            left = nodes + local  # row * width + 2 * local
-            flat_sum[nodes] = flat_sum[left] + flat_sum[left + 1]
-            flat_max[nodes] = np.maximum(flat_max[left], flat_max[left + 1])
+        _write(self._sum.ravel(), self._max.ravel(), keys, pri.ravel(), self._depth, self._width)
 
     def find_prefix_sum(self, values) -> np.ndarray:
         """(G, B) leaves: row g is ``trees[g].find_prefix_sum(values[g])``."""
@@ -231,15 +190,7 @@ class SumTreeStack:
             raise ValueError("values must be finite and >= 0")
         if not np.all(self._sum[:, 1] > 0):
             raise ValueError("cannot search a sum tree whose total priority is 0")
-        flat_sum = self._sum.ravel()
-        nodes = np.ones(vals.shape, dtype=np.int64)
-        for _ in range(self._depth):
-            left = 2 * nodes
-            left_sum = flat_sum[left + self._row]
-            right = (vals >= left_sum) & (flat_sum[left + 1 + self._row] > 0)
-            vals -= np.where(right, left_sum, 0.0)
-            nodes = left + right
-        return nodes - self._n_leaves
+        return _descend(self._sum.ravel(), vals, self._depth, self._row) - self._n_leaves
 
     def stratified_sample(self, batch_size: int, rngs) -> np.ndarray:
         """(G, batch_size) leaves: row g is ``trees[g].stratified_sample(batch_size, rngs[g])``
@@ -250,17 +201,64 @@ class SumTreeStack:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if len(rngs) != len(self):
             raise ValueError(f"rngs must hold one generator per tree ({len(self)})")
-        totals = self._sum[:, 1]
-        # np.linspace(0, total, batch_size + 1) per row: k * (total / batch_size), then the
-        # end point set to the total.
-        bounds = np.arange(batch_size + 1, dtype=np.float64) * (totals / batch_size)[:, None]
-        bounds[:, -1] = totals
         draws = np.stack([rng.random(batch_size) for rng in rngs])
-        vals = bounds[:, :-1] + draws * (bounds[:, 1:] - bounds[:, :-1])
-        return self.find_prefix_sum(vals)
+        return self.find_prefix_sum(_stratified(self._sum[:, 1], batch_size, draws))
 
     def _check_indices(self, indices) -> np.ndarray:
         idx = np.asarray(indices)
         if idx.ndim != 2 or len(idx) != len(self):
             raise ValueError(f"indices must have shape ({len(self)}, B), got {idx.shape}")
         return check_indices(idx, self._capacity).reshape(idx.shape)
+
+
+# ------------------------------------------------------------------ shared by both classes
+def _write(heap_sum, heap_max, keys, priorities, depth: int, width: int | None) -> None:
+    """Set the leaves at node ids ``keys`` to ``priorities`` and recompute their ancestors from
+    their children; the last write of a repeated key wins. ``width``: with rows of a stack,
+    each row's heap size (a key is ``row * width + node``); None for one tree."""
+    # np.unique keeps the first occurrence; on the reversed array that is the last write.
+    # Numpy's fancy assignment with repeats gives no documented order, hence this step.
+    nodes, rev_pos = np.unique(keys[::-1], return_index=True)
+    heap_sum[nodes] = priorities[::-1][rev_pos]
+    heap_max[nodes] = heap_sum[nodes]
+    mask = None if width is None else width - 1  # width is a power of two
+    for _ in range(depth):
+        if mask is None:
+            nodes = nodes >> 1
+        else:
+            local = nodes & mask
+            nodes = nodes - local + (local >> 1)  # the parent, in the same row
+        # Sorted keys map to sorted parents, so neighbours suffice to drop duplicates.
+        keep = np.empty(nodes.size, dtype=bool)
+        keep[0] = True
+        np.not_equal(nodes[1:], nodes[:-1], out=keep[1:])
+        nodes = nodes[keep]
+        left = 2 * nodes if mask is None else nodes + (nodes & mask)  # row * width + 2 * node
+        heap_sum[nodes] = heap_sum[left] + heap_sum[left + 1]
+        heap_max[nodes] = np.maximum(heap_max[left], heap_max[left + 1])
+
+
+def _descend(heap_sum, vals, depth: int, row=None) -> np.ndarray:
+    """The node (within its row) whose prefix-sum range holds each value of ``vals`` (edited in
+    place); ``row``: each value's row offset ``row * width`` in a stack's flat heap (None for
+    one tree)."""
+    nodes = np.ones(vals.shape, dtype=np.int64)
+    for _ in range(depth):
+        left = 2 * nodes
+        at = left if row is None else left + row
+        left_sum = heap_sum[at]
+        # Go right only into a nonzero subtree: since a parent > 0 has a child > 0, every
+        # node visited stays nonzero, which keeps overshooting values on a real leaf.
+        right = (vals >= left_sum) & (heap_sum[at + 1] > 0)
+        vals -= np.where(right, left_sum, 0.0)
+        nodes = left + right
+    return nodes
+
+
+def _stratified(totals, batch_size: int, draws) -> np.ndarray:
+    """(G, B) values: each row's ``[0, total)`` cut into ``batch_size`` equal segments, one
+    uniform ``draws`` value in each. The bounds are ``np.linspace(0, total, batch_size + 1)``'s
+    (k * (total / batch_size), the last one the total)."""
+    bounds = np.arange(batch_size + 1, dtype=np.float64) * (totals / batch_size)[:, None]
+    bounds[:, -1] = totals
+    return bounds[:, :-1] + draws * (bounds[:, 1:] - bounds[:, :-1])

@@ -260,17 +260,17 @@ def load_or_fit_bench(
     (``learn.policy.load_or_train``). ``targets``: a callable giving the fit's
     ``exact_targets``, called only when it fits. ``keys``: the metadata a reader needs (``log``
     where the fit's curve is drawn). A file of another learner stops the run, naming it."""
-    given, delivery = delivery, DeliveryConfig() if delivery is None else delivery
+    problem = DeliveryConfig() if delivery is None else delivery  # what the file records
 
     def fit():
-        result = fit_exact(config, given, targets=None if targets is None else targets())
+        result = fit_exact(config, delivery, targets=None if targets is None else targets())
         return {"network": result.network, "log": result.log, "train_wall_s": result.wall_s}
 
     def save(path, fitted):
         save_q_network(
             path,
             fitted["network"],
-            delivery,
+            problem,
             config,
             obs=config.obs,
             learner="bench",
@@ -281,7 +281,7 @@ def load_or_fit_bench(
     def read(network, meta):
         return {"network": network, "log": meta.get("log"), "train_wall_s": meta["train_wall_s"]}
 
-    wanted, what = network_hash(config, delivery), "bench network file"
+    wanted, what = network_hash(config, problem), "bench network file"
     fitted, loaded = load_or_train(path, wanted, "bench", what, fit, save, read, keys)
     return {**fitted, "loaded": loaded}
 
