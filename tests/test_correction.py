@@ -15,6 +15,7 @@ from test_exact import free_cells, outcomes, read
 
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import encode, obs_size
+from dronelib.env.moves import NOOP
 from dronelib.env.rollout import RandomPolicy
 from dronelib.learn.correction import (
     CORRECTION_DQN,
@@ -31,6 +32,7 @@ from dronelib.learn.correction import (
     margin_key,
     network_factory,
     train_correction,
+    train_corrections,
 )
 from dronelib.learn.dqn import QNetwork
 from dronelib.learn.exact_q import TabularQ
@@ -185,6 +187,28 @@ def test_a_wide_trust_region_flies_the_decomposition_and_a_zero_one_plain_greedy
     assert left == sorted(left, reverse=True)
     assert isinstance(corrected_policy(full, cfg, "relative", 0.1), TrustRegionPolicy)
     assert type(corrected_policy(full, cfg, "relative")) is JointQPolicy
+
+
+def test_joint_policies_run_the_network_on_episodes_with_a_drone_flying_only():
+    """An episode whose drones are all done waits (do-nothing) without a forward pass; the
+    others act as on the whole batch."""
+    cfg = DeliveryConfig("delivery_5x5", n_agents=2)
+    _, full = moved_delta(cfg)
+    env = random_states(cfg, 256, 10, seed=6)
+    live = env.active().any(axis=1)
+    assert live.any() and not live.all()
+    policy = JointQPolicy(full, cfg, "relative")
+    whole = policy.q_values(env)
+    np.testing.assert_allclose(policy.q_values(env, np.flatnonzero(live)), whole[live], rtol=1e-6)
+    np.testing.assert_allclose(policy.q_values(env, live), whole[live], rtol=1e-6)
+    acts = policy.act(env)
+    np.testing.assert_array_equal(acts[live], policy.digits[whole.argmax(axis=1)][live])
+    trust = TrustRegionPolicy(full, cfg, "relative", 0.01).act(env)
+    assert (acts[~live] == NOOP).all() and (trust[~live] == NOOP).all()
+    seen = []
+    full.register_forward_hook(lambda module, args, out: seen.append(len(args[0])))
+    policy.act(env)
+    assert seen == [int(live.sum())]
 
 
 def test_trust_region_settings_are_checked_and_scored_on_the_kept_network():
@@ -365,6 +389,63 @@ def test_training_moves_only_delta():
         out["decomposition"]["rollout_ratio_to_optimum"]
     )
     assert out["final"]["bellman_updates"] > 0
+
+
+def assert_same_run(stacked: dict, single: dict) -> None:
+    """Two correction results that are the same run to float rounding (``learn.stacked``)."""
+    assert stacked["kept_row"] == single["kept_row"]
+    assert len(stacked["log"]) == len(single["log"])
+    for a, b in zip(stacked["log"], single["log"], strict=True):
+        assert a.keys() == b.keys()
+        for k in a.keys() - {"wall_s"}:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    assert stacked["decomposition"] == single["decomposition"]
+    assert stacked["state_dict"].keys() == single["state_dict"].keys()
+    for k, v in single["state_dict"].items():
+        torch.testing.assert_close(stacked["state_dict"][k], v, rtol=1e-4, atol=1e-6)
+
+
+def test_corrections_in_lockstep_are_the_single_runs():
+    """``train_corrections``: three seeds on two different bases (the exact Q* and a network),
+    with an L2 penalty, PER, double DQN, validation tasks and a margin ablation, stacked, are
+    the single runs of ``train_correction`` to float rounding; so is a stack of joint
+    baselines."""
+    cfg = CorrectionConfig(
+        "delivery_5x5", n_agents=2, eval_tasks=16, validation_tasks=16, delta_l2=0.1,
+        margins=(0.0, 0.05), keep="best",
+    )  # fmt: skip
+    cfg = cfg.with_(
+        dqn=dict(total_env_steps=768, num_envs=16, learning_starts=128, hidden=(16,),
+                 eval_every=256, lr=1e-3, target_update_every=20)
+    )  # fmt: skip
+    one = cfg.delivery().with_(n_agents=1)
+    singles = [
+        TabularQ.optimal(one, cfg.obs),
+        single_network(one, cfg.obs),
+        single_network(one, cfg.obs, 1),
+    ]
+    configs = [cfg.with_(dqn={"seed": s}) for s in range(3)]
+    stacked = train_corrections(configs, singles)
+    for c, single, result in zip(configs, singles, stacked, strict=True):
+        assert_same_run(result, train_correction(c, single))
+    assert stacked[1]["state_dict"]["delta.net.2.weight"].abs().sum() > 0  # delta learned
+    joint = [c.with_(method="joint", margins=()) for c in configs[:2]]
+    for c, result in zip(joint, train_corrections(joint, [None, None]), strict=True):
+        assert_same_run(result, train_correction(c))
+
+
+def test_corrections_in_lockstep_refuse_mixed_stacks():
+    cfg = CorrectionConfig("delivery_5x5", n_agents=2, eval_tasks=8)
+    cfg = cfg.with_(dqn=dict(total_env_steps=256, num_envs=16, learning_starts=64, hidden=(8,)))
+    single = single_network(cfg.delivery().with_(n_agents=1), cfg.obs)
+    with pytest.raises(ValueError, match="one single"):
+        train_corrections([cfg, cfg], [single])
+    with pytest.raises(ValueError, match="split alike"):
+        train_corrections([cfg, cfg.with_(fusion="min")], [single, single])
+    with pytest.raises(ValueError, match="tasks differ"):
+        train_corrections([cfg, cfg.with_(method="joint")], [single, None])
+    with pytest.raises(ValueError, match="hidden"):
+        train_corrections([cfg, cfg.with_(dqn={"hidden": (4,)})], [single, single])
 
 
 def test_the_joint_baseline_trains_a_plain_network():
@@ -716,3 +797,52 @@ def test_the_tuning_record_chooses_the_coefficient_and_the_margin_by_the_mean_ov
     assert best["by_base"]["dqn"] == pytest.approx([0.03, 0.03])
     with pytest.raises(ValueError, match="no tuning run"):
         tuning_record(protocol, configs, rows[:-1])
+
+
+def test_a_sweep_of_stacks_gives_the_rows_of_the_single_runs(tmp_path):
+    """``sweep_corrections``: each config's seeds as one stack, rows in ``run_sweep``'s order
+    with the single runs' numbers (to float rounding); a failed stack marks each of its runs."""
+    from concurrent.futures import Future
+
+    from dronelib.study.correction import (
+        CorrectionRunConfig,
+        CorrectionStack,
+        run_correction,
+        run_cost,
+        sweep_corrections,
+    )
+
+    class Inline:
+        def submit(self, fn, *args):
+            future = Future()
+            future.set_result(fn(*args))
+            return future
+
+    class Dead(Inline):
+        def submit(self, fn, *args):
+            future = Future()
+            future.set_exception(RuntimeError("the worker died"))
+            return future
+
+    cfg = CorrectionConfig("delivery_5x5", n_agents=2, eval_tasks=8)
+    cfg = cfg.with_(dqn=dict(total_env_steps=256, num_envs=16, learning_starts=64, hidden=(8,)))
+    runs = [
+        CorrectionRunConfig(cfg, base_kind="exact"),
+        CorrectionRunConfig(cfg.with_(method="joint")),
+    ]
+    rows = sweep_corrections(runs, [0, 1], executor=Inline(), progress=False)
+    assert [(r["config_index"], r["seed"], r["status"]) for r in rows] == [
+        (0, 0, "ok"), (0, 1, "ok"), (1, 0, "ok"), (1, 1, "ok"),
+    ]  # fmt: skip
+    for row in rows:
+        single = run_correction(runs[row["config_index"]], row["seed"])
+        assert_same_run(row, single)
+        assert row["correction.n_agents"] == 2
+    assert run_cost(CorrectionStack(runs[0], (0, 1))) == 2 * run_cost(runs[0])
+    failed = sweep_corrections(runs[:1], [0, 1], executor=Dead(), progress=False)
+    assert [r["status"] for r in failed] == ["error", "error"]
+    assert all("the worker died" in r["error"] for r in failed)
+    with pytest.raises(ValueError, match="at least one seed"):
+        CorrectionStack(runs[0], ())
+    with pytest.raises(ValueError, match=r"runs\[0\] must be a CorrectionRunConfig"):
+        sweep_corrections([cfg], [0], executor=Inline(), progress=False)

@@ -18,7 +18,9 @@ The method, for n drones that each carry their own packet:
   what delta has to learn is the frozen decomposition's own Bellman residual. Only ``delta``'s
   parameters require a gradient; invalid joint actions (any drone's mask) are masked when acting
   and in the target's max (``learn.dqn``). ``method="joint"`` trains a plain ``QNetwork`` on the
-  same joint task from scratch: the baseline of the paper's Fig. 12b.
+  same joint task from scratch: the baseline of the paper's Fig. 12b. ``train_corrections``
+  trains several such runs (seeds, bases) in lockstep (``learn.stacked``, ``delta`` as the
+  stack's MLP beside ``Q_lo`` read from the observations): the same runs to float rounding.
 
 Choices, against Bouton et al. (AAMAS 2018) and their DeepCorrections.jl
     - **Delta is regularised.** Their loss is DQN's plain Huber TD loss on
@@ -85,10 +87,11 @@ from dronelib.common.io import to_jsonable
 from dronelib.common.stats import mean_ci95
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.encoders import check_obs, obs_size, onehot_sizes
-from dronelib.env.moves import N_ACTIONS
+from dronelib.env.moves import N_ACTIONS, NOOP
 from dronelib.learn.dqn import DQNConfig, QNetwork, train
 from dronelib.learn.exact_q import TabularQ
 from dronelib.learn.policy import JointQPolicy, QPolicy, greedy_policy_values
+from dronelib.learn.stacked import ResidualParts, train_stacked
 from dronelib.learn.tasks import DeliveryTask
 from dronelib.solve.taskset import TaskSet
 
@@ -207,6 +210,17 @@ class DecomposedQ(nn.Module):
         recomputed."""
         if obs.shape[-1] == self.raw_dim:
             return self(obs), obs
+        return self.split_carried(obs)
+
+    @property
+    def carried_key(self) -> tuple:
+        """What ``split_carried`` depends on: two bases with equal keys split alike."""
+        return (self.fusion, self.obs, self.shape, self.n_agents)
+
+    def split_carried(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``split`` of observations that carry the base's values (``BaseValuedTask``): a
+        function of the observation alone, the base network never runs (so the runs of a
+        stack on different bases of one ``carried_key`` share one call)."""
         if obs.shape[-1] != self.raw_dim + self.n_agents * N_ACTIONS:
             raise ValueError(
                 f"a joint observation has {self.raw_dim} floats ({self.n_agents} drones), or "
@@ -289,6 +303,17 @@ class CorrectedQ(nn.Module):
             low, joint = self.decomposed.split(obs)
         return low + self.weight * self.delta(joint)
 
+    def residual_parts(self) -> ResidualParts:
+        """The parts ``learn.stacked`` trains: ``delta`` as the MLP, beside ``Q_lo`` read from
+        the observations of a ``BaseValuedTask``."""
+        return ResidualParts(
+            mlp=self.delta,
+            split=self.decomposed.split_carried,
+            split_key=self.decomposed.carried_key,
+            weight=self.weight,
+            output_l2=self.delta_l2,
+        )
+
     def q_and_penalty(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``forward(obs)`` and the L2 penalty on delta's outputs (None when ``delta_l2`` is 0),
         from one pass through delta."""
@@ -318,12 +343,16 @@ class TrustRegionPolicy(JointQPolicy):
         self.decomposition = JointQPolicy(q_network.decomposed, config, obs)
 
     def act(self, env) -> np.ndarray:
-        full = self.q_values(env)  # masked: -inf where not allowed
-        a_lo = self.decomposition.q_values(env).argmax(axis=1)
-        a_hi = full.argmax(axis=1)
-        rows = np.arange(env.batch_size)
-        leave = full[rows, a_hi] - full[rows, a_lo] > self.margin
-        return self.digits[np.where(leave, a_hi, a_lo)]
+        live = np.flatnonzero(env.active().any(axis=1))  # as JointQPolicy.act: the rest wait
+        actions = np.full((env.batch_size, env.n_agents), NOOP, np.int64)
+        if live.size:
+            full = self.q_values(env, live)  # masked: -inf where not allowed
+            a_lo = self.decomposition.q_values(env, live).argmax(axis=1)
+            a_hi = full.argmax(axis=1)
+            rows = np.arange(len(live))
+            leave = full[rows, a_hi] - full[rows, a_lo] > self.margin
+            actions[live] = self.digits[np.where(leave, a_hi, a_lo)]
+        return actions
 
 
 def corrected_policy(q_network: nn.Module, config: DeliveryConfig, obs: str, margin: float = 0.0):
@@ -521,6 +550,124 @@ def network_factory(config: CorrectionConfig, single: nn.Module | None, base=Non
     return build
 
 
+def _check_single(config: CorrectionConfig, single: nn.Module | None) -> None:
+    """A ValueError unless ``single`` fits ``config`` (one drone's observation to 5 values)."""
+    if single is not None:
+        check_type("single", single, nn.Module)
+        delivery = config.delivery()
+        g = delivery.grid
+        expected = obs_size(config.obs, g.width, g.height, delivery.f_max)
+        if isinstance(single, TabularQ):
+            if single.obs_dim != expected:
+                raise ValueError(
+                    f"single is a TabularQ of {single.obs_dim}-float {single.obs!r} "
+                    f"observations; this run needs {config.obs!r} ones ({expected} floats on "
+                    f"{g.width}x{g.height})"
+                )
+        elif (linear := [m for m in single.modules() if isinstance(m, nn.Linear)]) and (
+            linear[0].in_features != expected or linear[-1].out_features != N_ACTIONS
+        ):
+            first, last = linear[0], linear[-1]
+            raise ValueError(
+                f"single must map one drone's {config.obs!r} observation ({expected} floats on "
+                f"{g.width}x{g.height}) to {N_ACTIONS} Q-values, got {first.in_features} -> "
+                f"{last.out_features}"
+            )
+    if config.method == "correction" and single is None:
+        raise ValueError("method='correction' needs the single-drone network (single=...)")
+
+
+class _CorrectionRun:
+    """One run's pieces around its DQN (``train_correction``, ``train_corrections``): the task
+    and network factories, the log rows' scoring with the choice of the kept network, and the
+    result."""
+
+    def __init__(self, config: CorrectionConfig, single, decomposition: dict | None):
+        check_type("config", config, CorrectionConfig)
+        _check_single(config, single)
+        if decomposition is not None:
+            check_type("decomposition", decomposition, dict)
+        self.config, self.single, self.decomposition = config, single, decomposition
+        self.delivery = delivery = config.delivery()
+        self.tasks = evaluation_tasks(delivery, config.eval_tasks, config.eval_seed)
+        self.validation = None
+        if config.validation_tasks:
+            self.validation = evaluation_tasks(
+                delivery, config.validation_tasks, config.validation_seed
+            )
+        self.kept = {"row": -1, "score": -math.inf, "state": None, "first_returns": None}
+        self.rows_scored = 0
+        if config.method == "joint":
+            self.make_task = functools.partial(DeliveryTask, delivery, obs=config.obs)
+            self.network_fn = None
+        else:
+            # One frozen base for the task, which puts its values into the observations the
+            # replay keeps, and for the network, which reads them back.
+            base = frozen_base(config, single)
+            self.make_task = functools.partial(
+                BaseValuedTask, delivery, obs=config.obs, decomposed=base
+            )
+            self.network_fn = network_factory(config, single, base)
+
+    def scores(self, q_network, margin, on=None) -> dict:
+        policy = corrected_policy(q_network, self.delivery, self.config.obs, margin)
+        return (self.tasks if on is None else on).evaluate(policy, optimal=False)
+
+    def eval_fn(self, q_network) -> dict:
+        """One log row's scores; with validation tasks it also keeps the row's network when
+        the keep rule prefers it."""
+        config, validation, kept = self.config, self.validation, self.kept
+        row = self.scores(q_network, config.margin)
+        out = {k: row[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
+        if validation is not None:
+            policy = corrected_policy(q_network, self.delivery, config.obs, config.margin)
+            returns = validation.rollout(policy).returns
+            score = float(returns.mean()) / float(validation.values.mean())
+            out["validation_ratio_to_optimum"] = score
+            if self.rows_scored == 0:
+                kept["first_returns"] = returns
+            # The paired gain over row 0 on the same tasks and draws; under keep="paired" a
+            # later row is kept only when its whole 95% interval lies above 0, so noise cannot
+            # replace the start.
+            gain, lo, _ = mean_ci95((returns - kept["first_returns"]) / validation.values.mean())
+            out["validation_gain"], out["validation_gain_lo"] = gain, lo
+            beats_start = lo > 0 if config.keep == "paired" else True
+            if self.rows_scored == 0 or (beats_start and score > kept["score"]):
+                state = {k: v.detach().clone() for k, v in q_network.state_dict().items()}
+                kept.update(row=self.rows_scored, score=score, state=state)
+        self.rows_scored += 1
+        return out
+
+    def result(self, trained) -> dict:
+        """``train_correction``'s result from the run's ``TrainResult``."""
+        config = self.config
+        network = trained.q_network
+        if self.validation is None:
+            kept_row = len(trained.log) - 1
+        else:
+            kept_row = self.kept["row"]
+            network.load_state_dict(self.kept["state"])
+        with torch.no_grad():  # the margins' ablation: the kept network under other policies
+            for margin in config.margins:
+                score = self.scores(network, margin)["ratio_to_optimum"]
+                trained.log[kept_row][margin_key(margin)] = score
+        decomposition = self.decomposition
+        if config.method == "correction" and decomposition is None:
+            decomposition = decomposition_scores(self.single, config, self.tasks)
+        final = trained.log[-1]
+        state = network.state_dict()
+        return {
+            "log": trained.log,
+            "wall_s": trained.wall_s,
+            "final": final,
+            "kept_row": kept_row,
+            "kept": trained.log[kept_row],
+            "decomposition": decomposition if config.method == "correction" else None,
+            "bellman_updates": int(final["bellman_updates"]),
+            "state_dict": {k: v.detach().cpu() for k, v in state.items()},
+        }
+
+
 def train_correction(
     config: CorrectionConfig,
     single: nn.Module | None = None,
@@ -543,96 +690,39 @@ def train_correction(
     (that row), ``decomposition`` (None for the joint baseline), ``bellman_updates`` (of the
     last row) and the kept network's ``state_dict``.
     """
-    check_type("config", config, CorrectionConfig)
-    delivery = config.delivery()
-    if single is not None:
-        check_type("single", single, nn.Module)
-        g = delivery.grid
-        expected = obs_size(config.obs, g.width, g.height, delivery.f_max)
-        if isinstance(single, TabularQ):
-            if single.obs_dim != expected:
-                raise ValueError(
-                    f"single is a TabularQ of {single.obs_dim}-float {single.obs!r} "
-                    f"observations; this run needs {config.obs!r} ones ({expected} floats on "
-                    f"{g.width}x{g.height})"
-                )
-        elif (linear := [m for m in single.modules() if isinstance(m, nn.Linear)]) and (
-            linear[0].in_features != expected or linear[-1].out_features != N_ACTIONS
-        ):
-            first, last = linear[0], linear[-1]
-            raise ValueError(
-                f"single must map one drone's {config.obs!r} observation ({expected} floats on "
-                f"{g.width}x{g.height}) to {N_ACTIONS} Q-values, got {first.in_features} -> "
-                f"{last.out_features}"
-            )
-    if config.method == "correction" and single is None:
-        raise ValueError("method='correction' needs the single-drone network (single=...)")
-    if decomposition is not None:
-        check_type("decomposition", decomposition, dict)
-    tasks = evaluation_tasks(delivery, config.eval_tasks, config.eval_seed)
-    validation = None
-    if config.validation_tasks:
-        validation = evaluation_tasks(delivery, config.validation_tasks, config.validation_seed)
+    run = _CorrectionRun(config, single, decomposition)
+    trained = train(
+        config.dqn, run.make_task, eval_fn=run.eval_fn, progress=progress, network_fn=run.network_fn
+    )
+    return run.result(trained)
 
-    def scores(q_network, margin, on=tasks):
-        policy = corrected_policy(q_network, delivery, config.obs, margin)
-        return on.evaluate(policy, optimal=False)
 
-    kept = {"row": -1, "score": -math.inf, "state": None, "first_returns": None}
-    rows_scored = 0
+def train_corrections(configs, singles, progress: bool = False, decompositions=None) -> list[dict]:
+    """``[train_correction(c, s, decomposition=d) for ...]``, the runs trained in lockstep
+    (``learn.stacked.train_stacked``): within its contract, the same runs to float rounding
+    over a short run and statistically over a long one, for a fraction of the time (one
+    batched step serves every run). Each run's ``wall_s`` is the stack's training clock.
 
-    def eval_fn(q_network):
-        nonlocal rows_scored
-        row = scores(q_network, config.margin)
-        out = {k: row[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
-        if validation is not None:
-            policy = corrected_policy(q_network, delivery, config.obs, config.margin)
-            returns = validation.rollout(policy).returns
-            score = float(returns.mean()) / float(validation.values.mean())
-            out["validation_ratio_to_optimum"] = score
-            if rows_scored == 0:
-                kept["first_returns"] = returns
-            # The paired gain over row 0 on the same tasks and draws; under keep="paired" a
-            # later row is kept only when its whole 95% interval lies above 0, so noise cannot
-            # replace the start.
-            gain, lo, _ = mean_ci95((returns - kept["first_returns"]) / validation.values.mean())
-            out["validation_gain"], out["validation_gain_lo"] = gain, lo
-            beats_start = lo > 0 if config.keep == "paired" else True
-            if rows_scored == 0 or (beats_start and score > kept["score"]):
-                state = {k: v.detach().clone() for k, v in q_network.state_dict().items()}
-                kept.update(row=rows_scored, score=score, state=state)
-        rows_scored += 1
-        return out
-
-    if config.method == "joint":
-        make_task, network_fn = functools.partial(DeliveryTask, delivery, obs=config.obs), None
-    else:
-        # One frozen base for the task, which puts its values into the observations the replay
-        # keeps, and for the network, which reads them back.
-        base = frozen_base(config, single)
-        make_task = functools.partial(BaseValuedTask, delivery, obs=config.obs, decomposed=base)
-        network_fn = network_factory(config, single, base)
-    result = train(config.dqn, make_task, eval_fn=eval_fn, progress=progress, network_fn=network_fn)
-    network = result.q_network
-    if validation is None:
-        kept_row = len(result.log) - 1
-    else:
-        kept_row = kept["row"]
-        network.load_state_dict(kept["state"])
-    with torch.no_grad():  # the margins' ablation: the kept network under other policies
-        for margin in config.margins:
-            result.log[kept_row][margin_key(margin)] = scores(network, margin)["ratio_to_optimum"]
-    if config.method == "correction" and decomposition is None:
-        decomposition = decomposition_scores(single, config, tasks)
-    final = result.log[-1]
-    state = network.state_dict()
-    return {
-        "log": result.log,
-        "wall_s": result.wall_s,
-        "final": final,
-        "kept_row": kept_row,
-        "kept": result.log[kept_row],
-        "decomposition": decomposition if config.method == "correction" else None,
-        "bellman_updates": int(final["bellman_updates"]),
-        "state_dict": {k: v.detach().cpu() for k, v in state.items()},
-    }
+    ``singles``: one base per config (None for the joint baseline); ``decompositions``: None,
+    or one ``decomposition_scores`` dict (or None) per config. The configs' DQNs must share
+    ``learn.stacked.SHARED``, and be all corrections on bases of one fusion, encoding and
+    map, or all joint baselines.
+    """
+    configs, singles = list(configs), list(singles)
+    decompositions = [None] * len(configs) if decompositions is None else list(decompositions)
+    if not len(configs) == len(singles) == len(decompositions):
+        raise ValueError(
+            f"train_corrections needs one single (and decomposition) per config, got "
+            f"{len(configs)} configs, {len(singles)} singles, {len(decompositions)} decompositions"
+        )
+    runs = [
+        _CorrectionRun(c, s, d) for c, s, d in zip(configs, singles, decompositions, strict=True)
+    ]
+    trained = train_stacked(
+        [c.dqn for c in configs],
+        [r.make_task for r in runs],
+        eval_fn=[r.eval_fn for r in runs],
+        progress=progress,
+        network_fn=[r.network_fn for r in runs],
+    )
+    return [run.result(t) for run, t in zip(runs, trained, strict=True)]

@@ -139,22 +139,31 @@ class JointQPolicy:
         self._shape = (g.width, g.height, config.f_max)
         self.digits = joint_action_digits(config.n_agents)
 
-    def q_values(self, env: DeliveryEnv) -> np.ndarray:
-        """(B, 5**n) float32 joint Q-values of the current states; -inf where not allowed."""
-        obs = encode(env.state(), self.obs, *self._shape).reshape(env.batch_size, -1)
+    def q_values(self, env: DeliveryEnv, rows: np.ndarray | None = None) -> np.ndarray:
+        """(B, 5**n) float32 joint Q-values of the current states; -inf where not allowed.
+        ``rows`` (indices or a (B,) bool mask): those episodes' only, in their order."""
+        rows = slice(None) if rows is None else rows
+        state = env.state()[rows]
+        obs = encode(state, self.obs, *self._shape).reshape(len(state), -1)
         device = _device(self.q_network)
         with torch.inference_mode():
             q = self.q_network(torch.from_numpy(obs).to(device)).cpu().numpy()
-        if q.shape != (env.batch_size, len(self.digits)):
+        if q.shape != (len(state), len(self.digits)):
             raise ValueError(
                 f"the network must map the joint observation of {env.n_agents} drones to "
                 f"{len(self.digits)} joint Q-values, got output shape {q.shape}"
             )
-        return np.where(joint_action_mask(env.action_mask(), self.digits), q, -np.inf)
+        return np.where(joint_action_mask(env.action_mask()[rows], self.digits), q, -np.inf)
 
     def act(self, env: DeliveryEnv) -> np.ndarray:
-        """(B, n) per-drone actions of the greedy joint action."""
-        return self.digits[self.q_values(env).argmax(axis=1)]
+        """(B, n) per-drone actions of the greedy joint action; do-nothing in episodes whose
+        drones are all done (the network runs on the others only: a batch of rollouts spends
+        most of its steps waiting for its longest episodes)."""
+        live = np.flatnonzero(env.active().any(axis=1))
+        actions = np.full((env.batch_size, env.n_agents), NOOP, np.int64)
+        if live.size:
+            actions[live] = self.digits[self.q_values(env, live).argmax(axis=1)]
+        return actions
 
 
 # ------------------------------------------------------------------- exact policy evaluation

@@ -21,10 +21,18 @@ huber_delta, max_grad_norm (each run clipped by its own global norm), gamma, n_s
 epsilon schedule, prioritized replay with its own alpha / beta0 / eps, eval_every and
 eval_episodes. Shared by the whole stack (``SHARED``; a ValueError names the field otherwise):
 ``hidden`` (one architecture), ``num_envs`` (the acting batch), ``total_env_steps`` (every run
-takes the same number of loop iterations) and ``device``. The task comes from one
-``make_task`` (same obs and action sizes; relabeling tasks work). What ``train_stacked`` does
-not offer, as ``dqn.train`` does: ``log_dir`` (log files, checkpoints, resume), ``init_state``,
-``network_fn``, ``stop_when`` and ``stop_after_env_steps``.
+takes the same number of loop iterations) and ``device``. The tasks come from one
+``make_task`` or one per run (same obs and action sizes; relabeling tasks work). What
+``train_stacked`` does not offer, as ``dqn.train`` does: ``log_dir`` (log files, checkpoints,
+resume), ``init_state``, ``stop_when`` and ``stop_after_env_steps``.
+
+**Residual networks.** A ``network_fn`` may build, instead of a ``QNetwork``, a network
+``Q(s, .) = prior(s) + weight * mlp(x(s))`` whose only learned part is the ``QNetwork`` ``mlp``
+(deep correction: the frozen decomposition plus ``delta``). It says so by a
+``residual_parts()`` method (``ResidualParts``): the stack learns the runs' MLPs as one
+stacked MLP, computes ``prior`` and ``x`` of a whole round's batch in one ``split`` call, and
+adds each run's L2 penalty on the MLP's outputs to its loss, as ``dqn.train`` adds a network's
+``q_and_penalty``.
 
 **Where the time goes.** A round is a handful of batched ops whatever R: each run's draws
 (a uniform run draws all of an env step's batches in one ``Generator.integers`` call, the
@@ -46,9 +54,11 @@ checks both (the final exact returns of 10 seeds, stacked and single, by a two-s
 
 from __future__ import annotations
 
+import copy
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -85,6 +95,40 @@ def check_stack(configs) -> list[DQNConfig]:
                     f"{getattr(first, name)!r}: the runs of a stack share {', '.join(SHARED)}"
                 )
     return configs
+
+
+@dataclass(frozen=True)
+class ResidualParts:
+    """A residual Q-network as a stack trains it (module docstring, "Residual networks"):
+    ``Q(s, .) = prior(s) + weight * mlp(x(s))``, with ``(prior, x) = split(obs)``."""
+
+    mlp: QNetwork
+    """The learned part (its parameters are the ones that require a gradient)."""
+    split: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+    """(B, obs_dim) observations -> ((B, n_actions) prior, (B, mlp input) MLP input), without
+    a gradient."""
+    split_key: Hashable
+    """Runs whose keys are equal split alike, so one call serves the stack (the key must say
+    everything ``split`` depends on)."""
+    weight: float = 1.0
+    """The MLP's weight in ``Q``."""
+    output_l2: float = 0.0
+    """The loss adds ``output_l2 * sum_a mlp(x)**2``, averaged over the batch's states."""
+
+
+def residual_parts(network: torch.nn.Module) -> ResidualParts | None:
+    """``network``'s ``ResidualParts``, None for a plain ``QNetwork``; a TypeError otherwise."""
+    if isinstance(network, QNetwork):
+        return None
+    if not callable(getattr(network, "residual_parts", None)):
+        raise TypeError(
+            "a stacked run's network must be a QNetwork or have residual_parts() "
+            f"(learn.stacked.ResidualParts), got {type(network).__name__}"
+        )
+    parts = network.residual_parts()
+    check_type("residual_parts()", parts, ResidualParts)
+    check_type("residual_parts().mlp", parts.mlp, QNetwork)
+    return parts
 
 
 # --------------------------------------------------------------------------- stacked MLP
@@ -125,9 +169,15 @@ class _Group:
     """The runs of one learning rate and schedule (module docstring, "Groups"): their online
     and target networks as stacked tensors, one Adam, and one gradient round."""
 
-    def __init__(self, members: list[RunData]):
+    def __init__(self, members: list[RunData], network_fns: list):
         self.members = members
-        nets = [m.new_network() for m in members]  # each run's seeded initial network
+        # Each run's seeded initial network; a residual one's learned part is its MLP.
+        self.networks = [m.new_network(fn) for m, fn in zip(members, network_fns, strict=True)]
+        parts = [residual_parts(net) for net in self.networks]
+        if len({p is None for p in parts}) > 1:
+            raise ValueError("the runs of a stack must all be QNetworks or all residual networks")
+        self.residual = parts[0] is not None
+        nets = [p.mlp for p in parts] if self.residual else self.networks
         self.params = [p.requires_grad_() for p in stack_networks(nets)]
         self.target = [p.detach().clone() for p in self.params]
         self.optimizer = torch.optim.Adam(self.params, lr=members[0].config.lr, fused=True)
@@ -138,6 +188,17 @@ class _Group:
             return torch.tensor(values, dtype=dtype, device=device)
 
         self.max_grad_norm = per_run([c.max_grad_norm for c in cfgs])
+        self.split = None  # a residual stack's (prior, MLP input) of a flat batch
+        if self.residual:
+            keys = {p.split_key for p in parts}
+            if len(keys) > 1:
+                raise ValueError(
+                    f"the residual networks of a stack must split alike, got split_keys {keys}"
+                )
+            self.split = parts[0].split
+            self.weight = per_run([[[p.weight]] for p in parts])
+            self.output_l2 = per_run([p.output_l2 for p in parts])
+            self.any_l2 = any(p.output_l2 > 0 for p in parts)
         self.huber_delta = per_run([[c.huber_delta] for c in cfgs])
         self.one_delta = len({c.huber_delta for c in cfgs}) == 1
         self.double = per_run([[c.double_dqn] for c in cfgs], torch.bool)
@@ -181,7 +242,7 @@ class _Group:
         # of all of them, refreshed at each target update, stand in for the target forward.
         self.table = None
         task = members[0].task
-        if self.flat is not None and hasattr(task, "observation_table"):
+        if self.flat is not None and not self.residual and hasattr(task, "observation_table"):
             observations = torch.from_numpy(task.observation_table()).to(device)
             if all(
                 c.target_update_every * c.batch_size >= TABLE_WHEN * len(observations) for c in cfgs
@@ -197,11 +258,26 @@ class _Group:
             target = [t[rows] for t in self.target]
             return stacked_forward(target, self.table_input[: len(target[0])].contiguous())
 
+    def inputs(self, obs: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """(G, B, obs_dim) observations -> (their (G, B, n_actions) prior, or None for plain
+        QNetworks; the (G, B, d) inputs of the stacked MLP)."""
+        if self.split is None:
+            return None, obs
+        g, b = obs.shape[:2]
+        with torch.no_grad():
+            prior, x = self.split(obs.flatten(0, 1))
+        return prior.view(g, b, -1), x.view(g, b, -1)
+
+    def q_values(self, params, prior, x) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Q-values, the stacked MLP's outputs) of ``inputs``' (prior, x), both (G, B, A)."""
+        out = stacked_forward(params, x)
+        return (out, out) if prior is None else (prior + self.weight * out, out)
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         """(G, num_envs, n_actions) Q-values of the runs' current (G, num_envs, obs_dim) obs."""
         with torch.inference_mode():
             x = torch.from_numpy(obs).to(self.params[0].device)
-            return stacked_forward(self.params, x).cpu().numpy()
+            return self.q_values(self.params, *self.inputs(x))[0].cpu().numpy()
 
     def draw_uniform(self, due: int) -> None:
         """Draw the uniform runs' indices for this env step's ``due`` rounds at once: one
@@ -244,21 +320,22 @@ class _Group:
         for each); returns the runs' losses."""
         b, draws = self._batches(k)
         G, width = len(self.members), self.width
-        q_all = stacked_forward(self.params, b["obs"])
+        q_all, out = self.q_values(self.params, *self.inputs(b["obs"]))
         q = q_all.gather(2, b["action"][..., None])[..., 0]
         with torch.no_grad():
             flat = {
                 k: b[k].flatten(0, 1) for k in ("reward", "discount", "terminated", "next_mask")
             }
+            next_inputs = self.inputs(b["next_obs"])  # one split for the target and online
             if self.table is None:
-                next_target = stacked_forward(self.target, b["next_obs"]).flatten(0, 1)
+                next_target = self.q_values(self.target, *next_inputs)[0].flatten(0, 1)
             else:  # row g * K + k of the flat table: run g's values of observation k
                 slots = self.observation_index(b["next_obs"].numpy()) + self.table_row
                 next_target = self.table.flatten(0, 1)[torch.from_numpy(slots).flatten()]
             args = (flat["reward"], flat["discount"], flat["terminated"], flat["next_mask"])
             y = None if self.all_double else td_target(*args, next_target).view(G, width)
             if self.any_double:
-                online_next = stacked_forward(self.params, b["next_obs"]).flatten(0, 1)
+                online_next = self.q_values(self.params, *next_inputs)[0].flatten(0, 1)
                 y_double = td_target(*args, next_target, online_next).view(G, width)
                 y = y_double if y is None else torch.where(self.double, y_double, y)
         if self.one_delta:
@@ -271,6 +348,9 @@ class _Group:
         # Row g is run g's loss (PER weights times its mean over its own batch); the gradient
         # of their sum is each run's gradient of its own loss.
         losses = (b["weights"] * huber * self.column_weight).sum(dim=1)
+        if self.residual and self.any_l2:  # each run's penalty: its mean over its own states
+            penalty = (out.square().sum(dim=2) * self.column_weight).sum(dim=1)
+            losses = losses + self.output_l2 * penalty
         values = losses.tolist()
         for m, value in zip(self.members, values, strict=True):
             if not math.isfinite(value):
@@ -317,20 +397,26 @@ class _Group:
                     self.table[g] = self._target_values(slice(g, g + 1))[0]
         return values
 
-    def network(self, g: int) -> QNetwork:
-        """Run g's current weights as an ordinary QNetwork."""
-        m = self.members[g]
-        net = QNetwork(m.obs_dim, m.n_actions, m.config.hidden).to(self.params[0].device)
+    def network(self, g: int) -> torch.nn.Module:
+        """Run g's current weights as an ordinary network: a QNetwork, or a copy of its
+        residual network (``copy.deepcopy``) holding them in its MLP."""
+        net = copy.deepcopy(self.networks[g])
         with torch.no_grad():
-            for p, q in zip(net.parameters(), unstacked(self.params, g), strict=True):
+            for p, q in zip(self._learned(net), unstacked(self.params, g), strict=True):
                 p.copy_(q)
         return net
 
-    def optimizer_state(self, g: int, net: QNetwork) -> dict:
-        """Run g's Adam state as its own ``torch.optim.Adam(fused=True).state_dict()`` (what
-        ``dqn.train``'s ``init_state["optimizer"]`` takes)."""
-        own = torch.optim.Adam(net.parameters(), lr=self.members[g].config.lr, fused=True)
-        for p, q in zip(net.parameters(), self.params, strict=True):
+    def _learned(self, net: torch.nn.Module) -> list[torch.Tensor]:
+        """The parameters of ``net`` that the stack learns, in the stacked order."""
+        mlp = net.residual_parts().mlp if self.residual else net
+        return list(mlp.parameters())
+
+    def optimizer_state(self, g: int, net: torch.nn.Module) -> dict:
+        """Run g's Adam state as its own ``torch.optim.Adam(fused=True).state_dict()`` over
+        the parameters it learns (what ``dqn.train``'s ``init_state["optimizer"]`` takes)."""
+        learned = self._learned(net)
+        own = torch.optim.Adam(learned, lr=self.members[g].config.lr, fused=True)
+        for p, q in zip(learned, self.params, strict=True):
             state = self.optimizer.state.get(q)
             if state:  # torch keeps no state for a parameter never stepped
                 moments = [state["exp_avg"][g], state["exp_avg_sq"][g]]
@@ -349,30 +435,44 @@ def train_stacked(
     make_task,
     eval_fn: Callable | Sequence[Callable | None] | None = None,
     progress: bool = True,
+    network_fn: Callable | Sequence[Callable | None] | None = None,
 ) -> list[TrainResult]:
     """Train one DQN per config, all in lockstep; returns one ``TrainResult`` per config.
 
-    Each result is what ``dqn.train(config, make_task, eval_fn)`` returns, within the module
-    docstring's contract: its log rows (the same columns, at the same env steps), its network
-    as an ordinary ``QNetwork`` in eval mode and its Adam state. ``wall_s`` (in the rows and
-    the result) is the stack's clock: the time since the stack started, shared by its runs.
+    Each result is what ``dqn.train(config, make_task, eval_fn, network_fn=network_fn)``
+    returns, within the module docstring's contract: its log rows (the same columns, at the
+    same env steps), its network in eval mode (a ``QNetwork``, or a copy of its residual
+    network) and its Adam state. ``wall_s`` (in the rows and the result) is the stack's clock:
+    training time since the stack started, the log rows' evaluations excluded (as in
+    ``dqn.train``), shared by its runs.
 
-    ``eval_fn`` is None, one callable for every run, or one callable (or None) per config;
-    it is called as ``eval_fn(q_network)`` at each of that run's log rows. The configs must
-    share ``SHARED`` (``check_stack``); the module docstring lists what is per run.
-    Raises FloatingPointError, naming the run's seed, gradient and env step, on a non-finite
-    loss.
+    ``make_task`` is one task factory for every run or one per config; ``eval_fn`` and
+    ``network_fn`` are None, one callable for every run, or one callable (or None) per config.
+    ``eval_fn(q_network)`` is called at each of that run's log rows; ``network_fn(obs_dim,
+    n_actions)`` builds a run's initial network (a ``QNetwork`` when None), seeded as in
+    ``dqn.train``: a ``QNetwork`` or a residual network (module docstring), the same kind for
+    every run of a learning rate and schedule. The configs must share ``SHARED``
+    (``check_stack``); the module docstring lists what is per run. Raises FloatingPointError,
+    naming the run's seed, gradient and env step, on a non-finite loss.
     """
     configs = check_stack(configs)
-    if eval_fn is None or callable(eval_fn):
-        eval_fns = [eval_fn] * len(configs)
-    else:
-        eval_fns = list(eval_fn)
-        if len(eval_fns) != len(configs):
-            raise ValueError(f"eval_fn must be one callable or {len(configs)}, got {len(eval_fns)}")
+
+    def per_config(name, value, allow_none=True):
+        if (value is None and allow_none) or callable(value):
+            return [value] * len(configs)
+        values = list(value)
+        if len(values) != len(configs):
+            raise ValueError(f"{name} must be one callable or {len(configs)}, got {len(values)}")
+        return values
+
+    eval_fns = per_config("eval_fn", eval_fn)
+    make_tasks = per_config("make_task", make_task, allow_none=False)
+    network_fns = per_config("network_fn", network_fn)
     first = configs[0]
     with deterministic(torch.device(first.device)):
-        members = [RunData(c, make_task, f) for c, f in zip(configs, eval_fns, strict=True)]
+        members = [
+            RunData(c, task, f) for c, task, f in zip(configs, make_tasks, eval_fns, strict=True)
+        ]
         sizes = {(m.obs_dim, m.n_actions) for m in members}
         if len(sizes) > 1:
             raise ValueError(f"the runs' tasks differ in (obs_dim, n_actions): {sorted(sizes)}")
@@ -390,16 +490,21 @@ def train_stacked(
                         f"({c.n_step * c.num_envs}) in a stack where another run shares its lr "
                         f"and schedule, got {c.learning_starts}"
                     )
-        groups = [_Group([members[i] for i in rows]) for rows in by_key.values()]
-        started = time.perf_counter()
+        groups = [
+            _Group([members[i] for i in rows], [network_fns[i] for i in rows])
+            for rows in by_key.values()
+        ]
+        clock = {"started": time.perf_counter()}
 
         def log_rows(final: bool) -> None:
+            before = time.perf_counter()
             for group in groups:
                 for g, m in enumerate(group.members):
                     cfg, c = m.config, m.counters
                     if final or c["env_steps"] >= c["next_eval"]:
-                        m.log_row(group.network(g), time.perf_counter() - started)
+                        m.log_row(group.network(g), before - clock["started"])
                         c["next_eval"] = (c["env_steps"] // cfg.eval_every + 1) * cfg.eval_every
+            clock["started"] += time.perf_counter() - before  # the clock is training time only
 
         bar = tqdm(total=first.total_env_steps, disable=not progress, unit="step")
         with bar:
@@ -419,7 +524,7 @@ def train_stacked(
                 env_steps += first.num_envs
                 bar.update(first.num_envs)
                 log_rows(final=env_steps >= first.total_env_steps)
-        wall_s = time.perf_counter() - started
+        wall_s = time.perf_counter() - clock["started"]
         results: list[TrainResult] = [None] * len(members)  # type: ignore[list-item]
         for rows, group in zip(by_key.values(), groups, strict=True):
             for g, i in enumerate(rows):

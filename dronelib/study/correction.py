@@ -17,9 +17,10 @@ Correction seed s sits on base seed ``s % BASE_SEEDS``. The L2 coefficient on de
 trust-region margin of the scored policy, are chosen by ``tuning_record`` over
 ``DELTA_L2_SPACE`` x ``MARGIN_SPACE`` (``tuning_protocol``) on tuning seeds that are not the
 reported ones.
-Every setting (``settings``) is a ``CorrectionRunConfig``; ``run_any`` is the one function the
-notebook's sweeps send to worker processes (a base run or a correction run), and
-``setting_summary`` turns one setting's runs into the numbers of the results file.
+Every setting (``settings``) is a ``CorrectionRunConfig``; ``sweep_corrections`` trains each
+setting's seeds as one lockstep stack (``CorrectionStack``) in a worker process, ``run_any``
+runs the 5x5 base networks, and ``setting_summary`` turns one setting's runs into the numbers
+of the results file.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dronelib.common.checks import check_choice, check_type
+from dronelib.common.checks import check_choice, check_int, check_type
 from dronelib.common.stats import mean_ci95
 from dronelib.learn.correction import (
     CORRECTION_DQN,
@@ -41,6 +42,7 @@ from dronelib.learn.correction import (
     evaluation_tasks,
     margin_key,
     train_correction,
+    train_corrections,
 )
 from dronelib.learn.curriculum import (
     STUDY_DQN,
@@ -54,6 +56,7 @@ from dronelib.learn.exact_q import TabularQ
 from dronelib.learn.policy import load_q_network
 from dronelib.study.curves import steps_to_threshold
 from dronelib.study.profiles import CorrectionSizes
+from dronelib.study.sweeps import config_fields, run_sweep
 from dronelib.study.tuning import TuningProtocol
 
 BASE_5X5 = "plain5x5"
@@ -144,13 +147,13 @@ process: the runs of one worker on the same base and tasks (every oracle run, an
 s + BASE_SEEDS) share one exact scoring of it."""
 
 
-def run_correction(config: CorrectionRunConfig, seed: int) -> dict:
-    """One correction (or joint-DQN) run for ``dronelib.study.sweeps.run_sweep``: the result of
-    ``learn.correction.train_correction`` with seed ``seed``, on its base (``single``)."""
+def _prepared(config: CorrectionRunConfig, seed: int) -> tuple:
+    """``(correction config with seed, its base, its decomposition's scores or None)`` of one
+    run; the scores are kept per process (``_DECOMPOSITIONS``)."""
     cfg = config.correction.with_(dqn={"seed": int(seed)})
     single = config.single(seed)
     if cfg.method == "joint":
-        return train_correction(cfg, single)
+        return cfg, single, None
     file = None
     if config.base is not None:
         stat = config.base_path(seed).stat()
@@ -160,12 +163,68 @@ def run_correction(config: CorrectionRunConfig, seed: int) -> dict:
     if key not in _DECOMPOSITIONS:
         tasks = evaluation_tasks(delivery, cfg.eval_tasks, cfg.eval_seed)
         _DECOMPOSITIONS[key] = decomposition_scores(single, cfg, tasks)
-    return train_correction(cfg, single, decomposition=dict(_DECOMPOSITIONS[key]))
+    return cfg, single, dict(_DECOMPOSITIONS[key])
+
+
+def run_correction(config: CorrectionRunConfig, seed: int) -> dict:
+    """One correction (or joint-DQN) run for ``dronelib.study.sweeps.run_sweep``: the result of
+    ``learn.correction.train_correction`` with seed ``seed``, on its base (``single``)."""
+    cfg, single, decomposition = _prepared(config, seed)
+    return train_correction(cfg, single, decomposition=decomposition)
+
+
+@dataclass(frozen=True)
+class CorrectionStack:
+    """The seeds of one run config, trained in lockstep by ``run_correction_stack``."""
+
+    run: CorrectionRunConfig
+    seeds: tuple[int, ...]
+
+    def __post_init__(self):
+        check_type("run", self.run, CorrectionRunConfig)
+        if not self.seeds:
+            raise ValueError("a stack needs at least one seed")
+        for i, s in enumerate(self.seeds):
+            check_int(f"seeds[{i}]", s, 0)
+
+
+def run_correction_stack(stack: CorrectionStack, seed: int = 0) -> dict:
+    """The runs of ``stack`` in lockstep (``learn.correction.train_corrections``); ``seed`` is
+    unused (each run has its own). Returns ``{"runs": [...]}``, one ``run_correction`` result
+    per seed, in order; each run's ``wall_s`` is the stack's training clock."""
+    prepared = [_prepared(stack.run, s) for s in stack.seeds]
+    cfgs, singles, decompositions = (list(part) for part in zip(*prepared, strict=True))
+    return {"runs": train_corrections(cfgs, singles, decompositions=decompositions)}
+
+
+def sweep_corrections(runs, seeds, executor=None, progress: bool = True) -> list[dict]:
+    """``run_sweep(runs, seeds, run_correction)``'s rows, in its order, each config's seeds
+    trained as one stack (``run_correction_stack``) in a worker process, the costliest stacks
+    first (``run_cost``). A stack that fails marks each of its runs ``status="error"`` with
+    its traceback."""
+    runs, seeds = list(runs), [int(s) for s in seeds]
+    for i, run in enumerate(runs):
+        check_type(f"runs[{i}]", run, CorrectionRunConfig)
+    stacks = [CorrectionStack(run, tuple(seeds)) for run in runs]
+    done = run_sweep(
+        stacks, [0], run_correction_stack, executor=executor, progress=progress, cost=run_cost
+    )
+    rows = []
+    for i, (run, row) in enumerate(zip(runs, done, strict=True)):
+        if row["status"] == "ok":
+            results = [{**r, "status": "ok", "error": None} for r in row["runs"]]
+        else:
+            results = [{"status": "error", "error": row["error"]}] * len(seeds)
+        for s, result in zip(seeds, results, strict=True):
+            rows.append({"config_index": i, **config_fields(run), "seed": s, **result})
+    return rows
 
 
 def run_cost(config) -> float:
     """Estimated run time of a sweep's config (arbitrary units), for ``run_sweep(cost=...)``:
     the long 10x10 runs start first."""
+    if isinstance(config, CorrectionStack):
+        return run_cost(config.run) * len(config.seeds)
     if isinstance(config, CorrectionRunConfig):
         dqn = config.correction.dqn
         return dqn.total_env_steps / dqn.train_every * dqn.batch_size * dqn.hidden[0]
