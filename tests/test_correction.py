@@ -799,6 +799,20 @@ def test_the_tuning_record_chooses_the_coefficient_and_the_margin_by_the_mean_ov
         tuning_record(protocol, configs, rows[:-1])
 
 
+def test_the_cost_model_starts_the_widest_stacks_first(tmp_path):
+    """``run_cost`` puts the 5-drone stacks (3,125 joint actions) before the 3-drone ones,
+    and those before the 5x5 ones, as their training times in the full profile are ordered."""
+    from dronelib.study.correction import CorrectionStack, run_cost, settings
+    from dronelib.study.profiles import sizes
+
+    found = {
+        s.key: s.run for s in settings(sizes("04_correction", "full"), tmp_path, tmp_path, 0.01)
+    }
+    cost = {k: run_cost(CorrectionStack(run, tuple(range(5)))) for k, run in found.items()}
+    assert cost["10x10_n5"] > cost["10x10_n3"] > cost["5x5_n4"] > cost["5x5_n3"] > cost["5x5_n2"]
+    assert cost["10x10_n3_joint"] == cost["10x10_n3"]
+
+
 def test_a_sweep_of_stacks_gives_the_rows_of_the_single_runs(tmp_path):
     """``sweep_corrections``: each config's seeds as one stack, rows in ``run_sweep``'s order
     with the single runs' numbers (to float rounding); a failed stack marks each of its runs."""
@@ -838,7 +852,7 @@ def test_a_sweep_of_stacks_gives_the_rows_of_the_single_runs(tmp_path):
         single = run_correction(runs[row["config_index"]], row["seed"])
         assert_same_run(row, single)
         assert row["correction.n_agents"] == 2
-    assert run_cost(CorrectionStack(runs[0], (0, 1))) == 2 * run_cost(runs[0])
+    assert run_cost(CorrectionStack(runs[0], (0, 1))) > run_cost(runs[0]) > 0
     failed = sweep_corrections(runs[:1], [0, 1], executor=Dead(), progress=False)
     assert [r["status"] for r in failed] == ["error", "error"]
     assert all("the worker died" in r["error"] for r in failed)

@@ -34,6 +34,8 @@ import numpy as np
 
 from dronelib.common.checks import check_choice, check_int, check_type
 from dronelib.common.stats import mean_ci95
+from dronelib.env.encoders import obs_size
+from dronelib.env.moves import N_ACTIONS
 from dronelib.learn.correction import (
     CORRECTION_DQN,
     JOINT_DQN,
@@ -220,15 +222,36 @@ def sweep_corrections(runs, seeds, executor=None, progress: bool = True) -> list
     return rows
 
 
+ROUND_OVERHEAD_S = 0.006
+"""Seconds a stack's gradient round spends beside its arithmetic (acting, replay, the calls
+of autograd and Adam), one thread: ``run_cost``'s fit to notebook 04's stacks
+(``docs/performance.md``)."""
+FLOPS_PER_S = 45e9
+"""A stack's arithmetic rate on one thread of this machine (the same fit)."""
+
+
 def run_cost(config) -> float:
-    """Estimated run time of a sweep's config (arbitrary units), for ``run_sweep(cost=...)``:
-    the long 10x10 runs start first."""
+    """Estimated training seconds of a sweep's config on one thread (``CorrectionStack``: all
+    its seeds; ``CorrectionRunConfig``: one run), for ``run_sweep(cost=...)``: the costliest
+    start first, so that no worker is left with a long one at the end. A gradient round costs
+    ``ROUND_OVERHEAD_S`` plus its arithmetic at ``FLOPS_PER_S``: delta's forward and backward
+    on the batch (three passes' worth) and two forwards on the next states, of every run."""
     if isinstance(config, CorrectionStack):
-        return run_cost(config.run) * len(config.seeds)
+        return _training_seconds(config.run.correction, len(config.seeds))
     if isinstance(config, CorrectionRunConfig):
-        dqn = config.correction.dqn
-        return dqn.total_env_steps / dqn.train_every * dqn.batch_size * dqn.hidden[0]
+        return _training_seconds(config.correction, 1)
     return 0.0
+
+
+def _training_seconds(correction: CorrectionConfig, runs: int) -> float:
+    dqn, delivery = correction.dqn, correction.delivery()
+    g = delivery.grid
+    per_drone = obs_size(correction.obs, g.width, g.height, delivery.f_max)
+    widths = [correction.n_agents * per_drone, *dqn.hidden, N_ACTIONS**correction.n_agents]
+    macs = sum(a * b for a, b in zip(widths[:-1], widths[1:], strict=False))
+    rounds = max(dqn.total_env_steps - dqn.learning_starts, 0) / dqn.train_every
+    flops = 2 * 5 * runs * dqn.batch_size * macs
+    return rounds * dqn.gradient_steps * (ROUND_OVERHEAD_S + flops / FLOPS_PER_S)
 
 
 def run_any(config, seed: int) -> dict:
