@@ -20,7 +20,7 @@ from scipy import stats
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.env.tabular import Rendezvous
 from dronelib.learn.dqn import DQNConfig, QNetwork, train
-from dronelib.learn.stacked import SHARED, _Group, check_stack, train_stacked
+from dronelib.learn.stacked import SHARED, ResidualParts, _Group, check_stack, train_stacked
 from dronelib.learn.tasks import DeliveryTask, RendezvousTask
 from dronelib.study.rendezvous import (
     RENDEZVOUS_DQN,
@@ -269,3 +269,30 @@ def test_bad_stacks_are_refused():
     early = dataclasses.replace(BASE, learning_starts=8)
     with pytest.raises(ValueError, match=r"configs\[0\]\.learning_starts"):
         train_stacked([early, dataclasses.replace(early, seed=1)], make_rendezvous)
+
+
+class _Residual(torch.nn.Module):
+    """A residual network of the rendezvous: a zero prior and a QNetwork on the observation."""
+
+    def __init__(self, obs_dim, n_actions, key=0):
+        super().__init__()
+        self.mlp, self.key = QNetwork(obs_dim, n_actions, BASE.hidden), key
+
+    def residual_parts(self):
+        def split(obs):
+            return torch.zeros(len(obs), self.mlp.net[-1].out_features), obs
+
+        return ResidualParts(mlp=self.mlp, split=split, split_key=self.key)
+
+
+def test_a_stack_refuses_networks_it_cannot_learn():
+    with pytest.raises(TypeError, match=r"a QNetwork or have residual_parts\(\)"):
+        train_stacked([BASE], make_rendezvous, network_fn=torch.nn.Linear, progress=False)
+    mixed = [None, _Residual]
+    with pytest.raises(ValueError, match="all be QNetworks or all residual networks"):
+        train_stacked([BASE, BASE], make_rendezvous, network_fn=mixed, progress=False)
+    keys = [functools.partial(_Residual, key=k) for k in (0, 1)]
+    with pytest.raises(ValueError, match="split alike"):
+        train_stacked([BASE, BASE], make_rendezvous, network_fn=keys, progress=False)
+    with pytest.raises(ValueError, match="network_fn"):
+        train_stacked([BASE, BASE], make_rendezvous, network_fn=[None], progress=False)

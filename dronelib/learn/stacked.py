@@ -175,7 +175,10 @@ class _Group:
         self.networks = [m.new_network(fn) for m, fn in zip(members, network_fns, strict=True)]
         parts = [residual_parts(net) for net in self.networks]
         if len({p is None for p in parts}) > 1:
-            raise ValueError("the runs of a stack must all be QNetworks or all residual networks")
+            raise ValueError(
+                "the runs of one learning rate and schedule must all be QNetworks or all "
+                "residual networks"
+            )
         self.residual = parts[0] is not None
         nets = [p.mlp for p in parts] if self.residual else self.networks
         self.params = [p.requires_grad_() for p in stack_networks(nets)]
