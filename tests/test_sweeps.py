@@ -48,7 +48,9 @@ def pid_or_die(config: dict, seed: int) -> dict:
 
 def sleep_for(config: dict, seed: int) -> dict:
     if config["s"]:
-        print("started", flush=True)  # a worker shares its parent's stdout
+        # A worker shares its parent's stdout; one write of a short line to a pipe is atomic,
+        # where print's text and newline from two workers can interleave.
+        os.write(sys.stdout.fileno(), b"started\n")
     time.sleep(config["s"])
     return {}
 
