@@ -20,15 +20,13 @@ import argparse
 import numpy as np
 import torch
 
-from dronelib.learn.correction import DELTA_L2
 from dronelib.study.correction import (
     CorrectionStack,
+    full_setting,
     run_correction,
     run_correction_stack,
-    settings,
 )
 from dronelib.study.pipeline import REPO_ROOT
-from dronelib.study.profiles import sizes
 
 
 def main():
@@ -38,12 +36,10 @@ def main():
     parser.add_argument("--env-steps", type=int, default=16_500)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    found = {
-        s.key: s for s in settings(sizes("04_correction", "full"), REPO_ROOT, REPO_ROOT, DELTA_L2)
-    }
-    if args.setting not in found:
-        parser.error(f"--setting must be one of {sorted(found)}, got {args.setting!r}")
-    run = found[args.setting].run
+    try:
+        run = full_setting(args.setting, REPO_ROOT).run
+    except ValueError as error:
+        parser.error(f"--{error}")
     steps = args.env_steps
     dqn = dict(total_env_steps=steps, eval_every=steps, learning_starts=min(2_000, steps // 4))
     correction = run.correction.with_(dqn=dqn, eval_tasks=200, validation_tasks=0, margins=())

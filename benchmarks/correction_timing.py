@@ -19,10 +19,9 @@ import time
 
 import torch
 
-from dronelib.learn.correction import DELTA_L2, train_correction
-from dronelib.study.correction import settings
+from dronelib.learn.correction import train_correction
+from dronelib.study.correction import full_setting
 from dronelib.study.pipeline import REPO_ROOT
-from dronelib.study.profiles import sizes
 
 
 def main():
@@ -31,12 +30,10 @@ def main():
     parser.add_argument("--env-steps", type=int, default=8_250)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    found = {
-        s.key: s for s in settings(sizes("04_correction", "full"), REPO_ROOT, REPO_ROOT, DELTA_L2)
-    }
-    if args.setting not in found:
-        parser.error(f"--setting must be one of {sorted(found)}, got {args.setting!r}")
-    run = found[args.setting].run
+    try:
+        run = full_setting(args.setting, REPO_ROOT).run
+    except ValueError as error:
+        parser.error(f"--{error}")
     steps = args.env_steps
     config = run.correction.with_(
         eval_tasks=200, dqn=dict(total_env_steps=steps, eval_every=steps, seed=0)

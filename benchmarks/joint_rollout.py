@@ -17,11 +17,10 @@ import time
 
 import torch
 
-from dronelib.learn.correction import DELTA_L2, evaluation_tasks, network_factory
+from dronelib.learn.correction import evaluation_tasks, network_factory
 from dronelib.learn.policy import JointQPolicy
-from dronelib.study.correction import settings
+from dronelib.study.correction import full_setting
 from dronelib.study.pipeline import REPO_ROOT
-from dronelib.study.profiles import sizes
 
 
 class EveryEpisode(JointQPolicy):
@@ -33,11 +32,8 @@ class EveryEpisode(JointQPolicy):
 
 def main():
     torch.set_num_threads(1)
-    found = {
-        s.key: s for s in settings(sizes("04_correction", "full"), REPO_ROOT, REPO_ROOT, DELTA_L2)
-    }
     for key in ("10x10_n3", "10x10_n5"):
-        run = found[key].run
+        run = full_setting(key, REPO_ROOT).run
         cfg = run.correction.with_(dqn={"seed": 0})
         net = network_factory(cfg, run.single(0))(0, 5**cfg.n_agents)
         torch.manual_seed(1)

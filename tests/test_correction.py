@@ -860,3 +860,12 @@ def test_a_sweep_of_stacks_gives_the_rows_of_the_single_runs(tmp_path):
         CorrectionStack(runs[0], ())
     with pytest.raises(ValueError, match=r"runs\[0\] must be a CorrectionRunConfig"):
         sweep_corrections([cfg], [0], executor=Inline(), progress=False)
+
+
+def test_a_full_setting_is_found_by_its_key_and_a_wrong_key_names_them(tmp_path):
+    from dronelib.study.correction import full_setting
+
+    setting = full_setting("10x10_n3_ppo", tmp_path)
+    assert setting.key == "10x10_n3_ppo" and setting.run.base_kind == "ppo"
+    with pytest.raises(ValueError, match=r"setting must be one of \[.*'5x5_n2'.*got 'n3'"):
+        full_setting("n3", tmp_path)

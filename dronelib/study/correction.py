@@ -38,6 +38,7 @@ from dronelib.env.encoders import obs_size
 from dronelib.env.moves import N_ACTIONS
 from dronelib.learn.correction import (
     CORRECTION_DQN,
+    DELTA_L2,
     JOINT_DQN,
     CorrectionConfig,
     decomposition_scores,
@@ -58,6 +59,7 @@ from dronelib.learn.exact_q import TabularQ
 from dronelib.learn.policy import load_q_network
 from dronelib.study.curves import steps_to_threshold
 from dronelib.study.profiles import CorrectionSizes
+from dronelib.study.profiles import sizes as profile_sizes
 from dronelib.study.sweeps import config_fields, run_sweep
 from dronelib.study.tuning import TuningProtocol
 
@@ -402,6 +404,19 @@ def settings(
     for kind in ("dqn", "ppo", "exact"):
         out.append(_with_base("10x10_n5", "5 drones", "fig12b", five, files, "10x10", kind))
     return out
+
+
+def full_setting(key: str, root, delta_l2: float = DELTA_L2, margin: float = 0.0) -> Setting:
+    """The full profile's setting ``key`` (``settings``) on the bases under ``root/models``
+    (the committed ones, from the repo root): what the benchmarks time. A ValueError names
+    the keys there are."""
+    found = {
+        s.key: s
+        for s in settings(profile_sizes("04_correction", "full"), root, root, delta_l2, margin)
+    }
+    if key not in found:
+        raise ValueError(f"setting must be one of {sorted(found)}, got {key!r}")
+    return found[key]
 
 
 def tuning_settings(sizes: CorrectionSizes, out_dir) -> list[CorrectionRunConfig]:
