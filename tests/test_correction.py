@@ -818,6 +818,8 @@ def test_a_sweep_of_stacks_gives_the_rows_of_the_single_runs(tmp_path):
     with the single runs' numbers (to float rounding); a failed stack marks each of its runs."""
     from concurrent.futures import Future
 
+    from test_rendezvous import _Inline as Inline
+
     from dronelib.study.correction import (
         CorrectionRunConfig,
         CorrectionStack,
@@ -825,12 +827,6 @@ def test_a_sweep_of_stacks_gives_the_rows_of_the_single_runs(tmp_path):
         run_cost,
         sweep_corrections,
     )
-
-    class Inline:
-        def submit(self, fn, *args):
-            future = Future()
-            future.set_result(fn(*args))
-            return future
 
     class Dead(Inline):
         def submit(self, fn, *args):

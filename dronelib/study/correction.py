@@ -60,7 +60,7 @@ from dronelib.learn.policy import load_q_network
 from dronelib.study.curves import steps_to_threshold
 from dronelib.study.profiles import CorrectionSizes
 from dronelib.study.profiles import sizes as profile_sizes
-from dronelib.study.sweeps import config_fields, run_sweep
+from dronelib.study.sweeps import run_stacked_sweep
 from dronelib.study.tuning import TuningProtocol
 
 BASE_5X5 = "plain5x5"
@@ -210,18 +210,17 @@ def sweep_corrections(runs, seeds, executor=None, progress: bool = True) -> list
     for i, run in enumerate(runs):
         check_type(f"runs[{i}]", run, CorrectionRunConfig)
     stacks = [CorrectionStack(run, tuple(seeds)) for run in runs]
-    done = run_sweep(
-        stacks, [0], run_correction_stack, executor=executor, progress=progress, cost=run_cost
+    pairs = [[(i, s) for s in seeds] for i in range(len(runs))]
+    return run_stacked_sweep(
+        runs,
+        seeds,
+        stacks,
+        pairs,
+        run_correction_stack,
+        executor=executor,
+        progress=progress,
+        cost=run_cost,
     )
-    rows = []
-    for i, (run, row) in enumerate(zip(runs, done, strict=True)):
-        if row["status"] == "ok":
-            results = [{**r, "status": "ok", "error": None} for r in row["runs"]]
-        else:
-            results = [{"status": "error", "error": row["error"]}] * len(seeds)
-        for s, result in zip(seeds, results, strict=True):
-            rows.append({"config_index": i, **config_fields(run), "seed": s, **result})
-    return rows
 
 
 ROUND_OVERHEAD_S = 0.006

@@ -48,7 +48,7 @@ from dronelib.learn.stacked import SHARED, train_stacked
 from dronelib.learn.tasks import RendezvousTask
 from dronelib.solve.value_iteration import value_iteration
 from dronelib.study.curves import curve_band, settle_point, summarize_steps
-from dronelib.study.sweeps import config_fields, run_sweep
+from dronelib.study.sweeps import run_stacked_sweep
 from dronelib.study.tuning import TuningProtocol, check_knobs, load_or_tune, trial_scores
 
 RENDEZVOUS_EVAL_SEED = 1_000_003
@@ -362,21 +362,16 @@ def sweep_rendezvous(
     configs = list(configs)
     workers = (os.cpu_count() or 1) if workers is None else check_int("workers", workers, 1)
     stacks, pairs = rendezvous_stacks(configs, seeds, max_stack, min_stacks=workers)
-    done = run_sweep(
-        stacks, [0], run_rendezvous_stack, executor=executor, progress=progress, cost=stack_cost
+    return run_stacked_sweep(
+        configs,
+        seeds,
+        stacks,
+        pairs,
+        run_rendezvous_stack,
+        executor=executor,
+        progress=progress,
+        cost=stack_cost,
     )
-    by_pair = {}
-    for row, chunk in zip(done, pairs, strict=True):
-        if row["status"] == "ok":
-            runs = [{**run, "status": "ok", "error": None} for run in row["runs"]]
-        else:
-            runs = [{"status": "error", "error": row["error"]}] * len(chunk)
-        by_pair.update(zip(chunk, runs, strict=True))
-    return [
-        {"config_index": i, **config_fields(c), "seed": int(s), **by_pair[i, int(s)]}
-        for i, c in enumerate(configs)
-        for s in seeds
-    ]
 
 
 # ------------------------------------------------------------------------------- tuning

@@ -164,3 +164,33 @@ def run_sweep(
     for k, (i, config, seed) in enumerate(pairs):
         rows.append({"config_index": i, **config_fields(config), "seed": seed, **outcomes[k]})
     return rows
+
+
+def run_stacked_sweep(
+    configs: list,
+    seeds: list[int],
+    stacks: list,
+    pairs: list,
+    run_fn,
+    executor: Executor | None = None,
+    progress=True,
+    cost: Callable | None = None,
+) -> list[dict]:
+    """``run_sweep(configs, seeds, ...)``'s rows, in its order, from runs trained as stacks:
+    ``stacks[k]`` holds the runs ``pairs[k]`` (their (config index, seed)), and
+    ``run_fn(stacks[k], 0)`` returns ``{"runs": [...]}``, one result per pair in that order.
+    The stacks run by ``run_sweep(stacks, [0], run_fn, ...)``; a stack that fails marks each
+    of its runs ``status="error"`` with its traceback."""
+    done = run_sweep(stacks, [0], run_fn, executor=executor, progress=progress, cost=cost)
+    by_pair = {}
+    for row, chunk in zip(done, pairs, strict=True):
+        if row["status"] == "ok":
+            runs = [{**run, "status": "ok", "error": None} for run in row["runs"]]
+        else:
+            runs = [{"status": "error", "error": row["error"]}] * len(chunk)
+        by_pair.update(zip(chunk, runs, strict=True))
+    return [
+        {"config_index": i, **config_fields(c), "seed": int(s), **by_pair[i, int(s)]}
+        for i, c in enumerate(configs)
+        for s in seeds
+    ]
