@@ -659,7 +659,10 @@ def test_run_configs_name_their_base():
     cfg = CorrectionConfig("delivery_5x5", n_agents=2)
     run = CorrectionRunConfig(cfg, "m/dqn_seed{seed}.pt", "dqn")
     assert run.base_path(BASE_SEEDS + 1).name == "dqn_seed1.pt"
-    assert isinstance(CorrectionRunConfig(cfg, None, "exact").single(7), TabularQ)
+    oracle = CorrectionRunConfig(cfg, None, "exact")
+    assert isinstance(oracle.single(7), TabularQ)
+    # One exact table per process: every seed's run shares its solved tasks.
+    assert oracle.single(0) is oracle.single(7)
     with pytest.raises(ValueError, match="base_kind"):
         CorrectionRunConfig(cfg, "m/{seed}.pt", "sarsa")
     with pytest.raises(ValueError, match="base"):

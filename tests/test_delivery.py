@@ -446,6 +446,17 @@ def trajectory(seed, cfg, batch=4, steps=40):
     return np.array(states), np.array(rewards)
 
 
+def test_a_copy_with_the_same_map_equals_the_config_built_from_it():
+    config = DeliveryConfig("delivery_5x5", n_agents=3)
+    copy = config.with_(n_agents=1)
+    assert copy == DeliveryConfig("delivery_5x5") and hash(copy) == hash(
+        DeliveryConfig("delivery_5x5")
+    )
+    assert copy.grid is config.grid  # parsed once
+    moved = config.with_(map="delivery_10x10")
+    assert moved.grid.width == 10 and moved.f_max == 10 and moved.n_agents == 3
+
+
 def test_determinism_same_seed_same_trajectory():
     cfg = DeliveryConfig(map="delivery_5x5", n_agents=2, horizon=15)
     s1, r1 = trajectory(11, cfg)

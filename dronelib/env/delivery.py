@@ -147,12 +147,16 @@ class DeliveryConfig:
             )
 
     def with_(self, **changes) -> DeliveryConfig:
-        """A copy with some fields changed (the map stays parsed)."""
+        """A copy with some fields changed. An unchanged map keeps its spec and its parsed grid:
+        a template name stays a name, so the copy equals (and hashes as) the config built from
+        it, and caches keyed by configs find it."""
         if "map" in changes:
             changes.setdefault("f_max", self._given[0])
             changes.setdefault("horizon", self._given[1])
-        changes.setdefault("map", self.grid)
-        return replace(self, **changes)
+            return replace(self, **changes)
+        copy = replace(self, **changes)
+        object.__setattr__(copy, "grid", self.grid)  # the same map: keep its cached tables
+        return copy
 
 
 class DeliveryEnv:
