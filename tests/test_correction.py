@@ -861,6 +861,75 @@ def test_a_sweep_of_stacks_gives_the_rows_of_the_single_runs(tmp_path):
         sweep_corrections([cfg], [0], executor=Inline(), progress=False)
 
 
+def test_a_kept_stack_is_read_back_retrained_when_it_changes_and_never_overwritten(tmp_path):
+    """``CorrectionStack.kept``: the first sweep trains and saves the stack, the next reads the
+    same runs back (and costs nothing to schedule); another config retrains and replaces the
+    file; a corrupt file stops the run, names its path and stays as it is."""
+    from test_rendezvous import _Inline as Inline
+
+    from dronelib.common.io import CorruptFileError
+    from dronelib.study.correction import (
+        CorrectionRunConfig,
+        CorrectionStack,
+        run_correction_stack,
+        run_cost,
+        sweep_corrections,
+    )
+
+    cfg = CorrectionConfig("delivery_5x5", n_agents=2, eval_tasks=8)
+    cfg = cfg.with_(dqn=dict(total_env_steps=256, num_envs=16, learning_starts=64, hidden=(8,)))
+    runs = [
+        CorrectionRunConfig(cfg, base_kind="exact"),
+        CorrectionRunConfig(cfg.with_(method="joint")),
+    ]
+    path = tmp_path / "models" / "04_correction_x.pt"
+    first = sweep_corrections(runs, [0, 1], Inline(), progress=False, kept=[path, None])
+    assert [r["loaded"] for r in first] == [False] * 4 and path.is_file()
+    stack = CorrectionStack(runs[0], (0, 1), str(path))
+    assert run_cost(stack) == 0.0 < run_cost(CorrectionStack(runs[0], (0, 1)))
+    again = sweep_corrections(runs, [0, 1], Inline(), progress=False, kept=[path, None])
+    assert [r["loaded"] for r in again] == [True, True, False, False]
+    for a, b in zip(first[:2], again[:2], strict=True):
+        assert repr(a["log"]) == repr(b["log"]) and a["wall_s"] == b["wall_s"]  # NaN rows too
+        for k, v in a["state_dict"].items():
+            assert torch.equal(v, b["state_dict"][k])
+    other = CorrectionStack(
+        CorrectionRunConfig(cfg.with_(eval_tasks=4), base_kind="exact"), (0, 1), str(path)
+    )
+    assert not any(r["loaded"] for r in run_correction_stack(other)["runs"])
+    assert all(r["loaded"] for r in run_correction_stack(other)["runs"])  # replaced
+    path.write_bytes(b"not a torch file")
+    with pytest.raises(CorruptFileError, match="04_correction_x.pt"):
+        run_correction_stack(stack)
+    assert path.read_bytes() == b"not a torch file"
+    with pytest.raises(ValueError, match="one file"):
+        sweep_corrections(runs, [0], Inline(), progress=False, kept=[path])
+
+
+def test_a_kept_stack_hashes_its_base_files_and_the_10x10_three_drone_settings_keep_theirs(
+    tmp_path,
+):
+    from dronelib.study.correction import CorrectionRunConfig, CorrectionStack, settings, stack_hash
+    from dronelib.study.profiles import sizes
+
+    for s in range(3):
+        (tmp_path / f"dqn_seed{s}.pt").write_bytes(b"base %d" % s)
+    run = CorrectionRunConfig(
+        CorrectionConfig("delivery_5x5", n_agents=2), str(tmp_path / "dqn_seed{seed}.pt")
+    )
+    before = stack_hash(CorrectionStack(run, (0, 1, 2, 3)))
+    assert stack_hash(CorrectionStack(run, (0, 1, 2))) != before
+    (tmp_path / "dqn_seed1.pt").write_bytes(b"retrained")
+    assert stack_hash(CorrectionStack(run, (0, 1, 2, 3))) != before
+    (tmp_path / "dqn_seed2.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="notebook 05"):
+        stack_hash(CorrectionStack(run, (2,)))
+    found = settings(sizes("04_correction", "smoke"), tmp_path, tmp_path, 0.01)
+    kept = {s.key: s.kept for s in found if s.kept is not None}
+    assert sorted(kept) == ["10x10_n3", "10x10_n3_joint", "10x10_n3_oracle", "10x10_n3_ppo"]
+    assert kept["10x10_n3"] == str(tmp_path.resolve() / "models" / "04_correction_10x10_n3.pt")
+
+
 def test_a_full_setting_is_found_by_its_key_and_a_wrong_key_names_them(tmp_path):
     from dronelib.study.correction import full_setting
 

@@ -27,12 +27,15 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from dronelib.common.checks import check_choice, check_int, check_type
+from dronelib.common.io import CorruptFileError, atomic_write, load_torch
 from dronelib.common.stats import mean_ci95
 from dronelib.env.encoders import obs_size
 from dronelib.env.moves import N_ACTIONS
@@ -56,7 +59,7 @@ from dronelib.learn.curriculum import (
     run_curriculum,
 )
 from dronelib.learn.exact_q import TabularQ
-from dronelib.learn.policy import load_q_network
+from dronelib.learn.policy import config_hash, load_or_train, load_q_network
 from dronelib.study.curves import steps_to_threshold
 from dronelib.study.profiles import CorrectionSizes
 from dronelib.study.profiles import sizes as profile_sizes
@@ -183,6 +186,9 @@ class CorrectionStack:
 
     run: CorrectionRunConfig
     seeds: tuple[int, ...]
+    kept: str | None = None
+    """The file that keeps the stack's runs (their logs, scores and networks), read back while
+    it holds this very stack (``stack_hash``); None: trained every time."""
 
     def __post_init__(self):
         check_type("run", self.run, CorrectionRunConfig)
@@ -190,26 +196,101 @@ class CorrectionStack:
             raise ValueError("a stack needs at least one seed")
         for i, s in enumerate(self.seeds):
             check_int(f"seeds[{i}]", s, 0)
+        if self.kept is not None:
+            check_type("kept", self.kept, str)
+
+
+KEPT_LEARNER = "deep-correction stack"
+"""The ``learner`` a kept stack's file records (``learn.policy.load_or_train``)."""
+KEPT_WHAT = "kept deep-correction runs (models/04_correction_<setting>.pt)"
+
+
+def stack_hash(stack: CorrectionStack) -> str:
+    """The config hash a kept stack's file must hold to be read back: of the correction config,
+    the base's kind, the SHA-256 of each seed's base file (a retrained base retrains the
+    corrections on it) and the seeds."""
+    run = stack.run
+    bases = []
+    if run.base is not None:
+        for seed in stack.seeds:
+            path = run.base_path(seed)
+            if not path.exists():
+                run.single(seed)  # raises the FileNotFoundError that names the notebook
+            bases.append(hashlib.sha256(path.read_bytes()).hexdigest())
+    return config_hash(
+        {
+            "correction": run.correction.to_dict(),
+            "base_kind": run.base_kind,
+            "bases": bases,
+            "seeds": [int(s) for s in stack.seeds],
+        }
+    )
+
+
+def _train_stack(stack: CorrectionStack) -> list[dict]:
+    prepared = [_prepared(stack.run, s) for s in stack.seeds]
+    cfgs, singles, decompositions = (list(part) for part in zip(*prepared, strict=True))
+    return train_corrections(cfgs, singles, decompositions=decompositions)
+
+
+def _read_kept(path: Path, what: str, hint: str) -> tuple[list, dict]:
+    data = load_torch(path, what, keys=("meta", "runs"), hint=hint)
+    meta, runs = data["meta"], data["runs"]
+    if not isinstance(meta, dict) or not isinstance(runs, list):
+        raise CorruptFileError(path, what, "its meta is not a dict or its runs not a list", hint)
+    return runs, meta
 
 
 def run_correction_stack(stack: CorrectionStack, seed: int = 0) -> dict:
     """The runs of ``stack`` in lockstep (``learn.correction.train_corrections``); ``seed`` is
     unused (each run has its own). Returns ``{"runs": [...]}``, one ``run_correction`` result
-    per seed, in order; each run's ``wall_s`` is the stack's training clock."""
-    prepared = [_prepared(stack.run, s) for s in stack.seeds]
-    cfgs, singles, decompositions = (list(part) for part in zip(*prepared, strict=True))
-    return {"runs": train_corrections(cfgs, singles, decompositions=decompositions)}
+    per seed, in order, with ``loaded`` (whether it was read back from ``stack.kept``); each
+    run's ``wall_s`` is the stack's training clock, as trained.
+
+    With ``stack.kept``, the study's rule for saved runs (``learn.policy.load_or_train``): the
+    file's runs when it holds this stack's hash, else the stack is trained and saved there (a
+    file of another stack is replaced, logged; a corrupt one stops the run, naming it)."""
+    if stack.kept is None:
+        return {"runs": [{**r, "loaded": False} for r in _train_stack(stack)]}
+    wanted = stack_hash(stack)
+
+    def save(path: Path, runs: list[dict]) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"learner": KEPT_LEARNER, "config_hash": wanted, "seeds": list(stack.seeds)}
+        saved = {"meta": meta, "runs": runs}
+        atomic_write(path, lambda f: torch.save(saved, f), binary=True)
+
+    runs, loaded = load_or_train(
+        stack.kept,
+        wanted,
+        KEPT_LEARNER,
+        KEPT_WHAT,
+        train=lambda: _train_stack(stack),
+        save=save,
+        read=lambda runs, meta: runs,
+        load=_read_kept,
+    )
+    if len(runs) != len(stack.seeds):
+        raise CorruptFileError(stack.kept, KEPT_WHAT, f"it holds {len(runs)} runs, not one a seed")
+    return {"runs": [{**r, "loaded": loaded} for r in runs]}
 
 
-def sweep_corrections(runs, seeds, executor=None, progress: bool = True) -> list[dict]:
+def sweep_corrections(runs, seeds, executor=None, progress: bool = True, kept=None) -> list[dict]:
     """``run_sweep(runs, seeds, run_correction)``'s rows, in its order, each config's seeds
     trained as one stack (``run_correction_stack``) in a worker process, the costliest stacks
-    first (``run_cost``). A stack that fails marks each of its runs ``status="error"`` with
-    its traceback."""
+    first (``run_cost``). ``kept``: None, or one file (or None) per config where its stack's
+    runs are kept and read back (``CorrectionStack.kept``). A stack that fails marks each of
+    its runs ``status="error"`` with its traceback."""
     runs, seeds = list(runs), [int(s) for s in seeds]
     for i, run in enumerate(runs):
         check_type(f"runs[{i}]", run, CorrectionRunConfig)
-    stacks = [CorrectionStack(run, tuple(seeds)) for run in runs]
+    kept = [None] * len(runs) if kept is None else list(kept)
+    if len(kept) != len(runs):
+        raise ValueError(f"kept must give one file (or None) per run: {len(runs)}, got {len(kept)}")
+    stacks = [
+        CorrectionStack(run, tuple(seeds), None if path is None else str(path))
+        for run, path in zip(runs, kept, strict=True)
+    ]
     pairs = [[(i, s) for s in seeds] for i in range(len(runs))]
     return run_stacked_sweep(
         runs,
@@ -238,10 +319,21 @@ def run_cost(config) -> float:
     ``ROUND_OVERHEAD_S`` plus its arithmetic at ``FLOPS_PER_S``: delta's forward and backward
     on the batch (three passes' worth) and two forwards on the next states, of every run."""
     if isinstance(config, CorrectionStack):
+        if config.kept is not None and _kept_is_current(config):
+            return 0.0  # read back, not trained
         return _training_seconds(config.run.correction, len(config.seeds))
     if isinstance(config, CorrectionRunConfig):
         return _training_seconds(config.correction, 1)
     return 0.0
+
+
+def _kept_is_current(stack: CorrectionStack) -> bool:
+    """Whether ``stack.kept`` holds this stack's runs (a missing or unreadable file: no)."""
+    try:
+        meta = load_torch(stack.kept, KEPT_WHAT, keys=("meta",))["meta"]
+        return isinstance(meta, dict) and meta.get("config_hash") == stack_hash(stack)
+    except (OSError, CorruptFileError):
+        return False
 
 
 def _training_seconds(correction: CorrectionConfig, runs: int) -> float:
@@ -280,6 +372,8 @@ class Setting:
     figure: str
     """"fig11" or "fig12b"."""
     run: CorrectionRunConfig
+    kept: str | None = None
+    """The file that keeps its runs (``CorrectionStack.kept``), or None: trained each time."""
 
 
 def base_config(sizes: CorrectionSizes, out_dir) -> CurriculumRunConfig:
@@ -322,10 +416,16 @@ def _base_files(out_dir, base_dir) -> dict:
     }
 
 
-def _with_base(key, label, figure, cfg, files, size, kind) -> Setting:
+def _with_base(key, label, figure, cfg, files, size, kind, kept_dir=None) -> Setting:
     suffix = {"dqn": "", "exact": "_oracle", "ppo": "_ppo"}[kind]
     run = CorrectionRunConfig(cfg, files.get((size, kind)), kind)
-    return Setting(key + suffix, f"{label}, {BASE_LABELS[kind]}", figure, run)
+    key += suffix
+    return Setting(key, f"{label}, {BASE_LABELS[kind]}", figure, run, kept_file(kept_dir, key))
+
+
+def kept_file(kept_dir, key: str) -> str | None:
+    """``<kept_dir>/04_correction_<key>.pt``, or None without a folder."""
+    return None if kept_dir is None else str(Path(kept_dir) / f"04_correction_{key}.pt")
 
 
 def small_correction(sizes: CorrectionSizes, n_agents: int, delta_l2: float, **dqn_changes):
@@ -348,8 +448,14 @@ def settings(
     coefficient ``delta_l2`` and the trust-region ``margin`` (with ``margin > 0`` the final
     network also scores the plain greedy policy, ``margin_key(0)``): the 5x5 bases under
     ``out_dir/models`` (``base_config``), the 10x10 ones under ``base_dir/models`` (notebook
-    05's full-profile networks, committed with the repo); each real base beside the oracle."""
+    05's full-profile networks, committed with the repo); each real base beside the oracle.
+
+    The 10x10 settings with 3 drones keep their runs under ``out_dir/models``
+    (``Setting.kept``), as the study keeps its other 10x10 trainings: their networks are small
+    (61k parameters a seed). The 5-drone ones (2.1M parameters, 8.5 MB a seed) train every
+    time."""
     files = _base_files(out_dir, base_dir)
+    kept_dir = Path(out_dir).resolve() / "models"
     policy = dict(margin=margin, margins=(0.0,) if margin > 0 else ())  # plain, at the end
     out = []
     for n in (2, 3, 4):
@@ -396,10 +502,12 @@ def settings(
         **policy,
     )
     for kind in ("dqn", "ppo", "exact"):
-        out.append(_with_base("10x10_n3", "3 drones", "fig12b", three, files, "10x10", kind))
-    out.append(
-        Setting("10x10_n3_joint", "3 drones, joint DQN+PER", "fig12b", CorrectionRunConfig(joint))
-    )
+        args = ("10x10_n3", "3 drones", "fig12b", three, files, "10x10", kind, kept_dir)
+        out.append(_with_base(*args))
+    joint_key = "10x10_n3_joint"
+    joint_run = CorrectionRunConfig(joint)
+    kept = kept_file(kept_dir, joint_key)
+    out.append(Setting(joint_key, "3 drones, joint DQN+PER", "fig12b", joint_run, kept))
     for kind in ("dqn", "ppo", "exact"):
         out.append(_with_base("10x10_n5", "5 drones", "fig12b", five, files, "10x10", kind))
     return out
@@ -557,9 +665,10 @@ def setting_summary(rows: list[dict], y_key: str = "ratio_to_optimum") -> dict:
     its paired gain over the decomposition (its row minus step 0, on the same tasks and random
     draws), the share of the decomposition's gap to the optimum that the gain closes, the Bellman
     updates of the kept rows and to 95% of the final level, the budget and the training wall
-    time; each with its 95% interval. With a base, ``corrected_ratio`` is the decomposition's
-    exact ratio plus the paired gain (a control variate: the corrected policy's ratio without
-    the rollouts' noise in the decomposition's part). ``last`` gives the same three numbers for
+    time (as trained; ``loaded`` says which runs were read back); each with its 95% interval.
+    With a base, ``corrected_ratio`` is the decomposition's exact ratio plus the paired gain (a
+    control variate: the corrected policy's ratio without the rollouts' noise in the
+    decomposition's part). ``last`` gives the same three numbers for
     the last network. ``y_key``: the kept row's ratio to summarize (``margin_key(0)``: the
     plain greedy policy of a run scored under a trust region, ``CorrectionConfig.margins``)."""
     if not rows:
@@ -571,6 +680,7 @@ def setting_summary(rows: list[dict], y_key: str = "ratio_to_optimum") -> dict:
         "seeds": [int(r["seed"]) for r in rows],
         "final_ratio": _ci([r["kept"][y_key] for r in rows]),
         "wall_s": _ci([r["wall_s"] for r in rows]),
+        "loaded": [bool(r.get("loaded", False)) for r in rows],
         "bellman_updates": int(min(r["bellman_updates"] for r in rows)),
         "kept_bellman_updates": [int(r["kept"]["bellman_updates"]) for r in rows],
         "updates_to_95pct_of_final": [updates_to_final_level(log) for log in logs]

@@ -151,6 +151,7 @@ class CorrectionSetting(TypedDict):
     corrected_ratio: Interval | None
     kept_bellman_updates: NotRequired[list[int]]
     last: NotRequired[LastNetwork | None]
+    loaded: NotRequired[list[bool]]
 
 
 # ------------------------------------------------------------------- one per notebook
