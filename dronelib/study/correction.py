@@ -668,9 +668,9 @@ def setting_summary(rows: list[dict], y_key: str = "ratio_to_optimum") -> dict:
     time (as trained; ``loaded`` says which runs were read back); each with its 95% interval.
     With a base, ``corrected_ratio`` is the decomposition's exact ratio plus the paired gain (a
     control variate: the corrected policy's ratio without the rollouts' noise in the
-    decomposition's part). ``last`` gives the same three numbers for
-    the last network. ``y_key``: the kept row's ratio to summarize (``margin_key(0)``: the
-    plain greedy policy of a run scored under a trust region, ``CorrectionConfig.margins``)."""
+    decomposition's part). ``last`` gives the same three numbers for the last network.
+    ``y_key``: the kept row's ratio to summarize (``margin_key(0)``: the plain greedy policy
+    of a run scored under a trust region, ``CorrectionConfig.margins``)."""
     if not rows:
         raise ValueError("setting_summary needs at least one run")
     logs = [r["log"] for r in rows]
