@@ -250,7 +250,8 @@ class ReplayBuffer:
         """Keep the transitions in ``arrays`` from now on: one writable array per field of
         ``storage``, each of its shape and dtype (e.g. views into one stacked store of many
         buffers, which ``dronelib.learn.stacked`` gathers in one go). What is stored is copied
-        over; nothing else changes."""
+        over (slots ``[0, len)``, the filled ones: a fresh 100k-slot store is then not touched
+        page by page before it is written); nothing else changes."""
         if not isinstance(arrays, dict) or set(arrays) != set(self._data):
             raise ValueError(f"arrays must be a dict with the keys {sorted(self._data)}")
         for key, old in self._data.items():
@@ -264,7 +265,7 @@ class ReplayBuffer:
             if not new.flags.writeable:
                 raise ValueError(f"arrays[{key!r}] must be writable")
         for key, old in self._data.items():
-            arrays[key][...] = old
+            arrays[key][: self._size] = old[: self._size]
             self._data[key] = arrays[key]
 
     def update_priorities(self, indices, td_errors) -> None:

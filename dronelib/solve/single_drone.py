@@ -273,10 +273,20 @@ class SingleDroneModel:
                 on_start(q0, q1[..., carry_of_task.ravel()])
             return take(q0, m0), take(q1, m1)
 
+        offsets: dict = {}
+
         def take(q, m):
-            taken = np.take_along_axis(q, np.maximum(m, 0), axis=2)[:, :, 0]
+            # q is backup's (F, C, 4, K) view of a contiguous (4, F, C, K) array: one flat
+            # gather from that array copies the same values as a take_along_axis over the
+            # view's strided move axis, several times faster.
+            moves = m[:, :, 0]
+            plane = moves.size
+            if plane not in offsets:
+                offsets[plane] = np.arange(plane).reshape(moves.shape)
+            flat = q.transpose(2, 0, 1, 3).reshape(-1)  # no copy when q is backup's view
+            taken = flat.take(np.maximum(moves, 0) * plane + offsets[plane])
             if noop_moves_randomly:  # -1: a do-nothing, replaced by a uniform move
-                taken = np.where(m[:, :, 0] < 0, q.mean(axis=2), taken)
+                taken = np.where(moves < 0, q.mean(axis=2), taken)
             return taken
 
         values = self._induction(packets, dests, dests[first], carry_of_task.ravel(), follow)
