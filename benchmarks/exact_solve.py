@@ -18,6 +18,7 @@ Run: ``python benchmarks/exact_solve.py [--map delivery_10x10] [--tasks 1 4 16 6
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import numpy as np
@@ -47,14 +48,13 @@ def main() -> None:
         first = rng.integers(0, len(free), k)
         other = (first + rng.integers(1, len(free), k)) % len(free)  # never the packet's cell
         packets, dests = free[first], free[other]
+        solve = functools.partial(model.q_values, packets, dests)
         if args.evaluate:  # a random move wherever there is fuel
             shape = (k, 2, config.f_max + 1, config.grid.n_cells)
             table = rng.integers(1, 5, size=shape).astype(np.int8)
+            solve = functools.partial(model.evaluate, packets, dests, table)
         started = time.perf_counter()
-        if args.evaluate:
-            model.evaluate(packets, dests, table)
-        else:
-            model.q_values(packets, dests)
+        solve()
         seconds = time.perf_counter() - started
         print(f"K = {k:5d}: {seconds:.3f} s, {seconds / k * 1e3:.2f} ms per task", flush=True)
 

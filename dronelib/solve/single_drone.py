@@ -267,24 +267,25 @@ class SingleDroneModel:
         carry = carrying[..., first]
         before = moves[:, 0] if timed else moves[0]
 
+        # Flat index of each (fuel, cell, column) in one move's plane of backup's array.
+        offsets0, offsets1 = (
+            np.arange(cfg.f_max * n_cells * u).reshape(cfg.f_max, n_cells, u)
+            for u in (k, len(first))
+        )
+
         def follow(t, q0, q1):
             m0, m1 = (before[t], carry[t]) if timed else (before, carry)
             if t == 0 and on_start is not None:
                 on_start(q0, q1[..., carry_of_task.ravel()])
-            return take(q0, m0), take(q1, m1)
+            return take(q0, m0, offsets0), take(q1, m1, offsets1)
 
-        offsets: dict = {}
-
-        def take(q, m):
+        def take(q, m, offsets):
             # q is backup's (F, C, 4, K) view of a contiguous (4, F, C, K) array: one flat
             # gather from that array copies the same values as a take_along_axis over the
             # view's strided move axis, several times faster.
             moves = m[:, :, 0]
-            plane = moves.size
-            if plane not in offsets:
-                offsets[plane] = np.arange(plane).reshape(moves.shape)
             flat = q.transpose(2, 0, 1, 3).reshape(-1)  # no copy when q is backup's view
-            taken = flat.take(np.maximum(moves, 0) * plane + offsets[plane])
+            taken = flat.take(np.maximum(moves, 0) * offsets.size + offsets)
             if noop_moves_randomly:  # -1: a do-nothing, replaced by a uniform move
                 taken = np.where(moves < 0, q.mean(axis=2), taken)
             return taken
