@@ -156,6 +156,23 @@ def test_delta_is_zero_at_init_and_reproduces_the_decomposed_greedy_actions():
     np.testing.assert_array_equal(joint, QPolicy(single, cfg, "relative").act(env))
 
 
+def test_a_zero_delta_is_skipped_bit_for_bit_and_a_moved_one_is_not():
+    """``CorrectedQ`` skips delta while its last layer is zero: the same numbers as running it
+    (at init and with moved hidden layers); any nonzero output weight runs it again."""
+    cfg = DeliveryConfig("delivery_5x5", n_agents=2)
+    _, decomposed, full = corrected(cfg, "relative")
+    env = random_states(cfg, 64, 6, seed=4)
+    x = torch.from_numpy(encode(env.state(), "relative", 5, 5, cfg.f_max).reshape(64, -1))
+    with torch.no_grad():
+        full.delta.net[0].weight.mul_(3.0)  # hidden layers do not matter while the last is 0
+        assert full.delta_is_zero()
+        assert torch.equal(full(x), decomposed(x) + full.weight * full.delta(x))
+        full.delta.net[-1].bias[7] = 0.25
+        assert not full.delta_is_zero()
+        assert torch.equal(full(x), decomposed(x) + full.weight * full.delta(x))
+        assert not torch.equal(full(x), decomposed(x))
+
+
 def moved_delta(cfg, scale=0.05, seed=0):
     """A corrected network whose delta is not zero (its last layer drawn at ``scale``)."""
     single, _, full = corrected(cfg, "relative", seed)
@@ -432,6 +449,42 @@ def test_corrections_in_lockstep_are_the_single_runs():
     joint = [c.with_(method="joint", margins=()) for c in configs[:2]]
     for c, result in zip(joint, train_corrections(joint, [None, None]), strict=True):
         assert_same_run(result, train_correction(c))
+
+
+def test_runs_on_one_base_roll_out_their_start_once(monkeypatch):
+    """``train_corrections``: seeds on one base object score row 0 (delta = 0) with one
+    rollout per task set, and get the numbers of a run on its own copy of that base; later
+    rows, and the runs on another base, roll out their own."""
+    from dronelib.solve.taskset import TaskSet
+
+    calls = []
+    real = TaskSet.rollout
+
+    def counted(self, policy):
+        calls.append(self.n_tasks)
+        return real(self, policy)
+
+    cfg = CorrectionConfig("delivery_5x5", n_agents=2, eval_tasks=16, validation_tasks=12)
+    cfg = cfg.with_(
+        dqn=dict(total_env_steps=512, num_envs=16, learning_starts=128, hidden=(16,),
+                 eval_every=256, lr=1e-3, target_update_every=20)
+    )  # fmt: skip
+    one = cfg.delivery().with_(n_agents=1)
+    base = single_network(one, cfg.obs)
+    configs = [cfg.with_(dqn={"seed": s}) for s in range(3)]
+    alone = train_correction(configs[2], copy.deepcopy(base))
+    monkeypatch.setattr(TaskSet, "rollout", counted)
+    shared = train_corrections(configs, [base, base, single_network(one, cfg.obs, 1)])
+    rows = len(shared[0]["log"])
+    assert rows == 3
+    # Row 0: one rollout per task set for the two runs on ``base``, two for the other run;
+    # each later row: two per run; and each run's decomposition (``decomposition_scores``).
+    assert sorted(calls) == sorted([16, 12] * 2 + [16, 12] * 3 * (rows - 1) + [16] * 3)
+    assert shared[0]["log"][0] == shared[1]["log"][0]
+    for k in shared[0]["log"][0].keys() - {"wall_s", "env_steps", "gradient_steps"}:
+        if k.startswith("validation") or k in ("ratio_to_optimum", "return_mean"):
+            assert shared[0]["log"][0][k] == alone["log"][0][k], k
+    assert shared[0]["log"][-1] != shared[1]["log"][-1]  # the seeds part after the start
 
 
 def test_corrections_in_lockstep_refuse_mixed_stacks():

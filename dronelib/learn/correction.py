@@ -301,7 +301,18 @@ class CorrectedQ(nn.Module):
         ``Q_lo``'s per-drone values; delta reads the joint observation either way)."""
         with torch.no_grad():
             low, joint = self.decomposed.split(obs)
+        if self.delta_is_zero():  # the same sum, without running delta (5**n outputs a state)
+            return low + self.weight * torch.zeros_like(low)
         return low + self.weight * self.delta(joint)
+
+    def delta_is_zero(self) -> bool:
+        """Whether delta's output is exactly 0 for every input, as at init (``delta`` a
+        ``QNetwork`` whose last layer is zero): ``Q`` is then the decomposition itself, the
+        same network whatever delta's hidden layers, so its scores are the decomposition's."""
+        if not isinstance(self.delta, QNetwork):
+            return False
+        last = self.delta.net[-1]
+        return not (bool(last.weight.any()) or bool(last.bias.any()))
 
     def residual_parts(self) -> ResidualParts:
         """The parts ``learn.stacked`` trains: ``delta`` as the MLP, beside ``Q_lo`` read from
@@ -597,6 +608,9 @@ class _CorrectionRun:
             )
         self.kept = {"row": -1, "score": -math.inf, "state": None, "first_returns": None}
         self.rows_scored = 0
+        # The rollouts of the network while delta is exactly 0 (row 0): the decomposition's
+        # own, so runs on one base share them (``train_corrections`` hands them one dict).
+        self.start_rollouts: dict = {}
         if config.method == "joint":
             self.make_task = functools.partial(DeliveryTask, delivery, obs=config.obs)
             self.network_fn = None
@@ -609,9 +623,33 @@ class _CorrectionRun:
             )
             self.network_fn = network_factory(config, single, base)
 
-    def scores(self, q_network, margin, on=None) -> dict:
-        policy = corrected_policy(q_network, self.delivery, self.config.obs, margin)
-        return (self.tasks if on is None else on).evaluate(policy, optimal=False)
+    def _once_at_start(self, q_network, key: tuple, compute):
+        """``compute()``, or while delta is exactly 0 what it gave the first run on this base
+        (``start_rollouts``): the policy is then the decomposition's, whatever the run."""
+        if not (isinstance(q_network, CorrectedQ) and q_network.delta_is_zero()):
+            return compute()
+        if key not in self.start_rollouts:
+            self.start_rollouts[key] = compute()
+        return self.start_rollouts[key]
+
+    def scores(self, q_network, margin) -> dict:
+        """``TaskSet.evaluate`` of the corrected policy under ``margin`` on the evaluation
+        tasks."""
+
+        def evaluate():
+            policy = corrected_policy(q_network, self.delivery, self.config.obs, margin)
+            return self.tasks.evaluate(policy, optimal=False)
+
+        return dict(self._once_at_start(q_network, ("evaluation", margin), evaluate))
+
+    def validation_returns(self, q_network, margin) -> np.ndarray:
+        """(B,) returns of the corrected policy under ``margin`` on the validation tasks."""
+
+        def returns():
+            policy = corrected_policy(q_network, self.delivery, self.config.obs, margin)
+            return self.validation.rollout(policy).returns
+
+        return self._once_at_start(q_network, ("validation", margin), returns)
 
     def eval_fn(self, q_network) -> dict:
         """One log row's scores; with validation tasks it also keeps the row's network when
@@ -620,8 +658,7 @@ class _CorrectionRun:
         row = self.scores(q_network, config.margin)
         out = {k: row[k] for k in ("ratio_to_optimum", "return_mean", "success_rate")}
         if validation is not None:
-            policy = corrected_policy(q_network, self.delivery, config.obs, config.margin)
-            returns = validation.rollout(policy).returns
+            returns = self.validation_returns(q_network, config.margin)
             score = float(returns.mean()) / float(validation.values.mean())
             out["validation_ratio_to_optimum"] = score
             if self.rows_scored == 0:
@@ -706,7 +743,9 @@ def train_corrections(configs, singles, progress: bool = False, decompositions=N
     ``singles``: one base per config (None for the joint baseline); ``decompositions``: None,
     or one ``decomposition_scores`` dict (or None) per config. The configs' DQNs must share
     ``learn.stacked.SHARED``, and be all corrections on bases of one fusion, encoding and
-    map, or all joint baselines.
+    map, or all joint baselines. Runs whose base is one object (the same entry of ``singles``)
+    and that score on the same tasks roll out their start once: delta is 0 there, so each
+    such run's policy is the decomposition's.
     """
     configs, singles = list(configs), list(singles)
     decompositions = [None] * len(configs) if decompositions is None else list(decompositions)
@@ -718,6 +757,14 @@ def train_corrections(configs, singles, progress: bool = False, decompositions=N
     runs = [
         _CorrectionRun(c, s, d) for c, s, d in zip(configs, singles, decompositions, strict=True)
     ]
+    # Runs on one base object and scoring problem roll their start (delta = 0) out once.
+    start_rollouts: dict = {}
+    for run, single in zip(runs, singles, strict=True):
+        if single is not None:
+            c = run.config
+            key = (id(single), c.delivery(), c.obs, c.fusion, c.eval_tasks, c.eval_seed)
+            key += (c.validation_tasks, c.validation_seed)
+            run.start_rollouts = start_rollouts.setdefault(key, {})
     trained = train_stacked(
         [c.dqn for c in configs],
         [r.make_task for r in runs],

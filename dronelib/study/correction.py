@@ -230,6 +230,12 @@ def stack_hash(stack: CorrectionStack) -> str:
 def _train_stack(stack: CorrectionStack) -> list[dict]:
     prepared = [_prepared(stack.run, s) for s in stack.seeds]
     cfgs, singles, decompositions = (list(part) for part in zip(*prepared, strict=True))
+    if stack.run.base is not None:  # one object per base file: its runs share their start
+        first = {}
+        paths = [stack.run.base_path(s) for s in stack.seeds]
+        singles = [
+            first.setdefault(path, single) for path, single in zip(paths, singles, strict=True)
+        ]
     return train_corrections(cfgs, singles, decompositions=decompositions)
 
 
