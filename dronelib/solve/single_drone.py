@@ -156,21 +156,28 @@ class SingleDroneModel:
         cfg = self.config
         n_cells, f_max, gamma = cfg.grid.n_cells, cfg.f_max, cfg.gamma
         n_tasks, n_carry = len(packets), len(carry_dests)
-        cells = np.tile(np.arange(n_cells), f_max + 1)[:, None]
-        at_dest = cells == carry_dests[None]  # ((F+1) C, U)
-        at_packet = cells == packets[None]  # ((F+1) C, K)
+        # The flat (fuel, cell) rows of each column's delivery point (packet), at every fuel
+        # level, with their columns: the only arrivals that are not the discounted value.
+        levels = np.arange(f_max + 1)[:, None] * n_cells
+        dest_rows, pick_rows = (
+            (levels + cells[None]).reshape(-1) for cells in (carry_dests, packets)
+        )
+        dest_cols, pick_cols = (np.tile(np.arange(u), f_max + 1) for u in (n_carry, n_tasks))
+        pick_carry = carry_of_task[pick_cols]
         # Values over flat (fuel, cell) x task; fuel 0 (stuck) keeps ``stranded`` throughout.
         v0 = np.zeros(((f_max + 1) * n_cells, n_tasks))
         v1 = np.zeros(((f_max + 1) * n_cells, n_carry))
         v0[:n_cells] = v1[:n_cells] = self.stranded
         delivered = cfg.r_deliver
         if self.after_delivery is not None:
-            delivered = cfg.r_deliver + gamma * self.after_delivery[:, None]
+            delivered = (cfg.r_deliver + gamma * self.after_delivery)[dest_rows]
         for t in range(cfg.horizon - 1, -1, -1):
             # What arriving somewhere is worth: a delivery ends the drone's task (then only the
             # state it delivers in counts), a pick-up switches it to the carrying phase.
-            arrive1 = np.where(at_dest, delivered, gamma * v1)
-            arrive0 = np.where(at_packet, cfg.r_pick + gamma * v1[:, carry_of_task], gamma * v0)
+            arrive1 = gamma * v1
+            arrive0 = gamma * v0
+            arrive0[pick_rows, pick_cols] = cfg.r_pick + arrive1[pick_rows, pick_carry]
+            arrive1[dest_rows, dest_cols] = delivered
             value0, value1 = choose(t, self.backup(arrive0), self.backup(arrive1))
             v1[n_cells:] = value1.reshape(-1, n_carry)
             v0[n_cells:] = value0.reshape(-1, n_tasks)
@@ -273,21 +280,30 @@ class SingleDroneModel:
             for u in (k, len(first))
         )
 
+        def plan(m, offsets):
+            # q is backup's (F, C, 4, U) view of a contiguous (4, F, C, U) array: one flat
+            # gather from that array copies the same values as a take_along_axis over the
+            # view's strided move axis, several times faster. Returns the gather's indices
+            # and the states whose do-nothing (-1) means a uniform move (None: there are none).
+            moves = m[:, :, 0]
+            noop = moves < 0 if noop_moves_randomly else None
+            if noop is not None and not noop.any():
+                noop = None
+            return np.maximum(moves, 0) * offsets.size + offsets, noop
+
+        # A time-independent table gathers the same states at every step: planned once.
+        plans = None if timed else (plan(before, offsets0), plan(carry, offsets1))
+
         def follow(t, q0, q1):
-            m0, m1 = (before[t], carry[t]) if timed else (before, carry)
             if t == 0 and on_start is not None:
                 on_start(q0, q1[..., carry_of_task.ravel()])
-            return take(q0, m0, offsets0), take(q1, m1, offsets1)
+            plan0, plan1 = plans or (plan(before[t], offsets0), plan(carry[t], offsets1))
+            return take(q0, *plan0), take(q1, *plan1)
 
-        def take(q, m, offsets):
-            # q is backup's (F, C, 4, K) view of a contiguous (4, F, C, K) array: one flat
-            # gather from that array copies the same values as a take_along_axis over the
-            # view's strided move axis, several times faster.
-            moves = m[:, :, 0]
-            flat = q.transpose(2, 0, 1, 3).reshape(-1)  # no copy when q is backup's view
-            taken = flat.take(np.maximum(moves, 0) * offsets.size + offsets)
-            if noop_moves_randomly:  # -1: a do-nothing, replaced by a uniform move
-                taken = np.where(moves < 0, q.mean(axis=2), taken)
+        def take(q, index, noop):
+            taken = q.transpose(2, 0, 1, 3).reshape(-1).take(index)  # no copy of backup's view
+            if noop is not None:
+                taken = np.where(noop, q.mean(axis=2), taken)
             return taken
 
         values = self._induction(packets, dests, dests[first], carry_of_task.ravel(), follow)
