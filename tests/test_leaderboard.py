@@ -6,6 +6,7 @@ file stops the run by name), and the README table."""
 from __future__ import annotations
 
 import json
+import pickle
 import shutil
 from collections import deque
 from pathlib import Path
@@ -89,6 +90,20 @@ def test_score_of_the_first_tasks_is_the_head_of_the_full_score():
     for bad in (0, 1001, 2.5):
         with pytest.raises(ValueError, match="first"):
             score(act, SMALL, "raw", first=bad)
+
+
+def test_a_score_job_is_the_score_of_its_policy_after_a_trip_through_pickle():
+    """``run_score`` (the leaderboard's scoring in a worker process) gives ``score``'s report,
+    plus its seconds, for a heuristic rebuilt from its arguments and for a saved network."""
+    jobs = [
+        lb.ScoreJob(SMALL, (("refuel", True),), "raw", first=40, heuristic=True),
+        lb.ScoreJob(SMALL, str(ROOT / "models" / "dqn_plain5x5_seed0.pt"), first=40),
+    ]
+    policies = [shortest_path_policy(suite(SMALL).config, refuel=True), jobs[1].policy]
+    for job, policy in zip(jobs, policies, strict=True):
+        report = lb.run_score(pickle.loads(pickle.dumps(job)))["report"]
+        assert report.pop("score_s") > 0
+        assert report == score(policy, SMALL, job.obs, first=40)
 
 
 def test_reference_rows_are_the_suites_optimum_and_random_values():

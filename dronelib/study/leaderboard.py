@@ -49,6 +49,7 @@ from dronelib.study.curriculum import ARMS, run_name
 from dronelib.study.drone_policy import load_or_fit_bench as fit_bench
 from dronelib.study.per import d10_config, model_name
 from dronelib.study.sb3_anchor import sb3_dqn_kwargs
+from dronelib.study.sweeps import run_sweep
 from dronelib.study.tuning import check_record
 
 PEERS = ("sb3_dqn", "maskable_ppo")
@@ -272,6 +273,30 @@ def _timed_score(*args, **kwargs) -> dict:
     return {**report, "score_s": time.perf_counter() - start}
 
 
+@dataclass(frozen=True)
+class ScoreJob:
+    """One ``benchmark.score`` call of a leaderboard row, as ``run_score`` takes it in a worker
+    process: what it needs to build the policy there, picklable."""
+
+    suite: str
+    policy: object
+    """A saved model's path (a study network or a peer's SB3 zip), a network (the bench), or
+    with ``heuristic`` the ``(name, value)`` pairs of ``shortest_path_policy``'s arguments."""
+    obs: str | None = None
+    algo: str | None = None
+    first: int | None = None
+    heuristic: bool = False
+
+
+def run_score(job: ScoreJob, seed: int = 0) -> dict:
+    """``{"report": ...}``: ``_timed_score`` of ``job`` (``run_sweep``'s run function; ``seed``
+    is unused, since scoring draws nothing)."""
+    policy = job.policy
+    if job.heuristic:
+        policy = shortest_path_policy(suite(job.suite).config, **dict(job.policy))
+    return {"report": _timed_score(policy, job.suite, job.obs, job.algo, first=job.first)}
+
+
 def _row(suite_name, learner, kind, reports, settings, train_wall_s, env_steps) -> dict:
     """One ``LeaderboardRow`` from the ``score`` reports of a learner's seeds: with one report
     its intervals are over the tasks, with several a t-interval over the seeds' means."""
@@ -342,8 +367,9 @@ def leaderboard(
     study's committed networks and tuning records; ``models_dir`` is where the bench and the
     peers are kept; ``peer_envs``: MaskablePPO's ``PeerConfig.n_envs``; ``first`` scores only
     the suite's first tasks (the smoke profile);
-    ``progress`` wraps the loop over learners (e.g. ``tqdm``)."""
-    config = suite(suite_name).config
+    ``progress`` (e.g. ``tqdm``) wraps the loop that reads back (or trains) each learner, and
+    turns on the bar of the scoring sweep (``run_sweep``, one ``run_score`` per policy)."""
+    suite(suite_name)  # a ValueError names the suites
     c5 = _chosen(Path(study_models_dir) / "03_per_c5_tuning.json", "C5 tuning record")
     learners = [("heuristic", name, kw) for name, kw in HEURISTICS.items()]
     learners += [
@@ -361,31 +387,38 @@ def leaderboard(
         )
         for algo in PEERS
     ]
-    rows = reference_rows(suite_name, first)
+    # The bench and the peers are read back (or trained) here, one after the other; then every
+    # policy is scored, two at a time on this machine's two cores (``run_sweep``).
+    entries, jobs = [], []
     for kind, name, what in progress(learners, desc=suite_name) if progress else learners:
         if kind == "heuristic":
-            report = _timed_score(
-                shortest_path_policy(config, **what), suite_name, "raw", first=first
-            )
-            rows.append(_row(suite_name, name, kind, [report], "no training", None, None))
+            policies = [ScoreJob(suite_name, tuple(what.items()), "raw", heuristic=True)]
+            entry = (name, kind, "no training", None, None)
         elif kind == "study":
-            reports = [_timed_score(path, suite_name, first=first) for path in what["files"]]
+            policies = [ScoreJob(suite_name, str(path)) for path in what["files"]]
             budgets = [_budget(path) for path in what["files"]]
             wall = None if budgets[0][0] is None else float(np.mean([b[0] for b in budgets]))
-            row = _row(suite_name, name, kind, reports, what["settings"], wall, budgets[0][1])
-            rows.append(row)
+            entry = (name, kind, what["settings"], wall, budgets[0][1])
         elif kind == "bench":
             fitted = load_or_fit_bench(what, suite_name, models_dir)
-            report = _timed_score(fitted["network"], suite_name, what.obs, first=first)
+            policies = [ScoreJob(suite_name, fitted["network"], what.obs)]
             settings = f"{what.gradient_steps:,} Adam steps of {what.batch_size} uniform states"
-            wall = fitted["train_wall_s"]
-            rows.append(_row(suite_name, name, kind, [report], settings, wall, None))
+            entry = (name, kind, settings, fitted["train_wall_s"], None)
         else:
             trained = load_or_train_peer(what, models_dir)
             algo = "dqn" if what.algo == "sb3_dqn" else "maskable_ppo"
-            report = _timed_score(trained["model"], suite_name, what.obs, algo, first=first)
+            policies = [ScoreJob(suite_name, str(trained["model"]), what.obs, algo)]
             wall, steps = trained["train_wall_s"], trained["env_steps"]
-            rows.append(
-                _row(suite_name, what.label(), kind, [report], what.settings(), wall, steps)
-            )
+            entry = (what.label(), kind, what.settings(), wall, steps)
+        entries.append((entry, len(policies)))
+        jobs += [dataclasses.replace(job, first=first) for job in policies]
+    scored = run_sweep(jobs, [0], run_score, progress=bool(progress))
+    failed = [row for row in scored if row["status"] != "ok"]
+    if failed:
+        raise RuntimeError(f"scoring a {suite_name} policy failed:\n{failed[0]['error']}")
+    reports = iter(row["report"] for row in scored)
+    rows = reference_rows(suite_name, first)
+    for (learner, kind, settings, wall, steps), count in entries:
+        mine = [next(reports) for _ in range(count)]
+        rows.append(_row(suite_name, learner, kind, mine, settings, wall, steps))
     return sorted(rows, key=lambda r: -r["ratio_to_optimum"])
