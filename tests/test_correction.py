@@ -156,9 +156,10 @@ def test_delta_is_zero_at_init_and_reproduces_the_decomposed_greedy_actions():
     np.testing.assert_array_equal(joint, QPolicy(single, cfg, "relative").act(env))
 
 
-def test_a_zero_delta_is_skipped_bit_for_bit_and_a_moved_one_is_not():
-    """``CorrectedQ`` skips delta while its last layer is zero: the same numbers as running it
-    (at init and with moved hidden layers); any nonzero output weight runs it again."""
+def test_delta_is_zero_while_its_last_layer_is_and_q_is_then_the_decomposition():
+    """``CorrectedQ.delta_is_zero`` holds while delta's last layer is zero (at init and with
+    moved hidden layers), and ``Q`` is then the decomposition; any nonzero output weight ends
+    it."""
     cfg = DeliveryConfig("delivery_5x5", n_agents=2)
     _, decomposed, full = corrected(cfg, "relative")
     env = random_states(cfg, 64, 6, seed=4)

@@ -301,8 +301,6 @@ class CorrectedQ(nn.Module):
         ``Q_lo``'s per-drone values; delta reads the joint observation either way)."""
         with torch.no_grad():
             low, joint = self.decomposed.split(obs)
-        if self.delta_is_zero():  # the same sum, without running delta (5**n outputs a state)
-            return low + self.weight * torch.zeros_like(low)
         return low + self.weight * self.delta(joint)
 
     def delta_is_zero(self) -> bool:
