@@ -128,7 +128,32 @@ def test_sparse_input_ppo_is_the_same_learner():
     assert abs(last["value"] - dense.log[-1]["value"]) < 0.1
 
 
+def test_a_smaller_critic_is_trained_kept_and_read_back_with_its_widths(tmp_path):
+    from dronelib.learn.policy import load_critic, save_q_network
+
+    run = small_ppo(critic_hidden=(16,))
+    assert [m.out_features for m in run.critic.net if isinstance(m, torch.nn.Linear)] == [16, 1]
+    assert run.log[-1]["value"] > run.log[0]["value"] + 0.2
+    path = tmp_path / "ppo.pt"
+    save_q_network(path, run.actor, CFG5, run.config, "relative", critic=run.critic, learner="ppo")
+    loaded = load_critic(path)
+    for a, b in zip(run.critic.parameters(), loaded.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_critic_hidden_enters_the_saved_fields_only_when_set():
+    same = PPOConfig(critic_hidden=None)
+    assert "critic_hidden" not in same.saved_fields() and same.critic_widths == same.hidden
+    config = PPOConfig(critic_hidden=[64, 64])
+    assert config.critic_hidden == (64, 64) and config.critic_widths == (64, 64)
+    assert config.saved_fields()["critic_hidden"] == (64, 64)
+
+
 def test_ppo_config_names_bad_fields():
+    with pytest.raises(ValueError, match="critic_hidden"):
+        PPOConfig(critic_hidden=(64, 0))
+    with pytest.raises(ValueError, match="critic_hidden"):
+        PPOConfig(critic_hidden="64")
     with pytest.raises(ValueError, match="sparse_input"):
         PPOConfig(sparse_input=True, obs="raw")
     with pytest.raises(ValueError, match="sparse_input"):

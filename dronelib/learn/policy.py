@@ -500,7 +500,8 @@ def load_critic(path, what: str = "PPO actor file") -> nn.Module | None:
         delivery = DeliveryConfig(**meta["delivery"])
         g = delivery.grid
         obs_dim = obs_size(meta["obs"], g.width, g.height, delivery.f_max)
-        critic = QNetwork(obs_dim, 1, tuple(meta["dqn_config"]["hidden"]))
+        learner = meta["dqn_config"]
+        critic = QNetwork(obs_dim, 1, tuple(learner.get("critic_hidden") or learner["hidden"]))
         critic.load_state_dict(saved["critic_state_dict"])
     except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as error:
         reason = f"its critic does not rebuild ({type(error).__name__}: {error})"

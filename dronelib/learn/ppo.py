@@ -42,21 +42,28 @@ MASKED_LOGIT = -1e9
 
 @dataclass(frozen=True)
 class PPOConfig:
-    """Every knob of a PPO run (the defaults are the study's drone learner)."""
+    """Every knob of a PPO run. The defaults are the study's drone learner: the rollout's
+    shape, the epochs, the critic's widths and the learning rate were chosen by
+    ``benchmarks/ppo_levers.py`` (the most learnt in a fixed training time, on a tuning seed and
+    tuning tasks; ``results/ppo_levers.json``)."""
 
     seed: int = 0
     """Seeds the networks' init, the env and the action sampling."""
-    total_env_steps: int = 20_000_000
+    total_env_steps: int = 80_000_000
     """Env steps to collect (rounded up to whole rollouts of num_envs x num_steps)."""
-    num_envs: int = 512
+    num_envs: int = 4096
     """Episodes stepped together."""
-    num_steps: int = 64
+    num_steps: int = 8
     """Steps per episode slot in each rollout (the rollout holds num_envs x num_steps)."""
     hidden: tuple[int, ...] = (256, 256)
-    """Hidden widths of the actor and of the critic."""
+    """Hidden widths of the actor (and of the critic, unless ``critic_hidden``)."""
+    critic_hidden: tuple[int, ...] | None = (64, 64)
+    """Hidden widths of the critic; None: ``hidden``. The critic only baselines the advantages
+    (the assignment reads a critic fitted to the greedy actor, ``learn.critic``), so a smaller
+    one buys update speed."""
     obs: str = "relative"
     """Observation encoding (``dronelib.env.encoders.OBS_KINDS``)."""
-    lr: float = 1e-3
+    lr: float = 8e-3
     """Adam learning rate at the start."""
     lr_end: float = 1e-4
     """Learning rate at the end (linear decay)."""
@@ -66,7 +73,7 @@ class PPOConfig:
     """GAE's lambda."""
     clip: float = 0.2
     """PPO's ratio clip."""
-    epochs: int = 4
+    epochs: int = 2
     """Passes over each rollout."""
     minibatch_size: int = 8192
     """Transitions per gradient step."""
@@ -94,12 +101,20 @@ class PPOConfig:
 
     def saved_fields(self) -> dict:
         """The fields a saved run records, and its hash covers (``learn.policy.network_hash``):
-        every field, but ``sparse_input`` only when on. It came after the committed runs, which
-        are dense, so at its default it leaves their hash as it was."""
+        every field, but ``sparse_input`` only when on and ``critic_hidden`` only when set. They
+        came after the committed runs, so at their defaults they leave those hashes as they
+        were."""
         fields = asdict(self)
         if not self.sparse_input:
             del fields["sparse_input"]
+        if self.critic_hidden is None:
+            del fields["critic_hidden"]
         return fields
+
+    @property
+    def critic_widths(self) -> tuple[int, ...]:
+        """The critic's hidden widths."""
+        return self.hidden if self.critic_hidden is None else self.critic_hidden
 
     def __post_init__(self):
         for name in "total_env_steps num_envs num_steps epochs eval_every".split():
@@ -110,6 +125,9 @@ class PPOConfig:
         check_bool("bf16", self.bf16)
         check_bool("sparse_input", self.sparse_input)
         object.__setattr__(self, "hidden", check_hidden("hidden", self.hidden))
+        if self.critic_hidden is not None:
+            widths = check_hidden("critic_hidden", self.critic_hidden)
+            object.__setattr__(self, "critic_hidden", widths)
         check_obs(self.obs)
         if self.sparse_input and self.obs not in SPARSE_KINDS:
             raise ValueError(
@@ -217,7 +235,7 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         actor = QNetwork(obs_dim, N_ACTIONS, cfg.hidden)
-        critic = _critic(obs_dim, cfg.hidden)
+        critic = _critic(obs_dim, cfg.critic_widths)
     params = [*actor.parameters(), *critic.parameters()]
     optimizer = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
     rollout = _Rollout(delivery, cfg, env_seed)

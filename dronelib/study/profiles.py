@@ -283,10 +283,10 @@ PROFILES = {
             learning_starts=5_000,
             eval_tasks=300,
             level_eval_tasks=200,
-            ppo_env_steps=48_000_000,
-            ppo_eval_every=4_000_000,
-            ppo_num_envs=512,
-            ppo_num_steps=64,
+            ppo_env_steps=80_000_000,
+            ppo_eval_every=8_000_000,
+            ppo_num_envs=4096,
+            ppo_num_steps=8,
             ppo_minibatch=8192,
             bench_steps=10_000,
             bench_long_steps=40_000,
@@ -308,8 +308,8 @@ PROFILES = {
             level_eval_tasks=30,
             ppo_env_steps=16_384,
             ppo_eval_every=8_192,
-            ppo_num_envs=64,
-            ppo_num_steps=32,
+            ppo_num_envs=256,
+            ppo_num_steps=8,
             ppo_minibatch=512,
             bench_steps=100,
             bench_long_steps=200,
@@ -445,8 +445,9 @@ def study_config(profile: str, seed: int = 0) -> CurriculumConfig:
 
 def ppo_config(profile: str, seed: int = 0) -> PPOConfig:
     """The PPO run of notebook 05 (``learn.ppo``'s defaults, the study's drone learner) at the
-    ``profile``'s sizes, seed ``seed``. A 20M-step run of these settings reached 0.82 of the
-    exact optimum, a 48M-step one 0.87 (one seed each, on 1000 held-out tasks).
+    ``profile``'s sizes, seed ``seed``. The full profile's 80M env steps take about 10-14 min
+    with updates on the study's 2-core machine (with bf16 units): the drone policy's budget is
+    15 min.
 
     The smoke profile computes in float32: a CPU without bf16 units (CI's, this study's)
     emulates bfloat16 products many times slower (docs/performance.md), and smoke numbers

@@ -1,0 +1,167 @@
+"""PPO's levers at equal wall time: which config learns the most in a fixed budget.
+
+The protocol that chose the study's drone learner (``study.profiles.ppo_config("full")``). Each
+candidate is a change to ``BEFORE``, the learner before it. A candidate's speed is measured
+first, in a short run (``--probe-rollouts`` rollouts with updates, after as many warm-up
+rollouts), and its run is then sized to the budget: ``total_env_steps`` = speed x
+``--budget-s``, so that its learning-rate and entropy schedules run their whole course in that
+time. It trains on the tuning seeds (``--seeds``, none of them a reported seed), and its greedy
+actor is scored exactly (``learn.diagnostics.exact_scorer``) on ``--tasks`` tuning tasks drawn
+with ``TUNING_TASK_SEED``, which no reported figure uses. The winner has the highest mean ratio
+to the optimum over the tuning seeds.
+
+Candidates (``CANDIDATES``): the levers that buy speed (a smaller critic, wider and shorter
+rollouts, fewer epochs), that spend it (smaller minibatches), and the learning rate.
+
+The machine's speed drifts by up to about 20% within an hour, so a run's training time can miss
+its budget by that much; each row records the time it took.
+
+Writes ``results/ppo_levers.json`` (or ``--out``): every candidate's speed, env steps, wall time,
+curve and scores, the protocol and the winner. Candidates run apart (``--only``) under the same
+protocol join the record already there; the winner is chosen over all of them.
+
+Run: ``python benchmarks/ppo_levers.py [--budget-s 240] [--seeds 100] [--tasks 300]``
+(one budget per candidate and seed, with the cores to itself).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dronelib.common.io import read_json, to_jsonable, update_json
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.learn.diagnostics import exact_scorer
+from dronelib.learn.ppo import train_ppo
+from dronelib.study.profiles import ppo_config
+
+RESULTS = Path(__file__).resolve().parents[1] / "results" / "ppo_levers.json"
+TUNING_TASK_SEED = 31_337
+"""Seed of the tuning tasks (``DeliveryEnv(delivery, tasks, seed)``); no reported figure uses it."""
+BEFORE = {
+    "num_envs": 512,
+    "num_steps": 64,
+    "epochs": 4,
+    "minibatch_size": 8192,
+    "lr": 1e-3,
+    "critic_hidden": None,
+}
+"""The drone learner before this protocol (the committed 48M-step runs up to 2026-12-25), on
+top of ``ppo_config("full")``'s threads and bf16; each candidate is a change to it."""
+WIDE_E2 = {"critic_hidden": (64, 64), "num_envs": 4096, "num_steps": 8, "epochs": 2}
+CANDIDATES = {
+    "before": {},
+    "critic64_wide": {"critic_hidden": (64, 64), "num_envs": 2048, "num_steps": 16},
+    "critic64_wide_e2": WIDE_E2,
+    "critic64_wide_e2_mb4k": {**WIDE_E2, "minibatch_size": 4096},
+    "critic64_wide_e1_mb4k": {**WIDE_E2, "epochs": 1, "minibatch_size": 4096},
+    "critic64_wide_e2_lr2e-3": {**WIDE_E2, "lr": 2e-3},
+    "critic64_wide_e2_lr4e-3": {**WIDE_E2, "lr": 4e-3},
+    "critic64_wide_e2_lr8e-3": {**WIDE_E2, "lr": 8e-3},
+    "critic64_wide_e2_lr16e-3": {**WIDE_E2, "lr": 1.6e-2},
+}
+"""Name -> change to ``BEFORE`` (``before``: none)."""
+
+
+def speed(config, delivery: DeliveryConfig, rollouts: int) -> float:
+    """Env steps per second of training time (updates included) over ``rollouts`` rollouts,
+    after as many warm-up rollouts (the first ones pay for allocations and kernel set-up, so a
+    rate that counted them would size every run short)."""
+    batch = config.num_envs * config.num_steps
+    probe = dataclasses.replace(
+        config, total_env_steps=2 * rollouts * batch, eval_every=rollouts * batch
+    )
+    log = train_ppo(probe, delivery, progress=False).log
+    return (log[-1]["env_steps"] - log[1]["env_steps"]) / (log[-1]["wall_s"] - log[1]["wall_s"])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--budget-s", type=float, default=240.0, help="training seconds a run")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[100], help="tuning seeds")
+    parser.add_argument("--tasks", type=int, default=300, help="tuning tasks scored exactly")
+    parser.add_argument("--probe-rollouts", type=int, default=4)
+    parser.add_argument("--only", nargs="+", choices=sorted(CANDIDATES), default=None)
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    delivery = DeliveryConfig()
+    scorer = exact_scorer(delivery, args.tasks, TUNING_TASK_SEED)
+    names = args.only or list(CANDIDATES)
+    rows = {}
+    for name in names:
+        base = dataclasses.replace(ppo_config("full"), **{**BEFORE, **CANDIDATES[name]})
+        rate = speed(base, delivery, args.probe_rollouts)
+        steps = int(rate * args.budget_s)
+        runs = []
+        for seed in args.seeds:
+            config = dataclasses.replace(
+                base, seed=seed, total_env_steps=steps, eval_every=max(1, steps // 4)
+            )
+            result = train_ppo(config, delivery, eval_fn=scorer, progress=False)
+            last = result.log[-1]
+            runs.append(
+                {
+                    "seed": seed,
+                    "env_steps": last["env_steps"],
+                    "updates": last["updates"],
+                    "wall_s": result.wall_s,
+                    "ratio_to_optimum": last["ratio_to_optimum"],
+                    "regret_mean": last["regret_mean"],
+                    "curve": [
+                        {k: row[k] for k in ("env_steps", "wall_s", "ratio_to_optimum")}
+                        for row in result.log
+                    ],
+                }
+            )
+            print(
+                f"{name:<24} seed {seed}: {last['env_steps']:>11,} steps in "
+                f"{result.wall_s:6.1f} s, ratio {last['ratio_to_optimum']:.4f}",
+                flush=True,
+            )
+        ratios = [r["ratio_to_optimum"] for r in runs]
+        rows[name] = {
+            "change": to_jsonable(CANDIDATES[name]),
+            "probe_env_steps_per_s": rate,
+            "mean_ratio_to_optimum": float(np.mean(ratios)),
+            "runs": runs,
+        }
+    protocol = {
+        "budget_s": args.budget_s,
+        "tuning_seeds": args.seeds,
+        "tuning_tasks": args.tasks,
+        "tuning_task_seed": TUNING_TASK_SEED,
+        "probe_rollouts": args.probe_rollouts,
+        "metric": "mean ratio to the exact optimum over the tuning seeds",
+    }
+    # Candidates run apart (--only) under the same protocol join one record.
+    if args.out.is_file():
+        earlier = read_json(args.out, "PPO levers record")
+        if earlier.get("protocol") == protocol:
+            rows = {**earlier.get("candidates", {}), **rows}
+    winner = max(rows, key=lambda k: rows[k]["mean_ratio_to_optimum"])
+    print(f"\nwinner at {args.budget_s:.0f} s a run: {winner}")
+    print(json.dumps({k: round(v["mean_ratio_to_optimum"], 4) for k, v in rows.items()}))
+    update_json(
+        args.out,
+        {
+            "candidates": rows,
+            "winner": winner,
+            "protocol": protocol,
+            "setup": {
+                "nproc": len(os.sched_getaffinity(0)),
+                "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                "date": datetime.date.today().isoformat(),
+            },
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
