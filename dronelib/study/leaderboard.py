@@ -84,7 +84,7 @@ def study_networks(suite_name: str, models_dir, seeds=(0, 1, 2)) -> dict[str, di
             )
         files["masked PPO, the drone policy (notebook 05)"] = (
             [models / f"ppo_seed{s}.pt" for s in seeds],
-            "set by hand (profiles.ppo_config)",
+            "chosen at equal training time on a tuning seed (benchmarks/ppo_levers.py)",
         )
     else:
         files["plain DQN (notebook 04's 5x5 base)"] = (
