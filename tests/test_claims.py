@@ -969,3 +969,28 @@ def test_results_07_continuous_operation(results_dir):
         assert r["upper_bound_fraction"]["mean"] == pytest.approx(fraction)
     risk = metrics["least_risk"]
     assert list(risk["share_at_most"]) == [str(t) for t in scaling.RISK_THRESHOLDS]
+
+
+def test_the_drone_learner_is_the_winner_of_its_protocol():
+    """``profiles.ppo_config("full")`` is the candidate that learnt the most in the same
+    training time (``benchmarks/ppo_levers.py``), on tuning seeds that no reported run uses and
+    on tuning tasks of their own seed."""
+    from dronelib.learn.curriculum import EVAL_SEED
+    from dronelib.study.profiles import ppo_config, sizes
+
+    record = load(REPO_ROOT / "results", "ppo_levers")
+    candidates, protocol = record["candidates"], record["protocol"]
+    best = max(candidates, key=lambda k: candidates[k]["mean_ratio_to_optimum"])
+    assert record["winner"] == best and len(candidates) > 1
+    config = ppo_config("full")
+    for key, value in candidates[best]["change"].items():
+        got = getattr(config, key)
+        assert (list(got) if isinstance(got, tuple) else got) == value, key
+    for row in candidates.values():
+        ratios = [run["ratio_to_optimum"] for run in row["runs"]]
+        assert row["mean_ratio_to_optimum"] == pytest.approx(np.mean(ratios))
+        assert [run["seed"] for run in row["runs"]] == protocol["tuning_seeds"]
+    reported = range(sizes("05_curriculum", "full").n_seeds)
+    assert not set(protocol["tuning_seeds"]) & set(reported)
+    # Notebook 05 scores on EVAL_SEED's tasks and on its policy tasks (seed + 1000).
+    assert protocol["tuning_task_seed"] not in (EVAL_SEED, *(s + 1000 for s in reported))
