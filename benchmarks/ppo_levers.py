@@ -18,7 +18,8 @@ its budget by that much; each row records the time it took.
 
 Writes ``results/ppo_levers.json`` (or ``--out``): every candidate's speed, env steps, wall time,
 curve and scores, the protocol and the winner. Candidates run apart (``--only``) under the same
-protocol join the record already there; the winner is chosen over all of them.
+protocol join the record already there, and the winner is chosen over all of them; a record of
+another protocol stops the run, untouched.
 
 Run: ``python benchmarks/ppo_levers.py [--budget-s 240] [--seeds 100] [--tasks 300]``
 (one budget per candidate and seed, with the cores to itself).
@@ -53,8 +54,8 @@ BEFORE = {
     "lr": 1e-3,
     "critic_hidden": None,
 }
-"""The drone learner before this protocol (the committed 48M-step runs up to 2026-12-25), on
-top of ``ppo_config("full")``'s threads and bf16; each candidate is a change to it."""
+"""The drone learner the protocol started from (its 48M-step runs), on top of
+``ppo_config("full")``'s threads and bf16; each candidate is a change to it."""
 WIDE_E2 = {"critic_hidden": (64, 64), "num_envs": 4096, "num_steps": 8, "epochs": 2}
 CANDIDATES = {
     "before": {},
@@ -91,6 +92,25 @@ def main() -> None:
     parser.add_argument("--only", nargs="+", choices=sorted(CANDIDATES), default=None)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
+    protocol = {
+        "budget_s": args.budget_s,
+        "tuning_seeds": args.seeds,
+        "tuning_tasks": args.tasks,
+        "tuning_task_seed": TUNING_TASK_SEED,
+        "probe_rollouts": args.probe_rollouts,
+        "metric": "mean ratio to the exact optimum over the tuning seeds",
+    }
+    # Candidates run apart (--only) under the same protocol join one record; a record of
+    # another protocol is the user's, and is not replaced.
+    earlier = {}
+    if args.out.is_file():
+        record = read_json(args.out, "PPO levers record")
+        if record.get("protocol") != protocol:
+            raise SystemExit(
+                f"{args.out} holds a record of another protocol ({record.get('protocol')}); "
+                "pass --out with another path"
+            )
+        earlier = record.get("candidates", {})
     delivery = DeliveryConfig()
     scorer = exact_scorer(delivery, args.tasks, TUNING_TASK_SEED)
     names = args.only or list(CANDIDATES)
@@ -132,19 +152,7 @@ def main() -> None:
             "mean_ratio_to_optimum": float(np.mean(ratios)),
             "runs": runs,
         }
-    protocol = {
-        "budget_s": args.budget_s,
-        "tuning_seeds": args.seeds,
-        "tuning_tasks": args.tasks,
-        "tuning_task_seed": TUNING_TASK_SEED,
-        "probe_rollouts": args.probe_rollouts,
-        "metric": "mean ratio to the exact optimum over the tuning seeds",
-    }
-    # Candidates run apart (--only) under the same protocol join one record.
-    if args.out.is_file():
-        earlier = read_json(args.out, "PPO levers record")
-        if earlier.get("protocol") == protocol:
-            rows = {**earlier.get("candidates", {}), **rows}
+    rows = {**earlier, **rows}
     winner = max(rows, key=lambda k: rows[k]["mean_ratio_to_optimum"])
     print(f"\nwinner at {args.budget_s:.0f} s a run: {winner}")
     print(json.dumps({k: round(v["mean_ratio_to_optimum"], 4) for k, v in rows.items()}))

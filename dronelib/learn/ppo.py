@@ -101,9 +101,9 @@ class PPOConfig:
 
     def saved_fields(self) -> dict:
         """The fields a saved run records, and its hash covers (``learn.policy.network_hash``):
-        every field, but ``sparse_input`` only when on and ``critic_hidden`` only when set. They
-        came after the committed runs, so at their defaults they leave those hashes as they
-        were."""
+        every field, but ``sparse_input`` only when on and ``critic_hidden`` only when not None.
+        Files saved before those fields existed are dense, with a critic as wide as the actor,
+        so a config that asks for that hashes as they do."""
         fields = asdict(self)
         if not self.sparse_input:
             del fields["sparse_input"]

@@ -445,9 +445,9 @@ def study_config(profile: str, seed: int = 0) -> CurriculumConfig:
 
 def ppo_config(profile: str, seed: int = 0) -> PPOConfig:
     """The PPO run of notebook 05 (``learn.ppo``'s defaults, the study's drone learner) at the
-    ``profile``'s sizes, seed ``seed``. The full profile's 80M env steps take about 10-14 min
-    with updates on the study's 2-core machine (with bf16 units): the drone policy's budget is
-    15 min.
+    ``profile``'s sizes, seed ``seed``. The full profile's env steps are sized to stay inside
+    the drone policy's 15-minute training budget at the slowest speed measured on the study's
+    2-core machine (``docs/performance.md``).
 
     The smoke profile computes in float32: a CPU without bf16 units (CI's, this study's)
     emulates bfloat16 products many times slower (docs/performance.md), and smoke numbers
