@@ -310,7 +310,7 @@ class CheckingPolicy:
         return self.inner.act(env)
 
 
-def random_dispatch(seed):
+def random_dispatch(seed, replan=False):
     rng = np.random.default_rng(seed)
 
     def dispatch(idle_cells, idle_fuel, packet_cells, dest_cells, tables):
@@ -320,6 +320,7 @@ def random_dispatch(seed):
         ok = idle_cells[drones] != packet_cells[packets]
         return drones[ok], packets[ok]
 
+    dispatch.replan = replan
     return dispatch
 
 
@@ -334,12 +335,16 @@ TABLES = ExactTables(DeliveryConfig(map="delivery_5x5", f_max=4, shared_cells=Tr
     st.integers(1, 3),
     st.integers(0, 2**32 - 1),
     st.booleans(),
+    st.booleans(),
 )
-def test_simulator_accounts_for_every_packet(n_agents, batch, rate, every, seed, exact):
+def test_simulator_accounts_for_every_packet(n_agents, batch, rate, every, seed, exact, replan):
+    """With or without re-plans (a re-plan takes back packets not picked up yet)."""
     cfg = DeliveryConfig(map="delivery_5x5", n_agents=n_agents, f_max=4)
     inner = ExactPolicy(TABLES) if exact else None  # exact: many deliveries, random: few
     policy = CheckingPolicy(seed, inner)
-    r = simulate(cfg, batch, 30, rate, random_dispatch(seed), policy, every=every, seed=seed)
+    dispatch = random_dispatch(seed, replan)
+    r = simulate(cfg, batch, 30, rate, dispatch, policy, every=every, seed=seed)
+    assert (r.replanned == 0).all() or replan
     assert np.array_equal(r.arrived, r.waiting + r.in_flight + r.delivered)
     assert r.arrived.sum() == len(r.packet_status)
     status = r.packet_status

@@ -248,6 +248,26 @@ def test_fuel_aware_dispatch_loses_fewer_drones_than_myopic_hungarian():
     assert fuel_aware.delivered.sum() > myopic.delivered.sum()
 
 
+def test_replanning_takes_back_only_packets_not_picked_up_and_loses_none():
+    dispatch = FuelAwareDispatcher(-3.0, replan=True)
+    result = simulate(CFG5, 8, 200, 0.5, dispatch=dispatch, seed=1, record=True)
+    assert result.replanned.sum() > 0
+    assert np.array_equal(result.arrived, result.waiting + result.in_flight + result.delivered)
+    # A carried packet stays with its drone until it is delivered: once picked up, a task is
+    # never taken back (a refuel trip, carried too, ends on any station).
+    station = CFG5.grid.fuel.reshape(-1)
+    for before, after in zip(result.states[:-1], result.states[1:], strict=True):
+        carried = before["picked"] & ~before["delivered"]
+        trip = before["task_packet"] == before["task_dest"]
+        same = (before["task_packet"] == after["task_packet"]) & (
+            before["task_dest"] == after["task_dest"]
+        )
+        ended = np.where(trip, station[after["cell"]], after["cell"] == before["task_dest"])
+        assert (same | ended | ~carried).all()
+    kept = simulate(CFG5, 8, 200, 0.5, dispatch=FuelAwareDispatcher(-3.0), seed=1)
+    assert kept.replanned.sum() == 0
+
+
 def test_fuel_aware_dispatch_needs_its_own_tables():
     dispatch = FuelAwareDispatcher(-3.0)
     with pytest.raises(ValueError, match="fuel-aware tables"):

@@ -32,7 +32,9 @@ Dispatchers
     policy's values (``learn.critic``). Fuel-aware:
     ``FuelAwareDispatcher`` (``"hungarian_fuel_aware"``) runs Hungarian on the fuel-aware values
     of ``dronelib.solve.fuel_aware`` (serve the task, then get to a station; a stranded drone
-    costs ``stranded``) and sends idle drones to refuel where that pays.
+    costs ``stranded``) and sends idle drones to refuel where that pays; with ``replan``
+    (``"hungarian_fuel_aware_replan"``) each event first pools the drones that have not picked
+    up their packet yet with the idle ones, and their packets with the waiting ones.
 
 Refuel trips
     A trip is held in the env as a task whose packet is its station, already picked up: the
@@ -243,6 +245,12 @@ class FuelAwareDispatcher:
 
     stranded: float = STRANDED
     """Value of a drone stranded off a station (``solve.fuel_aware.STRANDED``)."""
+    replan: bool = False
+    """Re-plan flying drones at each event: a drone that has not picked up its packet yet is
+    pooled with the idle ones, and its packet with the waiting ones, before the Hungarian
+    method runs (``simulate``). Its task from where it is now is worth what it was worth when
+    kept, so a re-plan only moves a packet to a drone that gains more from it, or drops a task
+    whose risk the drift has made not worth it (the drone then hovers, idle, or refuels)."""
 
     def model(self, config: DeliveryConfig) -> FuelAwareModel:
         """The fuel-aware model of ``config`` this dispatcher values tasks in."""
@@ -352,6 +360,7 @@ DISPATCHERS = {
     "greedy_nearest": greedy_nearest,
     "hungarian_myopic": hungarian_myopic,
     "hungarian_fuel_aware": FuelAwareDispatcher(),
+    "hungarian_fuel_aware_replan": FuelAwareDispatcher(replan=True),
 }
 """The dispatchers ``simulate`` knows by name."""
 
@@ -426,6 +435,9 @@ class DispatchResult:
     """``DeliveryEnv.get_state()`` at the end."""
     refuels: np.ndarray | None = None
     """(B,) refuel trips completed (a dispatcher with ``refuel`` sends them)."""
+    replanned: np.ndarray | None = None
+    """(B,) tasks a re-plan took from a drone before its pick-up, to hand to another drone or
+    back to the queue (a dispatcher with ``replan``)."""
     on_trip: np.ndarray | None = None
     """(B,) drones on a refuel trip at the end (including those that ran dry on one)."""
     states: list | None = None
@@ -525,6 +537,7 @@ def simulate(
     # What each drone is on: a packet id, REFUEL (a trip to a station) or -1 (idle or lost).
     carrying = np.full((batch_size, config.n_agents), -1, np.int64)
     refuels = np.zeros(batch_size, np.int64)
+    replanned = np.zeros(batch_size, np.int64)
     states = [] if record else None
 
     for t in range(steps):
@@ -536,7 +549,7 @@ def simulate(
             dest += dest >= cell
             log.add(np.repeat(np.arange(batch_size), counts), free[cell], free[dest], t)
         if t % every == 0:
-            _dispatch_event(env, log, carrying, dispatch, tables, t)
+            replanned += _dispatch_event(env, log, carrying, dispatch, tables, t)
         if record:
             states.append(env.get_state())
         actions = np.where(env.active(), np.asarray(policy.act(env)), NOOP)
@@ -556,6 +569,7 @@ def simulate(
             carrying[done] = -1
     result = log.result(steps, batch_size, env)
     result.refuels = refuels
+    result.replanned = replanned
     result.on_trip = (carrying == REFUEL).sum(axis=1)
     if record:
         states.append(env.get_state())
@@ -563,17 +577,27 @@ def simulate(
     return result
 
 
-def _dispatch_event(env, log, carrying, dispatch, tables, t: int) -> None:
+def _dispatch_event(env, log, carrying, dispatch, tables, t: int) -> np.ndarray:
     """Let ``dispatch`` pair waiting packets with idle drones in every episode that has both,
     then, for a dispatcher with ``refuel``, send the drones it picks among those still idle
-    to refuel (batched over the episodes)."""
+    to refuel (batched over the episodes). For a dispatcher with ``replan``, the drones that
+    have not picked up their packet yet are pooled with the idle ones first. Returns (B,) the
+    tasks the re-plan took from their drone."""
+    released = _release_unpicked(env, log, carrying) if getattr(dispatch, "replan", False) else None
     _assign_packets(env, log, carrying, dispatch, tables, t)
+    replanned = np.zeros(env.batch_size, np.int64)
+    if released is not None:
+        eps, drones, ids, assigned = released
+        moved = log.drone[ids] != drones
+        np.add.at(replanned, eps[moved], 1)
+        # A packet back on its own drone was kept: it keeps the step it was first handed out.
+        log.assigned[ids[~moved]] = assigned[~moved]
     refuel = getattr(dispatch, "refuel", None)
     if refuel is None:
-        return
+        return replanned
     eps, agents = np.nonzero(env.idle())
     if eps.size == 0:
-        return
+        return replanned
     go, where = refuel(env.cell[eps, agents], env.fuel[eps, agents], tables)
     go = np.asarray(go, bool)
     where = np.asarray(where, np.int64)
@@ -584,7 +608,7 @@ def _dispatch_event(env, log, carrying, dispatch, tables, t: int) -> None:
         )
     eps, agents, where = eps[go], agents[go], where[go]
     if eps.size == 0:
-        return
+        return replanned
     if not env.grid.fuel.reshape(-1)[where].all() or (where == env.cell[eps, agents]).any():
         raise ValueError("dispatch.refuel must send drones to a station other than their cell")
     # A refuel trip is a task whose packet is its station, already picked up: the env flies it
@@ -594,6 +618,22 @@ def _dispatch_event(env, log, carrying, dispatch, tables, t: int) -> None:
     env.picked[eps, agents] = True
     env.delivered[eps, agents] = False
     carrying[eps, agents] = REFUEL
+    return replanned
+
+
+def _release_unpicked(env, log, carrying):
+    """Make the drones flying to a packet they have not picked up idle where they are, and
+    put their packets back among the waiting ones (a re-plan). Returns their episodes, drones
+    (index in the episode), packet ids and the steps those packets were handed out at."""
+    flying = (carrying >= 0) & ~env.picked & env.active()
+    eps, agents = np.nonzero(flying)
+    ids = carrying[eps, agents]
+    assigned = log.assigned[ids].copy()
+    log.status[ids] = WAITING
+    log.assigned[ids] = log.drone[ids] = -1
+    env.picked[eps, agents] = env.delivered[eps, agents] = True
+    carrying[eps, agents] = -1
+    return eps, agents, ids, assigned
 
 
 def _assign_packets(env, log, carrying, dispatch, tables, t: int) -> None:
