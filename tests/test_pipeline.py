@@ -432,6 +432,18 @@ def test_render_scaling_tables(tmp_path):
     assert "runs of 1000 steps" in text and "(of 10)" in text
     assert "| dispatcher | 0.1 packets per step | 0.6 packets per step |" in text
     assert "| ga | 2 (1.5 to 2.5), 25% of bound, lost 2 | 2 (1.5 to 2.5), lost 2 |" in text
+    assert "stranded_frontier" not in text
+    metrics["stranded_frontier"] = [
+        {"rate": rate, "dispatcher": f"stranded {cost:g}", "steps": 1000, "stranded": cost,
+         "deliveries_per_100": interval,
+         "sustained_per_100": {**interval, "mean": 10 * rate - cost},
+         "lost": {**interval, "mean": -1 / cost}}
+        for rate in (0.1, 0.6) for cost in (-2.0, -10.0)
+    ]  # fmt: skip
+    path.write_text(json.dumps({**head, "metrics": metrics}))
+    text = study.render_scaling(results)
+    assert "| stranded cost | 0.1 packets per step | 0.6 packets per step |" in text
+    assert "| -2 | 3, lost 0.5 | 8, lost 0.5 |\n| -10 | 11, lost 0.1 | 16, lost 0.1 |" in text
     del metrics["continuous_operation"]
     path.write_text(json.dumps({**head, "metrics": metrics}))
     with pytest.raises(CorruptFileError, match="metrics are malformed"):

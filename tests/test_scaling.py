@@ -168,6 +168,19 @@ def test_continuous_rows_report_the_bound_the_windows_and_the_second_half():
     assert [w["mean"] for w in row["windows"]] == pytest.approx(windows)
 
 
+@pytest.mark.parametrize("replan", [False, True])
+def test_the_frontier_runs_the_fuel_aware_dispatcher_at_each_cost(replan):
+    cfg = DeliveryConfig(map="F.....\n..#...\n...#..\n.....F", n_agents=3, f_max=7)
+    rows = scaling.stranded_frontier(cfg, (0.5,), 3, 60, 1, costs=(-3, -30.0), replan=replan)
+    assert [(r["stranded"], r["rate"]) for r in rows] == [(-3.0, 0.5), (-30.0, 0.5)]
+    for row in rows:
+        direct = simulate(
+            cfg, 3, 60, 0.5, dispatch=FuelAwareDispatcher(row["stranded"], replan), seed=[1, 500]
+        )
+        for metric in ("deliveries_per_100", "lost", "refuels"):
+            assert row[metric]["mean"] == pytest.approx(getattr(direct, metric).mean())
+
+
 def test_the_stranded_protocol_scores_every_cost_on_its_tuning_seeds():
     cfg = DeliveryConfig(map="F.....\n..#...\n...#..\n.....F", n_agents=3, f_max=7)
     protocol = scaling.stranded_protocol(0, 2, 30, rates=(0.3,))

@@ -629,12 +629,44 @@ def render_scaling(results_dir) -> str:
                 text += "" if frac is None else f", {frac:.0%} of bound"
                 row.append(f"{text}, lost {r['lost']['mean']:.3g}")
             lines.append(f"| {name} | " + " | ".join(row) + " |")
+        lines += _frontier_lines(metrics.get("stranded_frontier"))
     except CorruptFileError:
         raise
     except (KeyError, TypeError, AttributeError, ValueError, IndexError) as error:
         reason = f"its metrics are malformed ({type(error).__name__}: {error})"
         raise CorruptFileError(path, "results file", reason, results_hint(path)) from error
     return "\n".join(lines)
+
+
+def _frontier_lines(frontier) -> list[str]:
+    """The stranded-cost frontier's table (metric ``stranded_frontier``; none in files written
+    before it): per cost and rate, the second half's deliveries per 100 steps and the drones
+    lost."""
+    if not frontier:
+        return []
+    rates = sorted({float(r["rate"]) for r in frontier})
+    costs = sorted({float(r["stranded"]) for r in frontier}, reverse=True)
+    cells = {(float(r["stranded"]), float(r["rate"])): r for r in frontier}
+    lines = [
+        "",
+        "The fuel-aware dispatcher at each stranded cost (metric `stranded_frontier`, the same "
+        "arrivals): deliveries per 100 steps over the second half of the run, and drones lost "
+        "to fuel by the end.",
+        "",
+        "| stranded cost | " + " | ".join(f"{r:g} packets per step" for r in rates) + " |",
+        "|---|" + "---|" * len(rates),
+    ]
+    for cost in costs:
+        row = []
+        for rate in rates:
+            r = cells.get((cost, rate))
+            row.append(
+                "-"
+                if r is None
+                else f"{r['sustained_per_100']['mean']:.3g}, lost {r['lost']['mean']:.3g}"
+            )
+        lines.append(f"| {cost:g} | " + " | ".join(row) + " |")
+    return lines
 
 
 LEADERBOARD_START, LEADERBOARD_END = "<!-- leaderboard:start -->", "<!-- leaderboard:end -->"

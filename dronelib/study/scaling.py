@@ -114,6 +114,9 @@ WINDOW = 100
 """Steps per window of ``continuous_rows``' deliveries per 100 steps over the run."""
 STRANDED_SPACE = (-1.0, -3.0, -10.0, -30.0)
 """The stranded costs the fuel-aware dispatcher's protocol chooses among (``stranded_protocol``)."""
+FRONTIER_STRANDED = (-2.0, -3.0, -5.0, -7.0, -10.0, -15.0, -30.0)
+"""The stranded costs ``stranded_frontier`` runs: from a fleet that spends its drones to one
+that refuses most packets."""
 RISK_THRESHOLDS = (0.001, 0.01, 0.05, 0.2)
 """Least-risk levels whose share of the map's tasks ``risk_summary`` reports."""
 
@@ -439,6 +442,30 @@ def continuous_rows(
         row["upper_bound_fraction"] = _summary(np.atleast_1d(np.asarray(fraction, np.float64)))
         row["windows"] = [_summary(w) for w in result.deliveries_per_window(window).T]
         rows.append(row)
+    return rows
+
+
+def stranded_frontier(
+    config: DeliveryConfig,
+    rates,
+    episodes: int,
+    steps: int,
+    seed: int,
+    costs=FRONTIER_STRANDED,
+    replan: bool = False,
+    progress=None,
+) -> list[dict]:
+    """The trade-off the stranded cost sets: ``continuous_rows`` of the fuel-aware dispatcher
+    (``replan`` as given, flown by the exact fuel-aware policy) at each cost of ``costs``, on
+    the same arrivals, each row with its ``stranded``. The throughput a fleet keeps against the
+    drones it loses, cost by cost, is the curve a fuel-aware dispatcher with one fixed cost
+    moves along; the protocol (``stranded_protocol``) picks its point on tuning seeds."""
+    costs = [float(c) for c in costs]
+    names = {f"stranded {c:g}": c for c in costs}
+    dispatchers = {name: (FuelAwareDispatcher(c, replan), None) for name, c in names.items()}
+    rows = continuous_rows(config, rates, episodes, steps, seed, dispatchers, progress)
+    for row in rows:
+        row["stranded"] = names[row["dispatcher"]]
     return rows
 
 

@@ -120,6 +120,11 @@ class ContinuousRow(TypedDict):
     upper_bound_fraction: NotRequired[Interval | None]
 
 
+class FrontierRow(ContinuousRow):
+    stranded: float
+    sustained_per_100: Interval
+
+
 class TrainingCost(TypedDict):
     key: str
     label: str
@@ -247,6 +252,7 @@ class ScalingMetrics(TypedDict, total=False):
     least_risk: Any
     notebook_wall_s: float
     state_spaces: Any
+    stranded_frontier: list[FrontierRow]
     training_costs: list[TrainingCost]
     tuning: dict[str, TuningRecord]
 
