@@ -149,7 +149,16 @@ def test_critic_hidden_enters_the_saved_fields_only_when_set():
     assert config.saved_fields()["critic_hidden"] == (64, 64)
 
 
+def test_a_clipped_critic_learns_and_enters_the_saved_fields_only_when_set():
+    run = small_ppo(value_clip=0.2)
+    assert run.log[-1]["value"] > run.log[0]["value"] + 0.2
+    assert run.config.saved_fields()["value_clip"] == 0.2
+    assert "value_clip" not in PPOConfig().saved_fields()
+
+
 def test_ppo_config_names_bad_fields():
+    with pytest.raises(ValueError, match="value_clip"):
+        PPOConfig(value_clip=0.0)
     with pytest.raises(ValueError, match="critic_hidden"):
         PPOConfig(critic_hidden=(64, 0))
     with pytest.raises(ValueError, match="critic_hidden"):

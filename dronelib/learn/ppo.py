@@ -83,6 +83,11 @@ class PPOConfig:
     """Entropy bonus at the end (linear decay)."""
     vf_coef: float = 0.5
     """Weight of the critic's squared error."""
+    value_clip: float | None = None
+    """Clip each new value to within this of the value it had in the rollout, and take the
+    larger of the clipped and unclipped squared errors (the PPO paper's code, CleanRL's
+    ``clip_vloss``): the critic cannot jump far from the values that made the advantages. None:
+    no clip."""
     max_grad_norm: float = 0.5
     """Clip the gradient's global norm to this."""
     eval_every: int = 1_000_000
@@ -101,14 +106,15 @@ class PPOConfig:
 
     def saved_fields(self) -> dict:
         """The fields a saved run records, and its hash covers (``learn.policy.network_hash``):
-        every field, but ``sparse_input`` only when on and ``critic_hidden`` only when not None.
-        Files saved before those fields existed are dense, with a critic as wide as the actor,
-        so a config that asks for that hashes as they do."""
+        every field, but ``sparse_input`` only when on, and ``critic_hidden`` and ``value_clip``
+        only when not None. Files saved before those fields existed are dense, with a critic as
+        wide as the actor and no value clip, so a config that asks for that hashes as they do."""
         fields = asdict(self)
         if not self.sparse_input:
             del fields["sparse_input"]
-        if self.critic_hidden is None:
-            del fields["critic_hidden"]
+        for name in ("critic_hidden", "value_clip"):
+            if fields[name] is None:
+                del fields[name]
         return fields
 
     @property
@@ -135,6 +141,8 @@ class PPOConfig:
             )
         for name in ("lr", "lr_end", "clip", "max_grad_norm"):
             check_positive(name, getattr(self, name))
+        if self.value_clip is not None:
+            check_positive("value_clip", self.value_clip)
         for name in ("gamma", "gae_lambda"):
             check_float(name, getattr(self, name), 0.0, 1.0)
         for name in ("ent_coef", "ent_coef_end", "vf_coef"):
@@ -335,7 +343,7 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
         # ------------------------------------------------------------------------- update
         b_obs, b_mask = obs_buf.reshape(batch, -1), mask_buf.reshape(batch, -1)
         b_act, b_logp = act_buf.reshape(-1), logp_buf.reshape(-1)
-        b_adv, b_ret = adv.reshape(-1), ret.reshape(-1)
+        b_adv, b_ret, b_val = adv.reshape(-1), ret.reshape(-1), val_buf.reshape(-1)
         kls, ents, vls = [], [], []
         for _ in range(cfg.epochs):
             order = torch.randperm(batch, generator=torch_gen)
@@ -353,7 +361,12 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
                 probs = logp_all.exp()
                 # Masked actions have probability 0: their -1e9 logits add nothing here.
                 entropy = -(probs * logp_all.clamp_min(-1e4)).sum(1)
-                v_loss = (values - b_ret[idx]).pow(2).mean()
+                v_err = (values - b_ret[idx]).pow(2)
+                if cfg.value_clip is not None:
+                    old = b_val[idx]
+                    clipped = old + (values - old).clamp(-cfg.value_clip, cfg.value_clip)
+                    v_err = torch.max(v_err, (clipped - b_ret[idx]).pow(2))
+                v_loss = v_err.mean()
                 loss = pg_loss.mean() - ent * entropy.mean() + cfg.vf_coef * v_loss
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
