@@ -969,6 +969,16 @@ def test_results_07_continuous_operation(results_dir):
         assert r["upper_bound_fraction"]["mean"] == pytest.approx(fraction)
     risk = metrics["least_risk"]
     assert list(risk["share_at_most"]) == [str(t) for t in scaling.RISK_THRESHOLDS]
+    # The frontier runs the same dispatcher on the same arrivals at each cost: at the chosen
+    # cost it is the fuel-aware row itself.
+    frontier = metrics["stranded_frontier"]
+    assert sorted({r["stranded"] for r in frontier}) == sorted(scaling.FRONTIER_STRANDED)
+    assert {r["rate"] for r in frontier} == {r["rate"] for r in rows}
+    fuel_aware = {r["rate"]: r for r in rows if r["dispatcher"] == "hungarian_fuel_aware"}
+    for point in (r for r in frontier if r["stranded"] == STRANDED):
+        row = fuel_aware[point["rate"]]
+        for metric in scaling.DISPATCH_METRICS:
+            assert point[metric] == row[metric], metric
 
 
 def test_the_drone_learner_is_the_winner_of_its_protocol():
