@@ -31,12 +31,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from ppo_levers import BEFORE, CANDIDATES, TUNING_TASK_SEED
+from ppo_levers import BEFORE, CANDIDATES, TUNING_TASK_SEED, scored_run
 
 from dronelib.common.io import read_json, to_jsonable, update_json
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.learn.diagnostics import exact_scorer
-from dronelib.learn.ppo import train_ppo
 from dronelib.study.profiles import ppo_config
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "ppo_equal_steps.json"
@@ -85,26 +84,7 @@ def main() -> None:
             config = dataclasses.replace(
                 base, seed=seed, total_env_steps=args.steps, eval_every=max(1, args.steps // 4)
             )
-            result = train_ppo(config, delivery, eval_fn=scorer, progress=True)
-            last = result.log[-1]
-            runs.append(
-                {
-                    "seed": seed,
-                    "env_steps": last["env_steps"],
-                    "wall_s": result.wall_s,
-                    "ratio_to_optimum": last["ratio_to_optimum"],
-                    "regret_mean": last["regret_mean"],
-                    "curve": [
-                        {k: row[k] for k in ("env_steps", "wall_s", "ratio_to_optimum")}
-                        for row in result.log
-                    ],
-                }
-            )
-            print(
-                f"{name:<24} seed {seed}: {last['env_steps']:>11,} steps in "
-                f"{result.wall_s:6.1f} s, ratio {last['ratio_to_optimum']:.4f}",
-                flush=True,
-            )
+            runs.append(scored_run(name, config, delivery, scorer, progress=True))
         # A seed run again replaces its earlier run; the other seeds' runs are kept.
         kept = [r for r in earlier.get(name, {}).get("runs", []) if r["seed"] not in args.seeds]
         runs = sorted(kept + runs, key=lambda r: r["seed"])

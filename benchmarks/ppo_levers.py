@@ -83,6 +83,29 @@ def speed(config, delivery: DeliveryConfig, rollouts: int) -> float:
     return (log[-1]["env_steps"] - log[1]["env_steps"]) / (log[-1]["wall_s"] - log[1]["wall_s"])
 
 
+def scored_run(name: str, config, delivery: DeliveryConfig, scorer, progress=False) -> dict:
+    """Train ``config`` with ``scorer`` as its eval and print its last score: the record of
+    one run (seed, env steps, updates, wall time, score and curve)."""
+    result = train_ppo(config, delivery, eval_fn=scorer, progress=progress)
+    last = result.log[-1]
+    print(
+        f"{name:<24} seed {config.seed}: {last['env_steps']:>11,} steps in "
+        f"{result.wall_s:6.1f} s, ratio {last['ratio_to_optimum']:.4f}",
+        flush=True,
+    )
+    return {
+        "seed": config.seed,
+        "env_steps": last["env_steps"],
+        "updates": last["updates"],
+        "wall_s": result.wall_s,
+        "ratio_to_optimum": last["ratio_to_optimum"],
+        "regret_mean": last["regret_mean"],
+        "curve": [
+            {k: row[k] for k in ("env_steps", "wall_s", "ratio_to_optimum")} for row in result.log
+        ],
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--budget-s", type=float, default=240.0, help="training seconds a run")
@@ -124,27 +147,7 @@ def main() -> None:
             config = dataclasses.replace(
                 base, seed=seed, total_env_steps=steps, eval_every=max(1, steps // 4)
             )
-            result = train_ppo(config, delivery, eval_fn=scorer, progress=False)
-            last = result.log[-1]
-            runs.append(
-                {
-                    "seed": seed,
-                    "env_steps": last["env_steps"],
-                    "updates": last["updates"],
-                    "wall_s": result.wall_s,
-                    "ratio_to_optimum": last["ratio_to_optimum"],
-                    "regret_mean": last["regret_mean"],
-                    "curve": [
-                        {k: row[k] for k in ("env_steps", "wall_s", "ratio_to_optimum")}
-                        for row in result.log
-                    ],
-                }
-            )
-            print(
-                f"{name:<24} seed {seed}: {last['env_steps']:>11,} steps in "
-                f"{result.wall_s:6.1f} s, ratio {last['ratio_to_optimum']:.4f}",
-                flush=True,
-            )
+            runs.append(scored_run(name, config, delivery, scorer))
         ratios = [r["ratio_to_optimum"] for r in runs]
         rows[name] = {
             "change": to_jsonable(CANDIDATES[name]),
