@@ -24,14 +24,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
-import os
 from pathlib import Path
 
 import numpy as np
-import torch
-from ppo_levers import BEFORE, CANDIDATES, TUNING_TASK_SEED, scored_run
+from ppo_levers import BEFORE, CANDIDATES, TUNING_TASK_SEED, machine_setup, scored_run
 
 from dronelib.common.io import read_json, to_jsonable, update_json
 from dronelib.env.delivery import DeliveryConfig
@@ -100,11 +97,7 @@ def main() -> None:
         {
             "candidates": rows,
             "protocol": protocol,
-            "setup": {
-                "nproc": len(os.sched_getaffinity(0)),
-                "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-                "date": datetime.date.today().isoformat(),
-            },
+            "setup": machine_setup(),
         },
     )
 

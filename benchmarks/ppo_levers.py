@@ -83,6 +83,15 @@ def speed(config, delivery: DeliveryConfig, rollouts: int) -> float:
     return (log[-1]["env_steps"] - log[1]["env_steps"]) / (log[-1]["wall_s"] - log[1]["wall_s"])
 
 
+def machine_setup() -> dict:
+    """The machine a record was made on: cores, torch's CPU capability, the date."""
+    return {
+        "nproc": len(os.sched_getaffinity(0)),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "date": datetime.date.today().isoformat(),
+    }
+
+
 def scored_run(name: str, config, delivery: DeliveryConfig, scorer, progress=False) -> dict:
     """Train ``config`` with ``scorer`` as its eval and print its last score: the record of
     one run (seed, env steps, updates, wall time, score and curve)."""
@@ -165,11 +174,7 @@ def main() -> None:
             "candidates": rows,
             "winner": winner,
             "protocol": protocol,
-            "setup": {
-                "nproc": len(os.sched_getaffinity(0)),
-                "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-                "date": datetime.date.today().isoformat(),
-            },
+            "setup": machine_setup(),
         },
     )
 
