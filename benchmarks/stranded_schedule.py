@@ -37,15 +37,15 @@ SCHEDULES = {
 
 
 class ScheduledDispatcher:
-    """``FuelAwareDispatcher`` at the cost of the stage the run is in. ``simulate`` calls the
-    dispatcher before it asks the policy to move at each step, so the policy (``policy()``)
-    counts the steps for both."""
+    """``FuelAwareDispatcher`` at the cost of the stage the run is in, and the policy that flies
+    its drones (``act``: the exact fuel-aware policy at that cost). ``simulate`` dispatches
+    before it asks the policy to move at each step, so ``act`` counts the run's steps."""
 
     def __init__(self, config: DeliveryConfig, stages, steps: int):
         self.starts = np.array([round(start * steps) for start, _ in stages])
-        self.costs = [float(cost) for _, cost in stages]
-        self.inner = [FuelAwareDispatcher(cost) for cost in self.costs]
+        self.inner = [FuelAwareDispatcher(float(cost)) for _, cost in stages]
         self.tables = [ExactTables(config, d.model(config)) for d in self.inner]
+        self.flyers = [ExactPolicy(tables) for tables in self.tables]
         self.t = 0
 
     def stage(self) -> int:
@@ -59,19 +59,10 @@ class ScheduledDispatcher:
         i = self.stage()
         return self.inner[i].refuel(cells, fuel, self.tables[i])
 
-    def policy(self):
-        """The exact fuel-aware policy of the current stage's cost; each call of ``act`` is
-        one step of the run."""
-        flyers = [ExactPolicy(tables) for tables in self.tables]
-        dispatcher = self
-
-        class Flyer:
-            def act(self, env):
-                actions = flyers[dispatcher.stage()].act(env)
-                dispatcher.t += 1
-                return actions
-
-        return Flyer()
+    def act(self, env):
+        actions = self.flyers[self.stage()].act(env)
+        self.t += 1
+        return actions
 
 
 def main() -> None:
@@ -94,7 +85,7 @@ def main() -> None:
                     args.steps,
                     rate,
                     dispatch=dispatch,
-                    policy=dispatch.policy(),
+                    policy=dispatch,
                     seed=seed,
                     tables=dispatch.tables[0],
                 )
