@@ -11,7 +11,11 @@ with ``TUNING_TASK_SEED``, which no reported figure uses. The winner has the hig
 to the optimum over the tuning seeds.
 
 Candidates (``CANDIDATES``): the levers that buy speed (a smaller critic, wider and shorter
-rollouts, fewer epochs), that spend it (smaller minibatches), and the learning rate.
+rollouts, fewer epochs), that spend it (smaller minibatches), and the learning rate; then, on
+the study's learner (``LR8E3``), levers that cost next to nothing per step: GAE's lambda, the
+entropy schedule, a value clip, the gradient-norm clip and observation normalisation
+(``benchmarks/ppo_equal_steps.py`` compares those at equal env steps, which for them is about
+equal time).
 
 The machine's speed drifts by up to about 20% within an hour, so a run's training time can miss
 its budget by that much; each row records the time it took.
@@ -57,6 +61,7 @@ BEFORE = {
 """The drone learner the protocol started from (its 48M-step runs), on top of
 ``ppo_config("full")``'s threads and bf16; each candidate is a change to it."""
 WIDE_E2 = {"critic_hidden": (64, 64), "num_envs": 4096, "num_steps": 8, "epochs": 2}
+LR8E3 = {**WIDE_E2, "lr": 8e-3}
 CANDIDATES = {
     "before": {},
     "critic64_wide": {"critic_hidden": (64, 64), "num_envs": 2048, "num_steps": 16},
@@ -65,8 +70,14 @@ CANDIDATES = {
     "critic64_wide_e1_mb4k": {**WIDE_E2, "epochs": 1, "minibatch_size": 4096},
     "critic64_wide_e2_lr2e-3": {**WIDE_E2, "lr": 2e-3},
     "critic64_wide_e2_lr4e-3": {**WIDE_E2, "lr": 4e-3},
-    "critic64_wide_e2_lr8e-3": {**WIDE_E2, "lr": 8e-3},
+    "critic64_wide_e2_lr8e-3": LR8E3,
     "critic64_wide_e2_lr16e-3": {**WIDE_E2, "lr": 1.6e-2},
+    "lr8e-3_lambda0.98": {**LR8E3, "gae_lambda": 0.98},
+    "lr8e-3_ent0.01": {**LR8E3, "ent_coef": 0.01, "ent_coef_end": 0.001},
+    "lr8e-3_ent0.04": {**LR8E3, "ent_coef": 0.04, "ent_coef_end": 0.004},
+    "lr8e-3_value_clip0.2": {**LR8E3, "value_clip": 0.2},
+    "lr8e-3_grad_norm2": {**LR8E3, "max_grad_norm": 2.0},
+    "lr8e-3_obs_norm": {**LR8E3, "obs_norm": True},
 }
 """Name -> change to ``BEFORE`` (``before``: none)."""
 

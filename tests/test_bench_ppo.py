@@ -10,8 +10,15 @@ import torch
 
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.learn.bench import BenchConfig, exact_targets, fit_exact, visited_states
+from dronelib.learn.dqn import QNetwork
 from dronelib.learn.policy import greedy_policy_values
-from dronelib.learn.ppo import MASKED_LOGIT, PPOConfig, masked_logits, train_ppo
+from dronelib.learn.ppo import (
+    MASKED_LOGIT,
+    PPOConfig,
+    fold_normalisation,
+    masked_logits,
+    train_ppo,
+)
 from dronelib.solve.exact import task_values
 from dronelib.solve.single_drone import SingleDroneModel
 from dronelib.solve.table_policy import exact_policy
@@ -156,7 +163,35 @@ def test_a_clipped_critic_learns_and_enters_the_saved_fields_only_when_set():
     assert "value_clip" not in PPOConfig().saved_fields()
 
 
+def test_a_folded_normalisation_reads_the_raw_code_as_the_net_reads_the_normalised_one():
+    torch.manual_seed(0)
+    net = QNetwork(12, 5, (16, 16))
+    mean, std = torch.rand(12), torch.rand(12) + 0.1
+    x = (torch.rand(64, 12) < 0.3).float()
+    folded = fold_normalisation(net, mean, std)
+    torch.testing.assert_close(folded(x), net((x - mean) / std), rtol=1e-5, atol=1e-5)
+    assert not torch.equal(folded.net[0].weight, net.net[0].weight)  # a copy, net untouched
+
+
+def test_normalised_ppo_learns_and_hands_out_the_actor_it_scored():
+    run = small_ppo(obs_norm=True)
+    again = small_ppo(obs_norm=True)
+    pairs = zip(run.actor.state_dict().values(), again.actor.state_dict().values(), strict=True)
+    for x, y in pairs:
+        assert torch.equal(x, y)
+    assert run.log[-1]["value"] > run.log[0]["value"] + 0.2
+    # The last row scored the actor handed out, which reads the raw code.
+    assert exact_value(run.actor)["value"] == pytest.approx(run.log[-1]["value"], abs=1e-9)
+    assert not torch.equal(run.actor.net[0].weight, small_ppo().actor.net[0].weight)
+    assert run.config.saved_fields()["obs_norm"] is True
+    assert "obs_norm" not in PPOConfig().saved_fields()
+
+
 def test_ppo_config_names_bad_fields():
+    with pytest.raises(ValueError, match="obs_norm"):
+        PPOConfig(obs_norm=True, sparse_input=True)
+    with pytest.raises(ValueError, match="obs_norm"):
+        PPOConfig(obs_norm="yes")
     with pytest.raises(ValueError, match="value_clip"):
         PPOConfig(value_clip=0.0)
     with pytest.raises(ValueError, match="critic_hidden"):

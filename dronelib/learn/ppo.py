@@ -12,6 +12,11 @@ minibatches. What is particular here:
 - **The actor is a ``QNetwork``** (observation -> 5 logits), so its greedy policy (the argmax
   of the allowed logits) is flown, tabulated and evaluated *exactly* by the same code as a DQN's
   (``dronelib.learn.policy``); the critic is a separate MLP.
+- **Observation normalisation** (``obs_norm``, off by default): both networks see each input
+  slot shifted by its running mean and scaled by its running std (SB3's ``VecNormalize``), with
+  the std floored at ``OBS_NORM_MIN_STD`` instead of a clip, so that the map stays affine and is
+  folded into the first layer of the networks handed out (``fold_normalisation``): the saved
+  actor reads the raw code like any other.
 - **Schedules.** The learning rate and the entropy coefficient fall linearly from their start
   to their end value over the run: a high entropy early keeps exploring the fuel-critical
   detours; a low one late lets the policy commit.
@@ -23,6 +28,7 @@ against the optimum there).
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict, dataclass
 
@@ -38,6 +44,9 @@ from dronelib.env.moves import N_ACTIONS
 from dronelib.learn.dqn import QNetwork
 
 MASKED_LOGIT = -1e9
+OBS_NORM_MIN_STD = 0.1
+"""Floor of the running std ``obs_norm`` divides by: a slot seen rarely (a one-hot bit that is
+almost always 0) is scaled at most 10x, the bound SB3's observation clip puts on it."""
 
 
 @dataclass(frozen=True)
@@ -97,6 +106,9 @@ class PPOConfig:
     bf16: bool = True
     """Run the networks' matrix products in bfloat16 (``torch.autocast``; weights, Adam and
     the losses stay float32): about 2.5x faster updates on CPUs with AMX or AVX512-BF16."""
+    obs_norm: bool = False
+    """Normalise each input slot by its running mean and std over the observations collected
+    so far (module docstring); the networks returned have it folded into their first layer."""
     sparse_input: bool = False
     """Feed both networks the hot slots of their one-hot observation
     (``encoders.hot_slots``, ``QNetwork.forward_slots``): the first layer sums a few weight
@@ -106,12 +118,14 @@ class PPOConfig:
 
     def saved_fields(self) -> dict:
         """The fields a saved run records, and its hash covers (``learn.policy.network_hash``):
-        every field, but ``sparse_input`` only when on, and ``critic_hidden`` and ``value_clip``
-        only when not None. Files saved before those fields existed are dense, with a critic as
-        wide as the actor and no value clip, so a config that asks for that hashes as they do."""
+        every field, but ``sparse_input`` and ``obs_norm`` only when on, and ``critic_hidden``
+        and ``value_clip`` only when not None. Files saved before those fields existed are dense,
+        unnormalised, with a critic as wide as the actor and no value clip, so a config that asks
+        for that hashes as they do."""
         fields = asdict(self)
-        if not self.sparse_input:
-            del fields["sparse_input"]
+        for name in ("sparse_input", "obs_norm"):
+            if not fields[name]:
+                del fields[name]
         for name in ("critic_hidden", "value_clip"):
             if fields[name] is None:
                 del fields[name]
@@ -130,6 +144,9 @@ class PPOConfig:
         check_int("threads", self.threads, 1)
         check_bool("bf16", self.bf16)
         check_bool("sparse_input", self.sparse_input)
+        check_bool("obs_norm", self.obs_norm)
+        if self.obs_norm and self.sparse_input:
+            raise ValueError("obs_norm needs the dense code: set sparse_input=False")
         object.__setattr__(self, "hidden", check_hidden("hidden", self.hidden))
         if self.critic_hidden is not None:
             widths = check_hidden("critic_hidden", self.critic_hidden)
@@ -179,6 +196,45 @@ def masked_logits(
 
 def _forward(net: nn.Module, obs: torch.Tensor, sparse: bool) -> torch.Tensor:
     return net.forward_slots(obs) if sparse else net(obs)
+
+
+def fold_normalisation(net: QNetwork, mean: torch.Tensor, std: torch.Tensor) -> QNetwork:
+    """A copy of ``net`` that reads the raw code ``x`` as ``net`` reads ``(x - mean) / std``:
+    the first layer's weight scaled by ``1 / std`` per input, its bias shifted by the scaled
+    weight times ``mean``. Exact up to float rounding, since the normalisation is affine."""
+    folded = copy.deepcopy(net)
+    first = folded.net[0]
+    with torch.no_grad():
+        first.weight.div_(std.to(first.weight.dtype)[None])
+        first.bias.sub_(first.weight @ mean.to(first.weight.dtype))
+    return folded
+
+
+class _RunningNorm:
+    """Running mean and std of each input slot over every observation seen (float64 sums)."""
+
+    def __init__(self, width: int):
+        self.count = 0
+        self.total = torch.zeros(width, dtype=torch.float64)
+        self.squares = torch.zeros(width, dtype=torch.float64)
+        self.mean, self.std = torch.zeros(width), torch.ones(width)
+
+    def add(self, obs: torch.Tensor) -> None:
+        """Count a batch of raw observations; the mean and std used change only at
+        ``refresh``, so a rollout and its update see one normalisation."""
+        x = obs.reshape(-1, obs.shape[-1]).double()
+        self.count += x.shape[0]
+        self.total += x.sum(0)
+        self.squares += x.square().sum(0)
+
+    def refresh(self) -> None:
+        mean = self.total / self.count
+        var = (self.squares / self.count - mean.square()).clamp_min(0.0)
+        self.mean = mean.float()
+        self.std = var.sqrt().clamp_min(OBS_NORM_MIN_STD).float()
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.mean) / self.std
 
 
 class _Rollout:
@@ -269,6 +325,15 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
     finished: list[float] = []
     stats = {"entropy": float("nan"), "approx_kl": float("nan"), "value_loss": float("nan")}
     train_s, started = 0.0, time.perf_counter()
+    norm = _RunningNorm(width) if cfg.obs_norm else None
+
+    def seen(obs: torch.Tensor) -> torch.Tensor:
+        """What the networks read: the code, normalised under ``obs_norm``."""
+        return obs if norm is None else norm(obs)
+
+    def handed_out(net: QNetwork) -> QNetwork:
+        """``net`` as others use it, on the raw code (the normalisation folded in)."""
+        return net if norm is None else fold_normalisation(net, norm.mean, norm.std)
 
     def log_row(lr: float, ent: float):
         row = {
@@ -283,7 +348,7 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
         finished.clear()
         if eval_fn is not None:
             actor.eval()
-            row.update(eval_fn(actor))
+            row.update(eval_fn(handed_out(actor)))
             actor.train()
         log.append(row)
         return row
@@ -307,6 +372,9 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
         with torch.no_grad(), autocast:
             for t in range(t_len):
                 obs = torch.from_numpy(obs_np)
+                if norm is not None:
+                    norm.add(obs)
+                obs = seen(obs)
                 mask = torch.from_numpy(mask_np)
                 logits = masked_logits(actor, obs, mask, sparse)
                 # Sampling from the softmax with the run's own generator (reproducible).
@@ -318,7 +386,9 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
                 reward = torch.from_numpy(reward).float()
                 if cut_obs is not None:
                     # Cut at the horizon, not over: bootstrap from the state it was cut in.
-                    cut_value = _forward(critic, torch.from_numpy(cut_obs), sparse)[:, 0].float()
+                    cut_value = _forward(critic, seen(torch.from_numpy(cut_obs)), sparse)[
+                        :, 0
+                    ].float()
                     reward[torch.from_numpy(truncated)] += cfg.gamma * cut_value
                 rew_buf[t] = reward
                 ended = terminated | truncated
@@ -327,7 +397,7 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
                 finished.extend(episode_return[ended].tolist())
                 episode_return[ended] = 0.0
                 obs_np, mask_np = rollout.observe()
-            next_value = _forward(critic, torch.from_numpy(obs_np), sparse)[:, 0].float()
+            next_value = _forward(critic, seen(torch.from_numpy(obs_np)), sparse)[:, 0].float()
             # GAE: the value after an ended episode is the new episode's, so it is cut.
             adv = torch.zeros((t_len, n))
             last = torch.zeros(n)
@@ -382,6 +452,8 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
             "approx_kl": float(np.mean(kls)),
             "value_loss": float(np.mean(vls)),
         }
+        if norm is not None:
+            norm.refresh()  # the next rollout sees the statistics of every one so far
         if not np.isfinite(stats["value_loss"]):
             raise FloatingPointError(f"PPO loss is not finite at env step {counters['env_steps']}")
         bar.update(batch)
@@ -391,4 +463,4 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
     log_row(cfg.lr_end, cfg.ent_coef_end)
     actor.eval()
     critic.eval()
-    return PPOResult(cfg, actor, critic, log, train_s)
+    return PPOResult(cfg, handed_out(actor), handed_out(critic), log, train_s)
