@@ -13,9 +13,9 @@ to the optimum over the tuning seeds.
 Candidates (``CANDIDATES``): the levers that buy speed (a smaller critic, wider and shorter
 rollouts, fewer epochs), that spend it (smaller minibatches), and the learning rate; then, on
 the study's learner (``LR8E3``), levers that cost next to nothing per step: GAE's lambda, the
-entropy schedule, a value clip, the gradient-norm clip and observation normalisation
-(``benchmarks/ppo_equal_steps.py`` compares those at equal env steps, which for them is about
-equal time).
+entropy schedule, a value clip, the gradient-norm clip, observation normalisation and the
+study's curriculum levels (``benchmarks/ppo_equal_steps.py`` compares those at equal env
+steps, which for them is about equal time).
 
 The machine's speed drifts by up to about 20% within an hour, so a run's training time can miss
 its budget by that much; each row records the time it took.
@@ -78,6 +78,7 @@ CANDIDATES = {
     "lr8e-3_value_clip0.2": {**LR8E3, "value_clip": 0.2},
     "lr8e-3_grad_norm2": {**LR8E3, "max_grad_norm": 2.0},
     "lr8e-3_obs_norm": {**LR8E3, "obs_norm": True},
+    "lr8e-3_curriculum0.1": {**LR8E3, "curriculum": (0.1, 0.1)},
 }
 """Name -> change to ``BEFORE`` (``before``: none)."""
 

@@ -187,7 +187,24 @@ def test_normalised_ppo_learns_and_hands_out_the_actor_it_scored():
     assert "obs_norm" not in PPOConfig().saved_fields()
 
 
+def test_a_curriculum_run_trains_each_level_in_turn_and_learns():
+    run = small_ppo(curriculum=(0.25, 0.25), eval_every=5 * 2048)
+    again = small_ppo(curriculum=(0.25, 0.25), eval_every=5 * 2048)
+    pairs = zip(run.actor.state_dict().values(), again.actor.state_dict().values(), strict=True)
+    for x, y in pairs:
+        assert torch.equal(x, y)
+    assert [row["level"] for row in run.log] == [0, 0, 1, 2, 2]
+    assert run.log[-1]["value"] > run.log[0]["value"] + 0.2
+    assert run.config.saved_fields()["curriculum"] == (0.25, 0.25)
+    assert "curriculum" not in PPOConfig().saved_fields()
+    plain = small_ppo()
+    assert not torch.equal(run.actor.net[0].weight, plain.actor.net[0].weight)
+
+
 def test_ppo_config_names_bad_fields():
+    for bad in ((0.5, 0.5), (0.2, 0.2, 0.2), (), (-0.1,), 0.3, ("a",)):
+        with pytest.raises(ValueError, match="curriculum"):
+            PPOConfig(curriculum=bad)
     with pytest.raises(ValueError, match="obs_norm"):
         PPOConfig(obs_norm=True, sparse_input=True)
     with pytest.raises(ValueError, match="obs_norm"):

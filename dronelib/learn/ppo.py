@@ -17,6 +17,9 @@ minibatches. What is particular here:
   the std floored at ``OBS_NORM_MIN_STD`` instead of a clip, so that the map stays affine and is
   folded into the first layer of the networks handed out (``fold_normalisation``): the saved
   actor reads the raw code like any other.
+- **A curriculum** (``curriculum``, off by default): the first shares of the run train on the
+  easier levels of ``learn.curriculum.level_configs`` (navigate, then deliver without fuel),
+  the rest on the problem itself, with the networks, Adam and the schedules carried through.
 - **Schedules.** The learning rate and the entropy coefficient fall linearly from their start
   to their end value over the run: a high entropy early keeps exploring the fuel-critical
   detours; a low one late lets the policy commit.
@@ -37,10 +40,18 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from dronelib.common.checks import check_bool, check_float, check_hidden, check_int, check_positive
+from dronelib.common.checks import (
+    check_bool,
+    check_float,
+    check_hidden,
+    check_int,
+    check_positive,
+    check_tuple,
+)
 from dronelib.env.delivery import DeliveryConfig, DeliveryEnv
 from dronelib.env.encoders import SPARSE_KINDS, check_obs, encode, hot_slots, obs_size
 from dronelib.env.moves import N_ACTIONS
+from dronelib.learn.curriculum import level_configs
 from dronelib.learn.dqn import QNetwork
 
 MASKED_LOGIT = -1e9
@@ -106,6 +117,11 @@ class PPOConfig:
     bf16: bool = True
     """Run the networks' matrix products in bfloat16 (``torch.autocast``; weights, Adam and
     the losses stay float32): about 2.5x faster updates on CPUs with AMX or AVX512-BF16."""
+    curriculum: tuple[float, ...] | None = None
+    """Shares of the run's rollouts spent on the easier levels of
+    ``learn.curriculum.level_configs`` (navigate, deliver without fuel), in that order (one or
+    two shares, summing below 1), before the rest on the problem itself; None: the problem
+    only."""
     obs_norm: bool = False
     """Normalise each input slot by its running mean and std over the observations collected
     so far (module docstring); the networks returned have it folded into their first layer."""
@@ -118,15 +134,15 @@ class PPOConfig:
 
     def saved_fields(self) -> dict:
         """The fields a saved run records, and its hash covers (``learn.policy.network_hash``):
-        every field, but ``sparse_input`` and ``obs_norm`` only when on, and ``critic_hidden``
-        and ``value_clip`` only when not None. Files saved before those fields existed are dense,
-        unnormalised, with a critic as wide as the actor and no value clip, so a config that asks
-        for that hashes as they do."""
+        every field, but ``sparse_input`` and ``obs_norm`` only when on, and ``critic_hidden``,
+        ``value_clip`` and ``curriculum`` only when not None. Files saved before those fields
+        existed are dense, unnormalised, with a critic as wide as the actor, no value clip and no
+        curriculum, so a config that asks for that hashes as they do."""
         fields = asdict(self)
         for name in ("sparse_input", "obs_norm"):
             if not fields[name]:
                 del fields[name]
-        for name in ("critic_hidden", "value_clip"):
+        for name in ("critic_hidden", "value_clip", "curriculum"):
             if fields[name] is None:
                 del fields[name]
         return fields
@@ -147,6 +163,18 @@ class PPOConfig:
         check_bool("obs_norm", self.obs_norm)
         if self.obs_norm and self.sparse_input:
             raise ValueError("obs_norm needs the dense code: set sparse_input=False")
+        if self.curriculum is not None:
+            if not isinstance(self.curriculum, (tuple, list)) or len(self.curriculum) not in (1, 2):
+                raise ValueError(
+                    "curriculum must be None or one or two shares (navigate[, deliver]), "
+                    f"got {self.curriculum!r}"
+                )
+            shares = check_tuple(
+                "curriculum", self.curriculum, len(self.curriculum), check_float, 0.0, 1.0
+            )
+            if sum(shares) >= 1.0:
+                raise ValueError(f"curriculum shares must sum below 1, got {shares}")
+            object.__setattr__(self, "curriculum", shares)
         object.__setattr__(self, "hidden", check_hidden("hidden", self.hidden))
         if self.critic_hidden is not None:
             widths = check_hidden("critic_hidden", self.critic_hidden)
@@ -237,6 +265,22 @@ class _RunningNorm:
         return (obs - self.mean) / self.std
 
 
+def _levels(cfg: PPOConfig, delivery: DeliveryConfig) -> list[tuple[DeliveryConfig, float]]:
+    """(problem, share of the rollouts done when it starts) of each level, the problem last."""
+    if cfg.curriculum is None:
+        return [(delivery, 0.0)]
+    easy = level_configs(delivery)[: len(cfg.curriculum)]
+    starts = np.concatenate([[0.0], np.cumsum(cfg.curriculum)])
+    return [*zip(easy, starts[:-1], strict=True), (delivery, float(starts[-1]))]
+
+
+def _level_seed(seeds, env_seed: int, level: int, n_levels: int) -> int:
+    """The env seed of ``level``: the run's own for the problem itself (the last level)."""
+    if level == n_levels - 1:
+        return env_seed
+    return int(seeds[2 + level].generate_state(1)[0])
+
+
 class _Rollout:
     """The batched env with auto-reset, its observations and masks, seen as PPO needs them."""
 
@@ -291,7 +335,10 @@ def train_ppo(
 
 
 def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPOResult:
-    seeds = np.random.SeedSequence(cfg.seed).spawn(2)
+    levels = _levels(cfg, delivery)
+    # Children 0 and 1 are the same however many are spawned: runs without a curriculum keep
+    # their seeds, and each easier level steps its own env stream.
+    seeds = np.random.SeedSequence(cfg.seed).spawn(2 + len(levels) - 1)
     env_seed = int(seeds[0].generate_state(1)[0])
     torch_gen = torch.Generator().manual_seed(int(seeds[1].generate_state(1)[0]))
     g = delivery.grid
@@ -302,7 +349,8 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
         critic = _critic(obs_dim, cfg.critic_widths)
     params = [*actor.parameters(), *critic.parameters()]
     optimizer = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
-    rollout = _Rollout(delivery, cfg, env_seed)
+    level = 0
+    rollout = _Rollout(levels[0][0], cfg, _level_seed(seeds, env_seed, 0, len(levels)))
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16)
 
     n, t_len = cfg.num_envs, cfg.num_steps
@@ -344,6 +392,7 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
             **stats,
             "train_return": float(np.mean(finished)) if finished else float("nan"),
             "wall_s": train_s,
+            **({"level": level} if cfg.curriculum is not None else {}),
         }
         finished.clear()
         if eval_fn is not None:
@@ -365,6 +414,14 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
             log_row(lr, ent)
             started = time.perf_counter()
             next_eval += cfg.eval_every
+        if level + 1 < len(levels) and it >= levels[level + 1][1] * iterations:
+            # The next level, after the last row of the one before: a fresh batch of its
+            # episodes; the networks, Adam and the schedules carry on.
+            level += 1
+            seed = _level_seed(seeds, env_seed, level, len(levels))
+            rollout = _Rollout(levels[level][0], cfg, seed)
+            obs_np, mask_np = rollout.observe()
+            episode_return[:] = 0.0
         for group in optimizer.param_groups:
             group["lr"] = lr
 
