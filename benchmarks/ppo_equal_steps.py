@@ -6,6 +6,10 @@ different numbers of steps when the machine's speed drifts between their probes 
 25.9M steps for lr 4e-3, 35.3M for lr 8e-3, the same network and rollout). This check trains
 the named candidates (``ppo_levers.CANDIDATES``) for the same ``--steps`` each, on the same
 tuning seeds and tuning tasks, so that the learning rate is the only difference between them.
+The levers that cost next to nothing per step (``ppo_levers.CANDIDATES`` from
+``lr8e-3_lambda0.98`` on: GAE's lambda, the entropy schedule, the value clip, the gradient-norm
+clip, observation normalisation, the curriculum) are compared the same way, each a change to
+the study's learner, so equal steps are about equal training time for them too.
 
 ``--float32`` runs the networks in float32 (``PPOConfig(bf16=False)``): on a CPU without bf16
 units torch emulates the bfloat16 products many times slower (``docs/performance.md``), and
@@ -17,7 +21,8 @@ time, curve and score, one per tuning seed), their mean, and the protocol. Runs 
 and seed; a record of another protocol stops the run, untouched.
 
 Run: ``python benchmarks/ppo_equal_steps.py --float32 --only critic64_wide_e2_lr4e-3
-critic64_wide_e2_lr8e-3`` (the cores to itself).
+critic64_wide_e2_lr8e-3 [--seeds 100 101]`` (the cores to itself; about 9-12 min a run on the
+study's 2-core machine in float32).
 """
 
 from __future__ import annotations
