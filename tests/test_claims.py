@@ -1004,3 +1004,21 @@ def test_the_drone_learner_is_the_winner_of_its_protocol():
     assert not set(protocol["tuning_seeds"]) & set(reported)
     # Notebook 05 scores on EVAL_SEED's tasks and on its policy tasks (seed + 1000).
     assert protocol["tuning_task_seed"] not in (EVAL_SEED, *(s + 1000 for s in reported))
+
+
+def test_the_equal_steps_record_scores_every_run_alike_on_tuning_seeds():
+    """``results/ppo_equal_steps.json`` (``benchmarks/ppo_equal_steps.py``): every run has the
+    protocol's env steps, on tuning seeds that no reported run uses, and each candidate's mean
+    is the mean of its runs."""
+    from dronelib.study.profiles import sizes
+
+    record = load(REPO_ROOT / "results", "ppo_equal_steps")
+    protocol = record["protocol"]
+    reported = set(range(sizes("05_curriculum", "full").n_seeds))
+    assert not set(protocol["tuning_seeds"]) & reported
+    for name, row in record["candidates"].items():
+        seeds = [run["seed"] for run in row["runs"]]
+        assert len(set(seeds)) == len(seeds) and set(seeds) <= set(protocol["tuning_seeds"]), name
+        assert all(run["env_steps"] == protocol["env_steps"] for run in row["runs"]), name
+        ratios = [run["ratio_to_optimum"] for run in row["runs"]]
+        assert row["mean_ratio_to_optimum"] == pytest.approx(np.mean(ratios)), name
