@@ -274,13 +274,6 @@ def _levels(cfg: PPOConfig, delivery: DeliveryConfig) -> list[tuple[DeliveryConf
     return [*zip(easy, starts[:-1], strict=True), (delivery, float(starts[-1]))]
 
 
-def _level_seed(seeds, env_seed: int, level: int, n_levels: int) -> int:
-    """The env seed of ``level``: the run's own for the problem itself (the last level)."""
-    if level == n_levels - 1:
-        return env_seed
-    return int(seeds[2 + level].generate_state(1)[0])
-
-
 class _Rollout:
     """The batched env with auto-reset, its observations and masks, seen as PPO needs them."""
 
@@ -340,6 +333,7 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
     # their seeds, and each easier level steps its own env stream.
     seeds = np.random.SeedSequence(cfg.seed).spawn(2 + len(levels) - 1)
     env_seed = int(seeds[0].generate_state(1)[0])
+    level_seeds = [*(int(s.generate_state(1)[0]) for s in seeds[2:]), env_seed]
     torch_gen = torch.Generator().manual_seed(int(seeds[1].generate_state(1)[0]))
     g = delivery.grid
     obs_dim = obs_size(cfg.obs, g.width, g.height, delivery.f_max)
@@ -350,7 +344,7 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
     params = [*actor.parameters(), *critic.parameters()]
     optimizer = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
     level = 0
-    rollout = _Rollout(levels[0][0], cfg, _level_seed(seeds, env_seed, 0, len(levels)))
+    rollout = _Rollout(levels[0][0], cfg, level_seeds[0])
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16)
 
     n, t_len = cfg.num_envs, cfg.num_steps
@@ -418,8 +412,7 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
             # The next level, after the last row of the one before: a fresh batch of its
             # episodes; the networks, Adam and the schedules carry on.
             level += 1
-            seed = _level_seed(seeds, env_seed, level, len(levels))
-            rollout = _Rollout(levels[level][0], cfg, seed)
+            rollout = _Rollout(levels[level][0], cfg, level_seeds[level])
             obs_np, mask_np = rollout.observe()
             episode_return[:] = 0.0
         for group in optimizer.param_groups:
@@ -443,9 +436,8 @@ def _train(cfg: PPOConfig, delivery: DeliveryConfig, eval_fn, progress) -> PPORe
                 reward = torch.from_numpy(reward).float()
                 if cut_obs is not None:
                     # Cut at the horizon, not over: bootstrap from the state it was cut in.
-                    cut_value = _forward(critic, seen(torch.from_numpy(cut_obs)), sparse)[
-                        :, 0
-                    ].float()
+                    cut = seen(torch.from_numpy(cut_obs))
+                    cut_value = _forward(critic, cut, sparse)[:, 0].float()
                     reward[torch.from_numpy(truncated)] += cfg.gamma * cut_value
                 rew_buf[t] = reward
                 ended = terminated | truncated
