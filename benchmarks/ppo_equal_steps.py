@@ -2,8 +2,8 @@
 
 ``ppo_levers.py`` sizes each candidate's run to the same training time from a short speed
 probe. Candidates that cost the same per step (the learning rates) can then train for very
-different numbers of steps when the machine's speed drifts between their probes (its record:
-25.9M steps for lr 4e-3, 35.3M for lr 8e-3, the same network and rollout). This check trains
+different numbers of steps when the machine's speed drifts between their probes
+(``docs/performance.md``). This check trains
 the named candidates (``ppo_levers.CANDIDATES``) for the same ``--steps`` each, on the same
 tuning seeds and tuning tasks, so that the learning rate is the only difference between them.
 The levers that cost next to nothing per step (``ppo_levers.CANDIDATES`` from
@@ -21,8 +21,8 @@ time, curve and score, one per tuning seed), their mean, and the protocol. Runs 
 and seed; a record of another protocol stops the run, untouched.
 
 Run: ``python benchmarks/ppo_equal_steps.py --float32 --only critic64_wide_e2_lr4e-3
-critic64_wide_e2_lr8e-3 [--seeds 100 101]`` (the cores to itself; about 9-12 min a run on the
-study's 2-core machine in float32).
+critic64_wide_e2_lr8e-3 [--seeds 100 101]`` (the cores to itself; ``docs/performance.md`` gives
+the run times).
 """
 
 from __future__ import annotations
