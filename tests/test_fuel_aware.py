@@ -22,6 +22,7 @@ from dronelib.env.delivery import DeliveryConfig
 from dronelib.solve.fuel_aware import (
     FuelAwareModel,
     least_service_steps,
+    map_tasks,
     throughput_upper_bound,
     trip_values,
 )
@@ -276,3 +277,35 @@ def test_fuel_aware_dispatch_needs_its_own_tables():
     with pytest.raises(ValueError, match="stranded"):
         simulate(CFG5, 2, 10, 0.5, dispatch=dispatch, seed=0, tables=other)
     assert REFUEL < 0
+
+
+def test_the_drone_step_shares_count_the_recorded_states():
+    result = simulate(CFG5, 6, 120, 0.4, dispatch=FuelAwareDispatcher(-3.0), seed=2, record=True)
+    before_moves = result.states[:-1]  # each step's state after its dispatch
+    idle = sum((s["delivered"] & (s["fuel"] > 0)).sum(axis=1) for s in before_moves)
+    lost = sum((s["fuel"] == 0).sum(axis=1) for s in before_moves)
+    drone_steps = 120 * CFG5.n_agents
+    assert np.allclose(result.idle_share, idle / drone_steps)
+    assert np.allclose(result.lost_share, lost / drone_steps)
+    assert np.allclose(result.idle_share + result.busy_share + result.lost_share, 1.0)
+    assert (result.busy_share > 0).all() and (result.idle_share > 0).any()
+
+
+def test_the_tasks_taken_from_a_station_against_a_loop_and_fewer_at_a_higher_cost():
+    packets, dests = map_tasks(CFG5)
+    stations = np.flatnonzero(CFG5.grid.fuel.reshape(-1))
+    taken = {}
+    for cost in (-3.0, -30.0):
+        dispatch = FuelAwareDispatcher(cost)
+        tables = tables_for(CFG5, dispatch)
+        taken[cost] = dispatch.takes_from_stations(tables, packets, dests)
+        for k, (p, d) in enumerate(zip(packets, dests, strict=True)):
+            worth = [
+                tables.task_values([s], [CFG5.f_max], [p], [d])[0, 0] > 0
+                for s in stations
+                if s != p  # never the packet on the drone's own cell
+            ]
+            assert taken[cost][k] == any(worth)
+    # A costlier stranding lowers every task's value: the tasks taken shrink to a subset.
+    assert taken[-3.0].sum() > taken[-30.0].sum() > 0
+    assert not (taken[-30.0] & ~taken[-3.0]).any()

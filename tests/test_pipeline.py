@@ -417,7 +417,8 @@ def test_render_scaling_tables(tmp_path):
             {"rate": 0.1, "dispatcher": "ga", "steps": 1000, "deliveries_per_100": interval,
              "mean_delivery_time": {"mean": None, "ci95": None, "episodes": 0},
              "waiting": interval, "lost": interval,
-             "upper_bound_fraction": {"mean": 0.25, "ci95": [0.2, 0.3], "episodes": 4}},
+             "upper_bound_fraction": {"mean": 0.25, "ci95": [0.2, 0.3], "episodes": 4},
+             "idle_share": {"mean": 0.5, "ci95": [0.4, 0.6], "episodes": 4}},
             {"rate": 0.6, "dispatcher": "ga", "steps": 1000, "deliveries_per_100": interval,
              "mean_delivery_time": interval, "waiting": interval, "lost": interval},
         ],
@@ -431,7 +432,10 @@ def test_render_scaling_tables(tmp_path):
     assert "| 10,000 | 0.2 s | - |" in text
     assert "runs of 1000 steps" in text and "(of 10)" in text
     assert "| dispatcher | 0.1 packets per step | 0.6 packets per step |" in text
-    assert "| ga | 2 (1.5 to 2.5), 25% of bound, lost 2 | 2 (1.5 to 2.5), lost 2 |" in text
+    # A row written before the idle share was recorded goes without it.
+    assert (
+        "| ga | 2 (1.5 to 2.5), 25% of bound, lost 2, idle 50% | 2 (1.5 to 2.5), lost 2 |" in text
+    )
     assert "stranded_frontier" not in text
     metrics["stranded_frontier"] = [
         {"rate": rate, "dispatcher": f"stranded {cost:g}", "steps": 1000, "stranded": cost,
@@ -442,8 +446,16 @@ def test_render_scaling_tables(tmp_path):
     ]  # fmt: skip
     path.write_text(json.dumps({**head, "metrics": metrics}))
     text = study.render_scaling(results)
-    assert "| stranded cost | 0.1 packets per step | 0.6 packets per step |" in text
-    assert "| -2 | 3, lost 0.5 | 8, lost 0.5 |\n| -10 | 11, lost 0.1 | 16, lost 0.1 |" in text
+    assert "| stranded cost | tasks taken | 0.1 packets per step | 0.6 packets per step |" in text
+    # A file written before the share was recorded shows none.
+    assert (
+        "| -2 | - | 3, lost 0.5 | 8, lost 0.5 |\n| -10 | - | 11, lost 0.1 | 16, lost 0.1 |" in text
+    )
+    for r in metrics["stranded_frontier"]:
+        r["acceptance_share"] = 0.5 if r["stranded"] == -2.0 else 0.25
+    path.write_text(json.dumps({**head, "metrics": metrics}))
+    text = study.render_scaling(results)
+    assert "| -2 | 50% | 3, lost 0.5 | 8, lost 0.5 |\n| -10 | 25% | 11, lost 0.1 |" in text
     del metrics["continuous_operation"]
     path.write_text(json.dumps({**head, "metrics": metrics}))
     with pytest.raises(CorruptFileError, match="metrics are malformed"):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from dronelib.assign.dispatch import FuelAwareDispatcher, simulate
+from dronelib.assign.dispatch import FuelAwareDispatcher, simulate, tables_for
 from dronelib.assign.ga import common_noise
 from dronelib.assign.ga import simulate as ga_simulate
 from dronelib.assign.scenario import Scenario, exact_policy_for
@@ -177,8 +177,13 @@ def test_the_frontier_runs_the_fuel_aware_dispatcher_at_each_cost(replan):
         direct = simulate(
             cfg, 3, 60, 0.5, dispatch=FuelAwareDispatcher(row["stranded"], replan), seed=[1, 500]
         )
-        for metric in ("deliveries_per_100", "lost", "refuels"):
+        for metric in ("deliveries_per_100", "lost", "refuels", "idle_share"):
             assert row[metric]["mean"] == pytest.approx(getattr(direct, metric).mean())
+        dispatch = FuelAwareDispatcher(row["stranded"], replan)
+        share = dispatch.takes_from_stations(tables_for(cfg, dispatch), *map_tasks(cfg)).mean()
+        assert row["acceptance_share"] == pytest.approx(share)
+        assert row["acceptance_per_100"] == pytest.approx(100 * 0.5 * share)
+    assert rows[0]["acceptance_share"] > rows[1]["acceptance_share"]
 
 
 def test_the_stranded_protocol_scores_every_cost_on_its_tuning_seeds():

@@ -269,6 +269,19 @@ class FuelAwareDispatcher:
         pays, station = tables.refuel_table()
         return pays[fuel, cells], station[fuel, cells]
 
+    def takes_from_stations(self, tables: ExactTables, packets, destinations) -> np.ndarray:
+        """(K,) bool: whether this dispatcher hands each task (flat cells) to a drone waiting
+        full on a station, that is whether its fuel-aware value from some station other than
+        the packet's cell is > 0 (a station's ``ready`` is 0). The rest it refuses from there:
+        their risk of stranding costs more than the delivery earns. A fleet that waits full on
+        the stations, and keeps up, so delivers about ``rate`` times the share taken."""
+        fa = self._check(tables)
+        packets = np.atleast_1d(np.asarray(packets, np.int64))
+        full = np.full(fa.stations.size, tables.config.f_max)
+        values = tables.task_values(fa.stations, full, packets, destinations)  # (S, K)
+        values[fa.stations[:, None] == packets[None, :]] = -np.inf
+        return (values > 0).any(axis=0)
+
     def _check(self, tables: ExactTables) -> FuelAwareModel:
         fa = tables.need_fuel_aware("FuelAwareDispatcher")
         if fa.stranded != self.stranded:
@@ -440,6 +453,13 @@ class DispatchResult:
     back to the queue (a dispatcher with ``replan``)."""
     on_trip: np.ndarray | None = None
     """(B,) drones on a refuel trip at the end (including those that ran dry on one)."""
+    idle_share: np.ndarray | None = None
+    """(B,) share of the run's drone-steps in which a drone with fuel had no task and no trip
+    (counted after each step's dispatch): capacity the dispatcher left unused."""
+    busy_share: np.ndarray | None = None
+    """(B,) share of drone-steps on a task or a refuel trip."""
+    lost_share: np.ndarray | None = None
+    """(B,) share of drone-steps of drones already lost to fuel."""
     states: list | None = None
     """With ``simulate(record=True)``: ``DeliveryEnv.get_state()`` after each step's dispatch
     (``states[t]``, before its move) and at the end (``states[steps]``); else None."""
@@ -539,6 +559,8 @@ def simulate(
     refuels = np.zeros(batch_size, np.int64)
     replanned = np.zeros(batch_size, np.int64)
     states = [] if record else None
+    idle_steps = np.zeros(batch_size, np.int64)
+    lost_steps = np.zeros(batch_size, np.int64)
 
     for t in range(steps):
         counts = arrivals.poisson(rate, size=batch_size)
@@ -552,6 +574,8 @@ def simulate(
             replanned += _dispatch_event(env, log, carrying, dispatch, tables, t)
         if record:
             states.append(env.get_state())
+        idle_steps += env.idle().sum(axis=1)
+        lost_steps += (env.fuel == 0).sum(axis=1)
         actions = np.where(env.active(), np.asarray(policy.act(env)), NOOP)
         before = env.delivered.copy()
         env.step(actions.astype(np.int64))
@@ -571,6 +595,10 @@ def simulate(
     result.refuels = refuels
     result.replanned = replanned
     result.on_trip = (carrying == REFUEL).sum(axis=1)
+    drone_steps = max(steps * config.n_agents, 1)
+    result.idle_share = idle_steps / drone_steps
+    result.lost_share = lost_steps / drone_steps
+    result.busy_share = (steps * config.n_agents - idle_steps - lost_steps) / drone_steps
     if record:
         states.append(env.get_state())
         result.states = states

@@ -610,8 +610,9 @@ def render_scaling(results_dir) -> str:
             "",
             "Continuous operation (metric `continuous_operation`, runs of "
             f"{', '.join(map(str, steps))} steps): deliveries per 100 steps (95% interval), as "
-            "a fraction of the fluid upper bound, and drones lost to fuel (of "
-            f"{metrics.get('dispatch_drones', '?')}), mean over episodes.",
+            "a fraction of the fluid upper bound, drones lost to fuel (of "
+            f"{metrics.get('dispatch_drones', '?')}), and the share of drone-steps a drone with "
+            "fuel sat idle, mean over episodes.",
             "",
             "| dispatcher | " + " | ".join(f"{r:g} packets per step" for r in rates) + " |",
             "|---|" + "---|" * len(rates),
@@ -625,9 +626,11 @@ def render_scaling(results_dir) -> str:
                     row.append("-")
                     continue
                 frac = (r.get("upper_bound_fraction") or {}).get("mean")
+                idle = (r.get("idle_share") or {}).get("mean")
                 text = _interval(r["deliveries_per_100"])
                 text += "" if frac is None else f", {frac:.0%} of bound"
-                row.append(f"{text}, lost {r['lost']['mean']:.3g}")
+                text += f", lost {r['lost']['mean']:.3g}"
+                row.append(text if idle is None else f"{text}, idle {idle:.0%}")
             lines.append(f"| {name} | " + " | ".join(row) + " |")
         lines += _frontier_lines(metrics.get("stranded_frontier"))
     except CorruptFileError:
@@ -641,20 +644,27 @@ def render_scaling(results_dir) -> str:
 def _frontier_lines(frontier) -> list[str]:
     """The stranded-cost frontier's table (metric ``stranded_frontier``; none in files written
     before it): per cost and rate, the second half's deliveries per 100 steps and the drones
-    lost."""
+    lost, and per cost the share of tasks the dispatcher takes from a station (where
+    recorded)."""
     if not frontier:
         return []
     rates = sorted({float(r["rate"]) for r in frontier})
     costs = sorted({float(r["stranded"]) for r in frontier}, reverse=True)
     cells = {(float(r["stranded"]), float(r["rate"])): r for r in frontier}
+    shares = {
+        float(r["stranded"]): r["acceptance_share"] for r in frontier if "acceptance_share" in r
+    }
     lines = [
         "",
         "The fuel-aware dispatcher at each stranded cost (metric `stranded_frontier`, the same "
         "arrivals): deliveries per 100 steps over the second half of the run, and drones lost "
-        "to fuel by the end.",
+        "to fuel by the end; and the share of the map's tasks the dispatcher takes from a "
+        "drone waiting full on a station, the rest refused as not worth their risk at that cost.",
         "",
-        "| stranded cost | " + " | ".join(f"{r:g} packets per step" for r in rates) + " |",
-        "|---|" + "---|" * len(rates),
+        "| stranded cost | tasks taken | "
+        + " | ".join(f"{r:g} packets per step" for r in rates)
+        + " |",
+        "|---|---|" + "---|" * len(rates),
     ]
     for cost in costs:
         row = []
@@ -665,7 +675,9 @@ def _frontier_lines(frontier) -> list[str]:
                 if r is None
                 else f"{r['sustained_per_100']['mean']:.3g}, lost {r['lost']['mean']:.3g}"
             )
-        lines.append(f"| {cost:g} | " + " | ".join(row) + " |")
+        share = shares.get(cost)
+        taken = "-" if share is None else f"{share:.0%}"
+        lines.append(f"| {cost:g} | {taken} | " + " | ".join(row) + " |")
     return lines
 
 

@@ -107,9 +107,10 @@ DISPATCH_METRICS = (
     "waiting",
     "lost",
     "refuels",
+    "idle_share",
 )
 """The per-episode metrics of ``continuous_rows`` (``sustained_per_100``: deliveries per 100
-steps over the second half of the run)."""
+steps over the second half of the run; ``idle_share``: ``DispatchResult.idle_share``)."""
 WINDOW = 100
 """Steps per window of ``continuous_rows``' deliveries per 100 steps over the run."""
 STRANDED_SPACE = (-1.0, -3.0, -10.0, -30.0)
@@ -390,6 +391,7 @@ def continuous_rows(
     dispatchers: dict,
     progress=None,
     window: int = WINDOW,
+    tables: dict | None = None,
 ) -> list[dict]:
     """``simulate`` at each arrival rate for each dispatcher: rows ``{rate, dispatcher, steps,
     <metric>: {mean, ci95, episodes}}`` over the ``episodes`` independent episodes (one seed
@@ -402,11 +404,12 @@ def continuous_rows(
     ``dispatchers``: name -> ``(dispatch, policy)``: a dispatcher or its name in
     ``dispatch.DISPATCHERS``, and the policy flying the drones (None: ``ExactPolicy``). Every
     dispatcher sees the same arrivals at a rate (one seed per rate); the dispatchers that read
-    the same values share one ``ExactTables`` cache (``_filled_tables``).
+    the same values share one ``ExactTables`` cache (``_filled_tables``); ``tables``: those
+    caches to reuse (and fill), by ``dispatch.tables_key``.
     """
     resolved = {name: (resolve_dispatcher(d), policy) for name, (d, policy) in dispatchers.items()}
     expected = sum(rates) * steps * episodes
-    tables = {}
+    tables = {} if tables is None else tables
     for dispatch, _ in resolved.values():
         key = tables_key(dispatch)
         if key not in tables:
@@ -454,18 +457,45 @@ def stranded_frontier(
     costs=FRONTIER_STRANDED,
     replan: bool = False,
     progress=None,
+    tasks: int | None = None,
 ) -> list[dict]:
     """The trade-off the stranded cost sets: ``continuous_rows`` of the fuel-aware dispatcher
     (``replan`` as given, flown by the exact fuel-aware policy) at each cost of ``costs``, on
     the same arrivals, each row with its ``stranded``. The throughput a fleet keeps against the
     drones it loses, cost by cost, is the curve a fuel-aware dispatcher with one fixed cost
-    moves along; the protocol (``stranded_protocol``) picks its point on tuning seeds."""
+    moves along; the protocol (``stranded_protocol``) picks its point on tuning seeds.
+
+    Each row also has ``acceptance_share``, the share of the map's tasks (all, or a fixed
+    sample of ``tasks``) the dispatcher takes from a drone waiting full on a station
+    (``FuelAwareDispatcher.takes_from_stations``), and ``acceptance_per_100``, ``rate`` times
+    that share per 100 steps: the deliveries a fleet that keeps up would make if it took
+    exactly those tasks, what the cost lets through."""
     costs = [float(c) for c in costs]
     names = {f"stranded {c:g}": c for c in costs}
-    dispatchers = {name: (FuelAwareDispatcher(c, replan), None) for name, c in names.items()}
-    rows = continuous_rows(config, rates, episodes, steps, seed, dispatchers, progress)
+    dispatchers = {name: FuelAwareDispatcher(c, replan) for name, c in names.items()}
+    tables = {
+        tables_key(d): _filled_tables(config, d, sum(rates) * steps * episodes)
+        for d in dispatchers.values()
+    }
+    sample = map_sample(config, tasks)
+    shares = {
+        name: float(d.takes_from_stations(tables[tables_key(d)], *sample).mean())
+        for name, d in dispatchers.items()
+    }
+    rows = continuous_rows(
+        config,
+        rates,
+        episodes,
+        steps,
+        seed,
+        {name: (d, None) for name, d in dispatchers.items()},
+        progress,
+        tables=tables,
+    )
     for row in rows:
         row["stranded"] = names[row["dispatcher"]]
+        row["acceptance_share"] = shares[row["dispatcher"]]
+        row["acceptance_per_100"] = 100.0 * row["rate"] * shares[row["dispatcher"]]
     return rows
 
 
@@ -526,14 +556,19 @@ def tune_stranded(
     return protocol.record(scores)
 
 
-def risk_summary(config: DeliveryConfig, tasks: int | None = None, seed: int = 0) -> dict:
-    """The least risk (``solve.fuel_aware.least_risk``) of the map's tasks (all, or a fixed
-    sample of ``tasks``): ``{tasks, median, mean, share_at_most: {threshold: share}}``."""
+def map_sample(config: DeliveryConfig, tasks: int | None = None, seed: int = 0):
+    """The map's tasks (``solve.fuel_aware.map_tasks``), all or a fixed sample of ``tasks``."""
     packets, dests = map_tasks(config)
     if tasks is not None and tasks < packets.size:
         pick = np.sort(np.random.default_rng(seed).choice(packets.size, tasks, replace=False))
         packets, dests = packets[pick], dests[pick]
-    risk = least_risk(config, packets, dests)
+    return packets, dests
+
+
+def risk_summary(config: DeliveryConfig, tasks: int | None = None, seed: int = 0) -> dict:
+    """The least risk (``solve.fuel_aware.least_risk``) of the map's tasks (all, or a fixed
+    sample of ``tasks``): ``{tasks, median, mean, share_at_most: {threshold: share}}``."""
+    risk = least_risk(config, *map_sample(config, tasks, seed))
     return {
         "tasks": int(risk.size),
         "of": int(map_tasks(config)[0].size),

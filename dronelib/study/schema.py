@@ -118,11 +118,14 @@ class ContinuousRow(TypedDict):
     deliveries_per_100: Interval
     lost: Interval
     upper_bound_fraction: NotRequired[Interval | None]
+    idle_share: NotRequired[Interval]
 
 
 class FrontierRow(ContinuousRow):
     stranded: float
     sustained_per_100: Interval
+    acceptance_share: NotRequired[float]
+    acceptance_per_100: NotRequired[float]
 
 
 class TrainingCost(TypedDict):

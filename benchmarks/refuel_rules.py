@@ -1,0 +1,112 @@
+"""When the fuel-aware dispatcher sends idle drones to refuel: does the rule set its throughput?
+
+In notebook 07 the fuel-aware dispatcher's fleet is idle for much of the run while packets
+wait (``DispatchResult.idle_share``), and most idle drones hover off a station with fuel to
+spare. One could read that as refuel trips not sent: a drone waiting full on a station might
+take packets that it refuses where it hovers. This script runs the dispatcher (stranded cost
+``STRANDED``, flown by the exact fuel-aware policy) with three refuel rules on the same
+arrivals, on the tuning seeds of notebook 07's stranded-cost protocol:
+
+- ``map average``: the study's rule (``ExactTables.refuel_table``: a trip pays where it
+  raises what the drone is worth for a next task drawn at random);
+- ``never``: no refuel trips (a drone refuels only where a task's own policy passes a station);
+- ``whenever idle``: every idle drone off a station with fuel left flies to the station of its
+  best trip.
+
+It prints, per rule and rate: deliveries per 100 steps over the whole run and its second half,
+drones lost to fuel by the end, the idle share of drone-steps and the refuel trips, each the
+mean over the episodes and seeds, beside the arrival rate times the share of the map's tasks
+the dispatcher takes from a drone waiting full on a station
+(``FuelAwareDispatcher.takes_from_stations``).
+
+Run: ``python benchmarks/refuel_rules.py [--rates 0.1 0.3 0.6] [--seeds 10000 10001]
+[--episodes 8] [--steps 1000]`` (about 1 min on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+import numpy as np
+
+from dronelib.assign.dispatch import ExactTables, FuelAwareDispatcher, simulate
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.solve.fuel_aware import STRANDED, map_tasks
+
+
+@dataclass
+class NeverRefuel(FuelAwareDispatcher):
+    """The fuel-aware dispatcher without refuel trips."""
+
+    def refuel(self, cells, fuel, tables: ExactTables):
+        self._check(tables)
+        cells = np.asarray(cells)
+        return np.zeros(cells.shape, bool), np.zeros(cells.shape, np.int64)
+
+
+@dataclass
+class RefuelWheneverIdle(FuelAwareDispatcher):
+    """The fuel-aware dispatcher sending every idle drone off a station to refuel."""
+
+    def refuel(self, cells, fuel, tables: ExactTables):
+        fa = self._check(tables)
+        cells, fuel = np.asarray(cells, np.int64), np.asarray(fuel, np.int64)
+        go = (fuel > 0) & ~np.isin(cells, fa.stations)
+        return go, fa.stations[fa.trips[:, fuel, cells].argmax(axis=0)]
+
+
+RULES = {
+    "map average": FuelAwareDispatcher,
+    "never": NeverRefuel,
+    "whenever idle": RefuelWheneverIdle,
+}
+"""Name -> dispatcher class (each built with the same stranded cost)."""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rates", type=float, nargs="+", default=[0.1, 0.3, 0.6])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 10_001])
+    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=1000)
+    args = parser.parse_args()
+    config = DeliveryConfig("delivery_10x10").with_(n_agents=10, shared_cells=True)
+    study_rule = FuelAwareDispatcher(STRANDED)
+    tables = ExactTables(config, study_rule.model(config))
+    share = study_rule.takes_from_stations(tables, *map_tasks(config)).mean()
+    print(
+        f"stranded cost {STRANDED:g}: the dispatcher takes {share:.3f} of the map's tasks from "
+        "a drone waiting full on a station"
+    )
+    print(
+        f"{'rate':>5} {'rule':<15}{'whole run':>10}{'2nd half':>10}{'lost':>7}{'idle':>7}"
+        f"{'refuels':>9}{'rate x share':>14}"
+    )
+    for rate in args.rates:
+        for name, rule in RULES.items():
+            runs = [
+                simulate(
+                    config,
+                    args.episodes,
+                    args.steps,
+                    rate,
+                    dispatch=rule(STRANDED),
+                    seed=[seed, int(round(1000 * rate))],
+                    tables=tables,
+                )
+                for seed in args.seeds
+            ]
+            whole = np.mean([r.deliveries_per_100.mean() for r in runs])
+            late = np.mean([r.deliveries_per_100_after(args.steps // 2).mean() for r in runs])
+            lost = np.mean([r.lost.mean() for r in runs])
+            idle = np.mean([r.idle_share.mean() for r in runs])
+            refuels = np.mean([r.refuels.mean() for r in runs])
+            print(
+                f"{rate:>5g} {name:<15}{whole:>10.2f}{late:>10.2f}{lost:>7.2f}{idle:>7.2f}"
+                f"{refuels:>9.1f}{100 * rate * share:>14.2f}"
+            )
+
+
+if __name__ == "__main__":
+    main()
