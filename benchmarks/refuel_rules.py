@@ -19,8 +19,12 @@ mean over the episodes and seeds, beside the arrival rate times the share of the
 the dispatcher takes from a drone waiting full on a station
 (``FuelAwareDispatcher.takes_from_stations``).
 
+``--gamma`` values the tasks (and flies them) in a fuel-aware model with another discount
+than the env's 0.99: with most of the fleet idle, time is cheap, and a model that discounts
+less might fly more safely.
+
 Run: ``python benchmarks/refuel_rules.py [--rates 0.1 0.3 0.6] [--seeds 10000 10001]
-[--episodes 8] [--steps 1000]`` (about 1 min on 2 cores).
+[--episodes 8] [--steps 1000] [--gamma 0.99]`` (about 1 min on 2 cores).
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ import numpy as np
 
 from dronelib.assign.dispatch import ExactTables, FuelAwareDispatcher, simulate
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.solve.fuel_aware import STRANDED, map_tasks
+from dronelib.solve.fuel_aware import STRANDED, FuelAwareModel, map_tasks
 
 
 @dataclass
@@ -70,14 +74,16 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 10_001])
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--gamma", type=float, default=None)
     args = parser.parse_args()
     config = DeliveryConfig("delivery_10x10").with_(n_agents=10, shared_cells=True)
     study_rule = FuelAwareDispatcher(STRANDED)
-    tables = ExactTables(config, study_rule.model(config))
+    valued = config if args.gamma is None else config.with_(gamma=args.gamma)
+    tables = ExactTables(config, FuelAwareModel.of(valued, STRANDED))
     share = study_rule.takes_from_stations(tables, *map_tasks(config)).mean()
     print(
-        f"stranded cost {STRANDED:g}: the dispatcher takes {share:.3f} of the map's tasks from "
-        "a drone waiting full on a station"
+        f"stranded cost {STRANDED:g}, discount {valued.gamma:g}: the dispatcher takes "
+        f"{share:.3f} of the map's tasks from a drone waiting full on a station"
     )
     print(
         f"{'rate':>5} {'rule':<15}{'whole run':>10}{'2nd half':>10}{'lost':>7}{'idle':>7}"
