@@ -44,7 +44,6 @@ class NeverRefuel(FuelAwareDispatcher):
     """The fuel-aware dispatcher without refuel trips."""
 
     def refuel(self, cells, fuel, tables: ExactTables):
-        self._check(tables)
         cells = np.asarray(cells)
         return np.zeros(cells.shape, bool), np.zeros(cells.shape, np.int64)
 
@@ -54,7 +53,7 @@ class RefuelWheneverIdle(FuelAwareDispatcher):
     """The fuel-aware dispatcher sending every idle drone off a station to refuel."""
 
     def refuel(self, cells, fuel, tables: ExactTables):
-        fa = self._check(tables)
+        fa = tables.need_fuel_aware("RefuelWheneverIdle")
         cells, fuel = np.asarray(cells, np.int64), np.asarray(fuel, np.int64)
         go = (fuel > 0) & ~np.isin(cells, fa.stations)
         return go, fa.stations[fa.trips[:, fuel, cells].argmax(axis=0)]

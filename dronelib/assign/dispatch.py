@@ -257,10 +257,16 @@ class FuelAwareDispatcher:
         return FuelAwareModel.of(config, self.stranded)
 
     def __call__(self, idle_cells, idle_fuel, packet_cells, dest_cells, tables: ExactTables):
-        fa = self._check(tables)
-        values = tables.task_values(idle_cells, idle_fuel, packet_cells, dest_cells)
-        gain = values - fa.ready[np.asarray(idle_fuel), np.asarray(idle_cells)][:, None]
+        gain = self.gain(idle_cells, idle_fuel, packet_cells, dest_cells, tables)
         return best_pairs(gain, _not_own_cell(idle_cells, packet_cells), idle=True)
+
+    def gain(self, cells, fuel, packet_cells, dest_cells, tables: ExactTables) -> np.ndarray:
+        """(k, m) what drone i (flat ``cells[i]``, ``fuel[i]``) gains from task j: the task's
+        fuel-aware value less the drone's ``ready`` value. A pair is handed out only at a gain
+        > 0, and never with the packet on the drone's own cell."""
+        fa = self._check(tables)
+        values = tables.task_values(cells, fuel, packet_cells, dest_cells)
+        return values - fa.ready[np.asarray(fuel), np.asarray(cells)][:, None]
 
     def refuel(self, cells, fuel, tables: ExactTables) -> tuple[np.ndarray, np.ndarray]:
         """For idle drones (flat ``cells``, ``fuel``, any shape): whether each goes to refuel,
@@ -271,16 +277,15 @@ class FuelAwareDispatcher:
 
     def takes_from_stations(self, tables: ExactTables, packets, destinations) -> np.ndarray:
         """(K,) bool: whether this dispatcher hands each task (flat cells) to a drone waiting
-        full on a station, that is whether its fuel-aware value from some station other than
-        the packet's cell is > 0 (a station's ``ready`` is 0). The rest it refuses from there:
-        their risk of stranding costs more than the delivery earns. A fleet that waits full on
-        the stations, and keeps up, so delivers about ``rate`` times the share taken."""
-        fa = self._check(tables)
+        full on a station, that is whether its ``gain`` from some station other than the
+        packet's cell is > 0. The rest it refuses from there: their risk of stranding costs
+        more than the delivery earns. A fleet that waits full on the stations, and keeps up,
+        so delivers about ``rate`` times the share taken."""
+        stations = tables.need_fuel_aware("takes_from_stations").stations
         packets = np.atleast_1d(np.asarray(packets, np.int64))
-        full = np.full(fa.stations.size, tables.config.f_max)
-        values = tables.task_values(fa.stations, full, packets, destinations)  # (S, K)
-        values[fa.stations[:, None] == packets[None, :]] = -np.inf
-        return (values > 0).any(axis=0)
+        full = np.full(stations.size, tables.config.f_max)
+        gain = self.gain(stations, full, packets, destinations, tables)  # (S, K)
+        return ((gain > 0) & _not_own_cell(stations, packets)).any(axis=0)
 
     def _check(self, tables: ExactTables) -> FuelAwareModel:
         fa = tables.need_fuel_aware("FuelAwareDispatcher")
@@ -456,13 +461,18 @@ class DispatchResult:
     idle_share: np.ndarray | None = None
     """(B,) share of the run's drone-steps in which a drone with fuel had no task and no trip
     (counted after each step's dispatch): capacity the dispatcher left unused."""
-    busy_share: np.ndarray | None = None
-    """(B,) share of drone-steps on a task or a refuel trip."""
     lost_share: np.ndarray | None = None
     """(B,) share of drone-steps of drones already lost to fuel."""
     states: list | None = None
     """With ``simulate(record=True)``: ``DeliveryEnv.get_state()`` after each step's dispatch
     (``states[t]``, before its move) and at the end (``states[steps]``); else None."""
+
+    @property
+    def busy_share(self) -> np.ndarray | None:
+        """(B,) share of drone-steps on a task or a refuel trip: the rest."""
+        if self.idle_share is None or self.lost_share is None:
+            return None
+        return 1.0 - self.idle_share - self.lost_share
 
     def deliveries_per_window(self, width: int = 100) -> np.ndarray:
         """(B, W) packets delivered per 100 steps in each window of ``width`` steps (the last
@@ -598,7 +608,6 @@ def simulate(
     drone_steps = max(steps * config.n_agents, 1)
     result.idle_share = idle_steps / drone_steps
     result.lost_share = lost_steps / drone_steps
-    result.busy_share = (steps * config.n_agents - idle_steps - lost_steps) / drone_steps
     if record:
         states.append(env.get_state())
         result.states = states
