@@ -15,7 +15,11 @@ rollouts, fewer epochs), that spend it (smaller minibatches), and the learning r
 the study's learner (``LR8E3``), levers that cost next to nothing per step: GAE's lambda, the
 entropy schedule, a value clip, the gradient-norm clip, observation normalisation and the
 study's curriculum levels (``benchmarks/ppo_equal_steps.py`` compares those at equal env
-steps, which for them is about equal time).
+steps, which for them is about equal time); and a narrower actor, (128, 128), which buys speed.
+
+``--float32`` runs every candidate without the bfloat16 autocast, on CPUs without bf16 units
+(where bf16 is emulated, many times slower); it is a protocol of its own, so its record goes to
+its own ``--out``.
 
 The machine's speed drifts by up to about 20% within an hour, so a run's training time can miss
 its budget by that much; each row records the time it took.
@@ -25,7 +29,7 @@ curve and scores, the protocol and the winner. Candidates run apart (``--only``)
 protocol join the record already there, and the winner is chosen over all of them; a record of
 another protocol stops the run, untouched.
 
-Run: ``python benchmarks/ppo_levers.py [--budget-s 240] [--seeds 100] [--tasks 300]``
+Run: ``python benchmarks/ppo_levers.py [--budget-s 240] [--seeds 100] [--tasks 300] [--float32]``
 (one budget per candidate and seed, with the cores to itself).
 """
 
@@ -79,6 +83,7 @@ CANDIDATES = {
     "lr8e-3_grad_norm2": {**LR8E3, "max_grad_norm": 2.0},
     "lr8e-3_obs_norm": {**LR8E3, "obs_norm": True},
     "lr8e-3_curriculum0.1": {**LR8E3, "curriculum": (0.1, 0.1)},
+    "lr8e-3_actor128": {**LR8E3, "hidden": (128, 128)},
 }
 """Name -> change to ``BEFORE`` (``before``: none)."""
 
@@ -134,6 +139,11 @@ def main() -> None:
     parser.add_argument("--tasks", type=int, default=300, help="tuning tasks scored exactly")
     parser.add_argument("--probe-rollouts", type=int, default=4)
     parser.add_argument("--only", nargs="+", choices=sorted(CANDIDATES), default=None)
+    parser.add_argument(
+        "--float32",
+        action="store_true",
+        help="no bfloat16 autocast, for CPUs without bf16 units (a protocol of its own)",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     protocol = {
@@ -143,6 +153,7 @@ def main() -> None:
         "tuning_task_seed": TUNING_TASK_SEED,
         "probe_rollouts": args.probe_rollouts,
         "metric": "mean ratio to the exact optimum over the tuning seeds",
+        **({"float32": True} if args.float32 else {}),
     }
     # Candidates run apart (--only) under the same protocol join one record; a record of
     # another protocol is the user's, and is not replaced.
@@ -160,7 +171,8 @@ def main() -> None:
     names = args.only or list(CANDIDATES)
     rows = {}
     for name in names:
-        base = dataclasses.replace(ppo_config("full"), **{**BEFORE, **CANDIDATES[name]})
+        change = {**BEFORE, **CANDIDATES[name], **({"bf16": False} if args.float32 else {})}
+        base = dataclasses.replace(ppo_config("full"), **change)
         rate = speed(base, delivery, args.probe_rollouts)
         steps = int(rate * args.budget_s)
         runs = []

@@ -1006,6 +1006,24 @@ def test_the_drone_learner_is_the_winner_of_its_protocol():
     assert protocol["tuning_task_seed"] not in (EVAL_SEED, *(s + 1000 for s in reported))
 
 
+@pytest.mark.parametrize("name", ["ppo_levers_float32", "ppo_levers_float32_840s"])
+def test_the_float32_lever_rounds_are_time_sized_on_tuning_seeds(name):
+    """``benchmarks/ppo_levers.py --float32`` records (a protocol of their own, apart from the
+    study's ``ppo_levers.json``): every candidate ran on every tuning seed, none of them a
+    reported seed; its mean is the mean of its runs, and the winner has the highest mean."""
+    from dronelib.study.profiles import sizes
+
+    record = load(REPO_ROOT / "results", name)
+    protocol, candidates = record["protocol"], record["candidates"]
+    assert protocol["float32"] is True
+    assert not set(protocol["tuning_seeds"]) & set(range(sizes("05_curriculum", "full").n_seeds))
+    for key, row in candidates.items():
+        assert [run["seed"] for run in row["runs"]] == protocol["tuning_seeds"], key
+        ratios = [run["ratio_to_optimum"] for run in row["runs"]]
+        assert row["mean_ratio_to_optimum"] == pytest.approx(np.mean(ratios)), key
+    assert record["winner"] == max(candidates, key=lambda k: candidates[k]["mean_ratio_to_optimum"])
+
+
 def test_the_equal_steps_record_scores_every_run_alike_on_tuning_seeds():
     """``results/ppo_equal_steps.json`` (``benchmarks/ppo_equal_steps.py``): every run has the
     protocol's env steps, on tuning seeds that no reported run uses, and each candidate's mean
