@@ -1,0 +1,97 @@
+"""What the map's constants do to continuous operation: the fuel capacity and the drift against
+the tasks' least risk, the drones lost and the throughput.
+
+Notebook 07's fuel-aware fleet (10 drones on 10x10, STUDY.md's ``F_max = 10`` and ``p_act =
+0.8``) loses drones at every arrival rate, and it refuses three quarters of the map's tasks
+from a station: nearly every task has a least risk of stranding above 0
+(``solve.fuel_aware.least_risk``), so no dispatcher can serve it safely. This script asks how
+much of that is the map's: it changes one constant at a time, a larger ``F_max`` or less drift
+(``p_act``), and runs the same dispatcher (``FuelAwareDispatcher`` at the protocol's stranded
+cost ``STRANDED``, or ``--stranded``, not re-tuned for the variant, flown by the exact
+fuel-aware policy) on the tuning seeds of notebook 07's stranded-cost protocol. The study's
+constants stay as STUDY.md fixes them; this is evidence for whoever owns them.
+
+Per variant it prints the least risk over every task of the map (its minimum, median, and the
+share of tasks under ``--safe``), the share of tasks the dispatcher takes from a drone waiting
+full on a station (``FuelAwareDispatcher.takes_from_stations``), and per rate the deliveries
+per 100 steps, their fraction of the fluid upper bound (``throughput_upper_bound``), and the
+drones lost to fuel by the end (means over the episodes and seeds).
+
+Run: ``python benchmarks/task_risk.py [--rates 0.1 0.3 0.6] [--seeds 10000 10001]
+[--episodes 8] [--steps 1000] [--stranded -10] [--only NAME ...]`` (a few minutes on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from dronelib.assign.dispatch import ExactTables, FuelAwareDispatcher, simulate
+from dronelib.env.delivery import DeliveryConfig
+from dronelib.solve.fuel_aware import (
+    STRANDED,
+    FuelAwareModel,
+    least_risk,
+    map_tasks,
+    throughput_upper_bound,
+)
+
+VARIANTS = {
+    "study (F_max 10, p_act 0.8)": {},
+    "F_max 12": {"f_max": 12},
+    "F_max 15": {"f_max": 15},
+    "p_act 0.9": {"p_act": 0.9},
+    "p_act 1.0 (no drift)": {"p_act": 1.0},
+}
+"""Name -> change to notebook 07's continuous-operation config."""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rates", type=float, nargs="+", default=[0.1, 0.3, 0.6])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 10_001])
+    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--safe", type=float, default=1e-3, help="least risk counted as safe")
+    parser.add_argument("--stranded", type=float, default=STRANDED, help="stranded cost (< 0)")
+    parser.add_argument("--only", nargs="+", choices=sorted(VARIANTS), default=None)
+    args = parser.parse_args()
+    study = DeliveryConfig("delivery_10x10").with_(n_agents=10, shared_cells=True)
+    print(f"stranded cost {args.stranded:g}; {args.episodes} episodes x {args.steps} steps a seed")
+    print(
+        f"{'variant':<30}{'least risk: min':>16}{'median':>8}{f'< {args.safe:g}':>9}"
+        f"{'taken':>7}{'rate':>6}{'per 100':>9}{'of bound':>10}{'lost':>7}"
+    )
+    for name in args.only or list(VARIANTS):
+        config = study.with_(**VARIANTS[name])
+        tasks = map_tasks(config)
+        risk = least_risk(config, *tasks)
+        tables = ExactTables(config, FuelAwareModel.of(config, args.stranded))
+        taken = FuelAwareDispatcher(args.stranded).takes_from_stations(tables, *tasks).mean()
+        head = (
+            f"{name:<30}{risk.min():>16.2g}{np.median(risk):>8.3f}"
+            f"{(risk < args.safe).mean():>9.3f}{taken:>7.3f}"
+        )
+        for rate in args.rates:
+            runs = [
+                simulate(
+                    config,
+                    args.episodes,
+                    args.steps,
+                    rate,
+                    dispatch=FuelAwareDispatcher(args.stranded),
+                    seed=[seed, int(round(1000 * rate))],
+                    tables=tables,
+                )
+                for seed in args.seeds
+            ]
+            per_100 = np.mean([r.deliveries_per_100.mean() for r in runs])
+            bound = 100.0 * throughput_upper_bound(config, config.n_agents, rate)
+            lost = np.mean([r.lost.mean() for r in runs])
+            print(f"{head}{rate:>6g}{per_100:>9.2f}{per_100 / bound:>10.3f}{lost:>7.2f}")
+            head = " " * len(head)
+
+
+if __name__ == "__main__":
+    main()
