@@ -67,12 +67,35 @@ RULES = {
 """Name -> dispatcher class (each built with the same stranded cost)."""
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def run_arguments(description: str) -> argparse.ArgumentParser:
+    """A parser with the runs' arguments: rates, tuning seeds, episodes and steps."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--rates", type=float, nargs="+", default=[0.1, 0.3, 0.6])
     parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 10_001])
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--steps", type=int, default=1000)
+    return parser
+
+
+def seed_runs(config, args, rate: float, dispatcher, tables: ExactTables) -> list:
+    """One ``simulate`` run per tuning seed (``args.seeds``) at ``rate``, each with a fresh
+    ``dispatcher()`` on the arrivals notebook 07 draws for that seed and rate."""
+    return [
+        simulate(
+            config,
+            args.episodes,
+            args.steps,
+            rate,
+            dispatch=dispatcher(),
+            seed=[seed, int(round(1000 * rate))],
+            tables=tables,
+        )
+        for seed in args.seeds
+    ]
+
+
+def main() -> None:
+    parser = run_arguments(__doc__.splitlines()[0])
     parser.add_argument("--gamma", type=float, default=None)
     args = parser.parse_args()
     config = DeliveryConfig("delivery_10x10").with_(n_agents=10, shared_cells=True)
@@ -90,18 +113,7 @@ def main() -> None:
     )
     for rate in args.rates:
         for name, rule in RULES.items():
-            runs = [
-                simulate(
-                    config,
-                    args.episodes,
-                    args.steps,
-                    rate,
-                    dispatch=rule(STRANDED),
-                    seed=[seed, int(round(1000 * rate))],
-                    tables=tables,
-                )
-                for seed in args.seeds
-            ]
+            runs = seed_runs(config, args, rate, lambda rule=rule: rule(STRANDED), tables)
             whole = np.mean([r.deliveries_per_100.mean() for r in runs])
             late = np.mean([r.deliveries_per_100_after(args.steps // 2).mean() for r in runs])
             lost = np.mean([r.lost.mean() for r in runs])

@@ -23,11 +23,10 @@ Run: ``python benchmarks/task_risk.py [--rates 0.1 0.3 0.6] [--seeds 10000 10001
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
+from refuel_rules import run_arguments, seed_runs
 
-from dronelib.assign.dispatch import ExactTables, FuelAwareDispatcher, simulate
+from dronelib.assign.dispatch import ExactTables, FuelAwareDispatcher
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.solve.fuel_aware import (
     STRANDED,
@@ -48,11 +47,7 @@ VARIANTS = {
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rates", type=float, nargs="+", default=[0.1, 0.3, 0.6])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 10_001])
-    parser.add_argument("--episodes", type=int, default=8)
-    parser.add_argument("--steps", type=int, default=1000)
+    parser = run_arguments(__doc__.splitlines()[0])
     parser.add_argument("--safe", type=float, default=1e-3, help="least risk counted as safe")
     parser.add_argument("--stranded", type=float, default=STRANDED, help="stranded cost (< 0)")
     parser.add_argument("--only", nargs="+", choices=sorted(VARIANTS), default=None)
@@ -74,18 +69,7 @@ def main() -> None:
             f"{(risk < args.safe).mean():>9.3f}{taken:>7.3f}"
         )
         for rate in args.rates:
-            runs = [
-                simulate(
-                    config,
-                    args.episodes,
-                    args.steps,
-                    rate,
-                    dispatch=FuelAwareDispatcher(args.stranded),
-                    seed=[seed, int(round(1000 * rate))],
-                    tables=tables,
-                )
-                for seed in args.seeds
-            ]
+            runs = seed_runs(config, args, rate, lambda: FuelAwareDispatcher(args.stranded), tables)
             per_100 = np.mean([r.deliveries_per_100.mean() for r in runs])
             bound = 100.0 * throughput_upper_bound(config, config.n_agents, rate)
             lost = np.mean([r.lost.mean() for r in runs])
