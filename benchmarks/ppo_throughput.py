@@ -14,7 +14,9 @@ updates), the best of ``--repeats`` runs. The variants:
 - ``sparse``: both networks read the hot slots of the one-hot code (``sparse_input``,
   ``QNetwork.forward_slots``: the first layer an embedding sum instead of a dense product);
 - ``fp32`` and ``fp32_sparse``: no bfloat16 autocast (``bf16=False``); bf16 pays only on CPUs
-  with AVX512-BF16 or AMX, and is emulated, many times slower, on the others.
+  with AVX512-BF16 or AMX, and is emulated, many times slower, on the others;
+- ``actor128`` and ``fp32_actor128``: a (128, 128) actor (``ppo_levers.py``'s
+  ``lr8e-3_actor128``), in bf16 and in float32.
 
 The setup records torch's CPU capability (``torch.backends.cpu.get_cpu_capability()``), since
 the figures depend on it more than on anything else.
@@ -51,6 +53,8 @@ VARIANTS = {
     "sparse": {"sparse_input": True},
     "fp32": {"bf16": False},
     "fp32_sparse": {"bf16": False, "sparse_input": True},
+    "actor128": {"hidden": (128, 128)},
+    "fp32_actor128": {"bf16": False, "hidden": (128, 128)},
 }
 
 
