@@ -34,9 +34,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dronelib.assign.dispatch import ExactTables, FuelAwareDispatcher, simulate
+from dronelib.assign.dispatch import ExactTables, FuelAwareDispatcher, tables_key
 from dronelib.env.delivery import DeliveryConfig
 from dronelib.solve.fuel_aware import STRANDED, FuelAwareModel, map_tasks
+from dronelib.study.scaling import continuous_rows
+from dronelib.study.tuning import tuning_seeds
 
 
 @dataclass
@@ -71,27 +73,33 @@ def run_arguments(description: str) -> argparse.ArgumentParser:
     """A parser with the runs' arguments: rates, tuning seeds, episodes and steps."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--rates", type=float, nargs="+", default=[0.1, 0.3, 0.6])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 10_001])
+    parser.add_argument("--seeds", type=int, nargs="+", default=tuning_seeds(0, 2))
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--steps", type=int, default=1000)
     return parser
 
 
-def seed_runs(config, args, rate: float, dispatcher, tables: ExactTables) -> list:
-    """One ``simulate`` run per tuning seed (``args.seeds``) at ``rate``, each with a fresh
-    ``dispatcher()`` on the arrivals notebook 07 draws for that seed and rate."""
-    return [
-        simulate(
+def seed_means(config, args, dispatchers: dict, tables: ExactTables, metrics) -> dict:
+    """Notebook 07's runs (``scaling.continuous_rows``, the exact policy flying) of each
+    dispatcher (name -> dispatcher, all reading ``tables``) at every rate of ``args.rates``, on
+    each seed of ``args.seeds``: ``(rate, name) -> {metric: episode mean, averaged over the
+    seeds}`` for each of ``metrics`` (row fields with a ``mean``)."""
+    rows: dict = {}
+    for seed in args.seeds:
+        for row in continuous_rows(
             config,
+            args.rates,
             args.episodes,
             args.steps,
-            rate,
-            dispatch=dispatcher(),
-            seed=[seed, int(round(1000 * rate))],
-            tables=tables,
-        )
-        for seed in args.seeds
-    ]
+            seed,
+            {name: (dispatch, None) for name, dispatch in dispatchers.items()},
+            tables={tables_key(d): tables for d in dispatchers.values()},
+        ):
+            rows.setdefault((row["rate"], row["dispatcher"]), []).append(row)
+    return {
+        key: {m: float(np.mean([r[m]["mean"] for r in runs])) for m in metrics}
+        for key, runs in rows.items()
+    }
 
 
 def main() -> None:
@@ -111,17 +119,17 @@ def main() -> None:
         f"{'rate':>5} {'rule':<15}{'whole run':>10}{'2nd half':>10}{'lost':>7}{'idle':>7}"
         f"{'refuels':>9}{'rate x share':>14}"
     )
+    metrics = ("deliveries_per_100", "sustained_per_100", "lost", "idle_share", "refuels")
+    means = seed_means(
+        config, args, {name: rule(STRANDED) for name, rule in RULES.items()}, tables, metrics
+    )
     for rate in args.rates:
-        for name, rule in RULES.items():
-            runs = seed_runs(config, args, rate, lambda rule=rule: rule(STRANDED), tables)
-            whole = np.mean([r.deliveries_per_100.mean() for r in runs])
-            late = np.mean([r.deliveries_per_100_after(args.steps // 2).mean() for r in runs])
-            lost = np.mean([r.lost.mean() for r in runs])
-            idle = np.mean([r.idle_share.mean() for r in runs])
-            refuels = np.mean([r.refuels.mean() for r in runs])
+        for name in RULES:
+            m = means[(rate, name)]
             print(
-                f"{rate:>5g} {name:<15}{whole:>10.2f}{late:>10.2f}{lost:>7.2f}{idle:>7.2f}"
-                f"{refuels:>9.1f}{100 * rate * share:>14.2f}"
+                f"{rate:>5g} {name:<15}{m['deliveries_per_100']:>10.2f}"
+                f"{m['sustained_per_100']:>10.2f}{m['lost']:>7.2f}{m['idle_share']:>7.2f}"
+                f"{m['refuels']:>9.1f}{100 * rate * share:>14.2f}"
             )
 
 

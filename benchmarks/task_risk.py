@@ -24,17 +24,11 @@ Run: ``python benchmarks/task_risk.py [--rates 0.1 0.3 0.6] [--seeds 10000 10001
 from __future__ import annotations
 
 import numpy as np
-from refuel_rules import run_arguments, seed_runs
+from refuel_rules import run_arguments, seed_means
 
 from dronelib.assign.dispatch import ExactTables, FuelAwareDispatcher
 from dronelib.env.delivery import DeliveryConfig
-from dronelib.solve.fuel_aware import (
-    STRANDED,
-    FuelAwareModel,
-    least_risk,
-    map_tasks,
-    throughput_upper_bound,
-)
+from dronelib.solve.fuel_aware import STRANDED, FuelAwareModel, least_risk, map_tasks
 
 VARIANTS = {
     "study (F_max 10, p_act 0.8)": {},
@@ -68,12 +62,16 @@ def main() -> None:
             f"{name:<30}{risk.min():>16.2g}{np.median(risk):>8.3f}"
             f"{(risk < args.safe).mean():>9.3f}{taken:>7.3f}"
         )
+        metrics = ("deliveries_per_100", "upper_bound_fraction", "lost")
+        means = seed_means(
+            config, args, {name: FuelAwareDispatcher(args.stranded)}, tables, metrics
+        )
         for rate in args.rates:
-            runs = seed_runs(config, args, rate, lambda: FuelAwareDispatcher(args.stranded), tables)
-            per_100 = np.mean([r.deliveries_per_100.mean() for r in runs])
-            bound = 100.0 * throughput_upper_bound(config, config.n_agents, rate)
-            lost = np.mean([r.lost.mean() for r in runs])
-            print(f"{head}{rate:>6g}{per_100:>9.2f}{per_100 / bound:>10.3f}{lost:>7.2f}")
+            m = means[(rate, name)]
+            print(
+                f"{head}{rate:>6g}{m['deliveries_per_100']:>9.2f}"
+                f"{m['upper_bound_fraction']:>10.3f}{m['lost']:>7.2f}"
+            )
             head = " " * len(head)
 
 
